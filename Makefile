@@ -1,0 +1,26 @@
+# Two entry points for a fresh machine: `make run` (the main job) and `make test`.
+# Both create the virtual environment on first use and install what they need.
+PYTHON ?= python3.11
+VENV   ?= .venv
+BIN     = $(VENV)/bin
+
+.PHONY: run test bench clean
+
+$(VENV)/.installed: pyproject.toml
+	@command -v $(PYTHON) >/dev/null || { echo "moddec needs Python 3.11 ($(PYTHON) not found; set PYTHON=...)"; exit 1; }
+	$(PYTHON) -m venv $(VENV)
+	$(BIN)/pip install --quiet --upgrade pip
+	$(BIN)/pip install --quiet -e '.[test]'
+	@touch $@
+
+run: $(VENV)/.installed  ## every scenario driven by the scripted autopilot: GIFs + metrics in outputs/sim
+	$(BIN)/moddec sim --scenario all --out outputs/sim
+
+test: $(VENV)/.installed
+	$(BIN)/python -m pytest
+
+bench: $(VENV)/.installed
+	$(BIN)/moddec bench sim
+
+clean:
+	rm -rf outputs .pytest_cache

@@ -1,0 +1,80 @@
+"""Simulator speed: ticks per second per scenario, and how the cost grows with traffic.
+
+Only ``Scene.step`` is timed (ego physics, traffic, outcome checks, visual sync); the driver's
+own computation and episode resets are outside the clock.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+
+from common.scenarios import SCENARIOS, ScenarioConfig, ZombieGroup
+from common.sim.autopilot import Autopilot
+from common.sim.scene import Scene
+
+
+@dataclass(frozen=True)
+class BenchResult:
+    label: str
+    zombies: int
+    ticks: int
+    seconds: float
+
+    @property
+    def ticks_per_s(self) -> float:
+        return self.ticks / self.seconds
+
+    @property
+    def ms_per_tick(self) -> float:
+        return 1000.0 * self.seconds / self.ticks
+
+
+def time_scene(scene: Scene, ticks: int, seed: int = 0) -> float:
+    """Seconds spent inside ``scene.step`` over ``ticks`` ticks (resetting when an episode ends)."""
+    driver = Autopilot()
+    scene.reset(seed)
+    spent = 0.0
+    for _ in range(ticks):
+        u = driver.act(scene)
+        t0 = time.perf_counter()
+        report = scene.step(u)
+        spent += time.perf_counter() - t0
+        if report.termination is not None:
+            seed += 1
+            scene.reset(seed)
+    return spent
+
+
+def bench_scenario(cfg: ScenarioConfig, ticks: int) -> BenchResult:
+    scene = Scene(cfg, visuals=True)
+    try:
+        time_scene(scene, min(100, ticks))  # warm-up
+        secs = time_scene(scene, ticks)
+    finally:
+        scene.close()
+    return BenchResult(cfg.label, sum(g.count for g in cfg.zombies), ticks, secs)
+
+
+def traffic_scaling_config(n: int) -> ScenarioConfig:
+    """Roundabout Merge with ``n`` zombies spread over all four entries."""
+    base = SCENARIOS["roundabout_merge"]
+    arms = (0, 90, 180, 270)
+    per_arm = math.ceil(n / len(arms))
+    groups = []
+    left = n
+    for deg in arms:
+        count = min(per_arm, left)
+        left -= count
+        if count == 0:
+            continue
+        groups.append(ZombieGroup(path=(f"arm{deg}:b0", f"arm{(deg + 180) % 360}:f0"), count=count,
+                                  first_s=20.0 + 9.0 * (count - 1), spacing=9.0, start_speed=20.0, speed=25.0,
+                                  continuous=True, spawn_gap=9.0))
+    return base.model_copy(update={"zombies": tuple(groups), "capacity": max(1, n), "speed": 25.0,
+                                   "time_limit": 1e6, "stall_time": 1e6})
+
+
+def bench_traffic(counts: tuple[int, ...], ticks: int) -> list[BenchResult]:
+    return [bench_scenario(traffic_scaling_config(n), ticks) for n in counts]

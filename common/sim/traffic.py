@@ -1,0 +1,255 @@
+"""Zombie traffic: kinematic cars on lane-graph paths, IDM car following and junction yielding.
+
+Everything is a numpy array over cars, so the per-tick cost stays near-flat in the number of cars:
+each car's path is resampled every ``PATH_STEP`` metres into one padded table, leaders are found
+through a (car x lane) matrix of lane start offsets along each path, and yielding checks a
+(conflict x lane) matrix of distances to each conflict point. Whatever occupies a lane — another
+zombie, the ego (on every lane its footprint covers) — is a potential leader.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from common.road.conflicts import Conflict, find_conflicts
+from common.road.network import RoadNetwork
+
+PATH_STEP = 0.5           # m between path table samples
+LOOKAHEAD = 120.0         # m: leaders further away are ignored
+WATCH_DISTANCE = 80.0     # m upstream of a conflict point that a yielding car looks at
+
+
+@dataclass(frozen=True)
+class IDMParams:
+    """Intelligent Driver Model (Treiber et al. 2000) plus gap acceptance at yield points."""
+
+    max_accel: float = 1.5        # m/s^2
+    comfort_brake: float = 2.0    # m/s^2
+    max_brake: float = 8.0        # m/s^2, physical limit of the kinematic update
+    time_headway: float = 1.2     # s
+    min_gap: float = 2.5          # m, bumper to bumper at standstill
+    delta: float = 4.0
+    accept_time_gap: float = 3.5  # s: a conflict is free when priority traffic is farther than this
+    stop_margin: float = 1.0      # m before a conflict point where a yielding car stops
+
+
+@dataclass
+class OccupancyEntry:
+    """Something other than a zombie on a lane (the ego): lane index, s on that lane, speed along
+    the lane, length."""
+
+    lane: int
+    s: float
+    v: float
+    length: float
+
+
+class Traffic:
+    """A fixed-capacity pool of zombie cars; inactive slots are parked and skipped."""
+
+    def __init__(self, network: RoadNetwork, capacity: int, params: IDMParams | None = None) -> None:
+        self.network = network
+        self.capacity = capacity
+        self.params = params or IDMParams()
+        n_lanes = len(network.lanes)
+        self.active = np.zeros(capacity, dtype=bool)
+        self.s = np.zeros(capacity)
+        self.v = np.zeros(capacity)
+        self.a = np.zeros(capacity)
+        self.v_target = np.zeros(capacity)
+        self.length = np.full(capacity, 4.5)
+        self.width = np.full(capacity, 1.8)
+        self.path_len = np.zeros(capacity)
+        self._lane_offset = np.full((capacity, n_lanes), np.nan)
+        self._max_samples = 2
+        self._xy = np.zeros((capacity, 2, 2))
+        self._yaw = np.zeros((capacity, 2))
+        self._lane_at = np.zeros((capacity, 2), dtype=np.int64)
+        self._lane_start_at = np.zeros((capacity, 2))
+        self.conflicts: list[Conflict] = find_conflicts(network)
+        self._watch = self._watch_matrix()
+        # per-car conflict points on its path: flattened (owner, path s, conflict index)
+        self._stop_owner = np.zeros(0, dtype=np.int64)
+        self._stop_s = np.zeros(0)
+        self._stop_conflict = np.zeros(0, dtype=np.int64)
+
+    # ---- setup --------------------------------------------------------------------------------
+    def _watch_matrix(self) -> np.ndarray:
+        """W[k, lane]: distance from the start of ``lane`` to conflict k's point along the priority
+        approach (NaN where the lane is not upstream within WATCH_DISTANCE)."""
+        w = np.full((len(self.conflicts), len(self.network.lanes)), np.nan)
+        for k, c in enumerate(self.conflicts):
+            frontier = [(c.priority_lane, c.priority_s)]
+            while frontier:
+                lane_id, dist = frontier.pop()
+                idx = self.network.lane(lane_id).index
+                if not np.isnan(w[k, idx]) and w[k, idx] <= dist:
+                    continue
+                w[k, idx] = dist
+                for pred in self.network.predecessors(lane_id):
+                    d = dist + self.network.lane(pred).length
+                    if d - self.network.lane(pred).length < WATCH_DISTANCE:
+                        frontier.append((pred, d))
+        return w
+
+    def _grow_tables(self, samples: int) -> None:
+        if samples <= self._max_samples:
+            return
+        pad = samples - self._max_samples
+        self._xy = np.pad(self._xy, ((0, 0), (0, pad), (0, 0)), mode="edge")
+        self._yaw = np.pad(self._yaw, ((0, 0), (0, pad)), mode="edge")
+        self._lane_at = np.pad(self._lane_at, ((0, 0), (0, pad)), mode="edge")
+        self._lane_start_at = np.pad(self._lane_start_at, ((0, 0), (0, pad)), mode="edge")
+        self._max_samples = samples
+
+    def spawn(self, path: list[str], s: float, speed: float, target_speed: float,
+              length: float = 4.5, width: float = 1.8) -> int:
+        """Put a car on ``path`` (lane ids, each a successor of the one before) at distance s.
+        Returns its slot, or -1 when the pool is full."""
+        free = np.flatnonzero(~self.active)
+        if len(free) == 0:
+            return -1
+        i = int(free[0])
+        lanes = [self.network.lane(lid) for lid in path]
+        for a, b in zip(path, path[1:]):
+            if b not in self.network.successors(a):
+                raise ValueError(f"zombie path: {b!r} does not follow {a!r}")
+        starts = np.concatenate([[0.0], np.cumsum([ln.length for ln in lanes])])
+        total = float(starts[-1])
+        if not 0.0 <= s < total:
+            raise ValueError(f"zombie start s={s:.1f} outside its path (length {total:.1f} m)")
+        n = int(math.ceil(total / PATH_STEP)) + 2
+        self._grow_tables(n)
+        st = np.minimum(np.arange(self._max_samples) * PATH_STEP, total)
+        idx = np.clip(np.searchsorted(starts, st, side="right") - 1, 0, len(lanes) - 1)
+        xy = np.empty((self._max_samples, 2))
+        yaw = np.empty(self._max_samples)
+        for j, ln in enumerate(lanes):
+            m = idx == j
+            xy[m] = ln.geometry.position(st[m] - starts[j])
+            yaw[m] = ln.geometry.heading(st[m] - starts[j])
+        self._xy[i], self._yaw[i] = xy, np.unwrap(yaw)
+        self._lane_at[i] = [lanes[j].index for j in idx]
+        self._lane_start_at[i] = starts[idx]
+        self._lane_offset[i] = np.nan
+        for j, ln in enumerate(lanes):
+            if np.isnan(self._lane_offset[i, ln.index]):
+                self._lane_offset[i, ln.index] = starts[j]
+        self.active[i] = True
+        self.s[i], self.v[i], self.a[i] = s, speed, 0.0
+        self.v_target[i], self.length[i], self.width[i] = target_speed, length, width
+        self.path_len[i] = total
+        self._rebuild_stops()
+        return i
+
+    def despawn(self, i: int) -> None:
+        self.active[i] = False
+        self._lane_offset[i] = np.nan
+        self._rebuild_stops()
+
+    def clear(self) -> None:
+        self.active[:] = False
+        self._lane_offset[:] = np.nan
+        self._rebuild_stops()
+
+    def _rebuild_stops(self) -> None:
+        """Yield points on each car's path: it waits at the stop line (the entry of the junction
+        lane chain), not at the conflict point itself, so a waiting car never blocks the junction."""
+        owners, ss, ks = [], [], []
+        for k, c in enumerate(self.conflicts):
+            on_path = self._lane_offset[:, self.network.lane(c.yield_lane).index]
+            stop = self._lane_offset[:, self.network.lane(c.stop_lane).index]
+            for i in np.flatnonzero(~np.isnan(on_path) & ~np.isnan(stop) & self.active):
+                owners.append(i)
+                ss.append(stop[i])
+                ks.append(k)
+        self._stop_owner = np.array(owners, dtype=np.int64)
+        self._stop_s = np.array(ss)
+        self._stop_conflict = np.array(ks, dtype=np.int64)
+
+    # ---- state --------------------------------------------------------------------------------
+    def _sample(self, table: np.ndarray, s: np.ndarray) -> np.ndarray:
+        f = s / PATH_STEP
+        k = np.clip(f.astype(np.int64), 0, self._max_samples - 2)
+        t = np.clip(f - k, 0.0, 1.0)
+        rows = np.arange(self.capacity)
+        lo, hi = table[rows, k], table[rows, k + 1]
+        if table.ndim == 3:
+            t = t[:, None]
+        return lo + (hi - lo) * t
+
+    def poses(self) -> tuple[np.ndarray, np.ndarray]:
+        """World (x, y) and yaw of every slot (inactive slots hold stale values)."""
+        return self._sample(self._xy, self.s), self._sample(self._yaw, self.s)
+
+    def lane_positions(self) -> tuple[np.ndarray, np.ndarray]:
+        """(lane index, s on that lane) of every slot."""
+        k = np.clip((self.s / PATH_STEP).astype(np.int64), 0, self._max_samples - 1)
+        rows = np.arange(self.capacity)
+        lane = self._lane_at[rows, k]
+        return lane, self.s - self._lane_start_at[rows, k]
+
+    # ---- dynamics -----------------------------------------------------------------------------
+    def _idm(self, v, v0, gap, dv) -> np.ndarray:
+        p = self.params
+        free = 1.0 - (v / np.maximum(v0, 0.1)) ** p.delta
+        s_star = p.min_gap + np.maximum(0.0, v * p.time_headway + v * dv / (2 * math.sqrt(p.max_accel * p.comfort_brake)))
+        inter = (s_star / np.maximum(gap, 0.1)) ** 2
+        return p.max_accel * (free - np.where(np.isfinite(gap), inter, 0.0))
+
+    def step(self, dt: float, others: list[OccupancyEntry] = ()) -> None:
+        """Advance every active car by dt; ``others`` are non-zombie occupants such as the ego."""
+        act = self.active
+        if not act.any():
+            return
+        p = self.params
+        lane, s_lane = self.lane_positions()
+        zi = np.flatnonzero(act)
+        e_lane = np.concatenate([lane[zi], [o.lane for o in others]]).astype(np.int64)
+        e_s = np.concatenate([s_lane[zi], [o.s for o in others]])
+        e_v = np.concatenate([self.v[zi], [o.v for o in others]])
+        e_len = np.concatenate([self.length[zi], [o.length for o in others]])
+        e_owner = np.concatenate([zi, np.full(len(others), -1)])
+
+        # leaders: where each entry sits along each car's path
+        along = self._lane_offset[:, e_lane] + e_s[None, :]             # (cars, entries)
+        gap = along - self.s[:, None] - 0.5 * (self.length[:, None] + e_len[None, :])
+        raw = along - self.s[:, None]
+        ok = (raw > 0.0) & (raw < LOOKAHEAD) & (e_owner[None, :] != np.arange(self.capacity)[:, None])
+        gap = np.where(ok, gap, np.inf)
+        j = np.argmin(gap, axis=1)
+        rows = np.arange(self.capacity)
+        lead_gap = gap[rows, j]
+        lead_dv = self.v - e_v[j]
+        accel = self._idm(self.v, self.v_target, lead_gap, lead_dv)
+
+        # yielding: a conflict is blocked while priority traffic is close to its point
+        if len(self._stop_owner):
+            dist = self._watch[:, e_lane] - e_s[None, :]                   # (conflicts, entries)
+            near = (dist >= -(e_len[None, :] + 2.0)) & (dist <= e_v[None, :] * p.accept_time_gap + 5.0)
+            blocked = np.any(near, axis=1)
+            own = self._stop_owner
+            stop_gap = self._stop_s - self.s[own] - 0.5 * self.length[own] - p.stop_margin
+            v_own = self.v[own]
+            can_stop = stop_gap > v_own ** 2 / (2 * p.max_brake) - 0.5  # past that the car commits
+            stopping = blocked[self._stop_conflict] & (stop_gap > -0.5) & can_stop
+            if stopping.any():
+                a_stop = self._idm(v_own[stopping], self.v_target[own[stopping]],
+                                   np.maximum(stop_gap[stopping], 0.0) + p.min_gap, v_own[stopping])
+                np.minimum.at(accel, own[stopping], a_stop)
+
+        accel = np.clip(accel, -p.max_brake, p.max_accel)
+        v_new = np.maximum(self.v + accel * dt, 0.0)
+        ds = 0.5 * (self.v + v_new) * dt
+        # never drive into the leader: cap the advance by the free gap
+        ds = np.minimum(ds, np.maximum(lead_gap - 0.2, 0.0))
+        v_new = np.where(ds <= 0.0, 0.0, v_new)
+        self.a = np.where(act, (v_new - self.v) / dt, 0.0)
+        self.v = np.where(act, v_new, self.v)
+        self.s = np.where(act, self.s + ds, self.s)
+        done = act & (self.s >= self.path_len - 0.5)
+        for i in np.flatnonzero(done):
+            self.despawn(int(i))

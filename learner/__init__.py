@@ -1,0 +1,1 @@
+"""The learner: discriminator and decision-policy updates, weight broadcast (to come)."""

@@ -1,0 +1,1 @@
+"""moddec command-line entry point."""

@@ -1,0 +1,158 @@
+"""The ``moddec`` command line. Each subcommand imports what it needs when it runs, so
+``moddec --help`` stays fast."""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+import click
+
+
+class ModdecError(click.ClickException):
+    """A user-facing error: printed as one line, exit code 2, no traceback."""
+
+    exit_code = 2
+
+
+def _scenario_list(name: str, speed: float | None):
+    from common.scenarios import SCENARIOS, all_variants, get_scenario
+
+    try:
+        if name == "all":
+            return all_variants()
+        cfg = get_scenario(name)
+        if speed is not None:
+            return [cfg.variant(speed)]
+        if "@" in name or not cfg.speed_envs:
+            return [cfg]
+        return [cfg.variant(v) for v in cfg.speed_envs]
+    except (KeyError, ValueError) as e:
+        raise ModdecError(str(e).strip('"') + ("" if name in SCENARIOS else "")) from None
+
+
+@click.group(context_settings={"help_option_names": ["-h", "--help"]})
+@click.version_option(package_name="moddec")
+def main() -> None:
+    """moddec: learn a driving decision module by imitating drivers' controls."""
+
+
+@main.command()
+@click.option("--json", "as_json", is_flag=True, help="Print the full configurations as JSON.")
+def scenarios(as_json: bool) -> None:
+    """List the scenarios and their speed sub-environments."""
+    from common.scenarios import SCENARIOS
+
+    if as_json:
+        click.echo(json.dumps({k: v.model_dump() for k, v in SCENARIOS.items()}, indent=2))
+        return
+    click.echo(f"{'name':24} {'map':20} {'zombies':>7} {'ego km/h':>8} {'limit s':>7}  speeds (km/h)")
+    for cfg in SCENARIOS.values():
+        speeds = ", ".join(f"{v:g}" for v in cfg.speed_envs) or "-"
+        zombies = sum(g.count for g in cfg.zombies)
+        cont = "+" if any(g.continuous for g in cfg.zombies) else ""
+        click.echo(f"{cfg.name:24} {cfg.map:20} {str(zombies) + cont:>7} {cfg.ego_start_speed:8.2f} "
+                   f"{cfg.time_limit:7.0f}  {speeds}")
+    click.echo("('+': continuous traffic; NAME@SPEED selects one sub-environment, e.g. roundabout_merge@25)")
+
+
+@main.command()
+@click.option("--scenario", "-s", "name", default="roundabout_merge", show_default=True,
+              help="Scenario name, NAME@SPEED, or 'all'.")
+@click.option("--speed", type=float, default=None, help="Sub-environment speed (km/h).")
+@click.option("--seed", type=int, default=0, show_default=True)
+@click.option("--episodes", "-n", type=int, default=1, show_default=True, help="Episodes per sub-environment.")
+@click.option("--out", type=click.Path(file_okay=False, path_type=Path), default=Path("outputs/sim"),
+              show_default=True, help="Folder for GIFs and metrics.")
+@click.option("--gif/--no-gif", default=True, show_default=True, help="Write a GIF of the first episode.")
+@click.option("--camera", type=click.Choice(["chase", "birdseye"]), default="birdseye", show_default=True)
+@click.option("--fps", type=int, default=10, show_default=True, help="GIF frames per simulated second.")
+@click.option("--gui", is_flag=True, help="Show the PyBullet GUI (needs a display).")
+def sim(name, speed, seed, episodes, out, gif, camera, fps, gui) -> None:
+    """Drive scenarios with the simple scripted autopilot; write GIFs and per-episode metrics."""
+    from tqdm import tqdm
+
+    from common.sim.autopilot import Autopilot
+    from common.sim.render import VideoWriter, annotate, birdseye_frame, chase_frame
+    from common.sim.scene import Scene
+
+    if episodes < 1:
+        raise ModdecError("--episodes must be at least 1")
+    if fps < 1 or fps > 20:
+        raise ModdecError("--fps must be between 1 and 20")
+    configs = _scenario_list(name, speed)
+    out.mkdir(parents=True, exist_ok=True)
+    rows = []
+    driver = Autopilot()
+    for cfg in configs:
+        try:
+            scene = Scene(cfg, gui=gui)
+        except RuntimeError as e:
+            raise ModdecError(str(e)) from None
+        every = max(1, round(1.0 / (fps * scene.sim.tick)))
+        for ep in range(episodes):
+            scene.reset(seed + ep)
+            writer = VideoWriter(out / f"{cfg.label.replace('@', '_')}.gif", fps=fps) if gif and ep == 0 else None
+            bar = tqdm(total=int(cfg.time_limit / scene.sim.tick), desc=f"{cfg.label} ep{ep}", unit="tick",
+                       leave=False, disable=None)
+            tick = 0
+            while True:
+                report = scene.step(driver.act(scene))
+                bar.update(1)
+                if writer is not None and tick % every == 0:
+                    st = scene.state
+                    frame = (birdseye_frame(scene.client, (st.x, st.y), 70.0) if camera == "birdseye"
+                             else chase_frame(scene.client, st.x, st.y, st.yaw))
+                    writer.add(annotate(frame, [cfg.title, f"t {scene.time:5.1f} s  v {st.speed * 3.6:4.1f} km/h"]))
+                tick += 1
+                if report.termination is not None:
+                    break
+            bar.close()
+            m = scene.metrics().as_dict()
+            rows.append(m)
+            if writer is not None:
+                writer.close()
+            click.echo(f"{cfg.label:28} seed {seed + ep:<4} {m['reason']:16} t={m['time_taken']:6.1f}s "
+                       f"completion={m['route_completion']:.2f} |a|={m['mean_abs_accel']:.2f} "
+                       f"|jerk|={m['mean_abs_jerk']:.2f} vehicle={m['vehicle']}")
+        scene.close()
+    path = out / "metrics.jsonl"
+    with path.open("w") as f:
+        for m in rows:
+            f.write(json.dumps(m) + "\n")
+    click.echo(f"wrote {len(rows)} episode records to {path}" + (f" and GIFs to {out}/" if gif else ""))
+
+
+@main.group()
+def bench() -> None:
+    """Benchmarks; each prints what it measured."""
+
+
+@bench.command("sim")
+@click.option("--ticks", type=int, default=2000, show_default=True, help="Timed ticks per measurement.")
+@click.option("--zombies", default="1,5,10,20,50", show_default=True, help="Traffic sizes for the scaling run.")
+@click.option("--scenario", "-s", "name", default="all", show_default=True)
+def bench_sim(ticks: int, zombies: str, name: str) -> None:
+    """Scene step rate per scenario on one core, and its growth with the number of zombies."""
+    from common.sim.bench import bench_scenario, bench_traffic
+
+    try:
+        counts = tuple(int(z) for z in zombies.split(",") if z.strip())
+    except ValueError:
+        raise ModdecError(f"--zombies must be comma-separated integers, got {zombies!r}") from None
+    click.echo(f"{'scenario':28} {'zombies':>7} {'ticks/s':>9} {'ms/tick':>8}")
+    for cfg in _scenario_list(name, None):
+        r = bench_scenario(cfg, ticks)
+        click.echo(f"{r.label:28} {r.zombies:7d} {r.ticks_per_s:9.0f} {r.ms_per_tick:8.3f}")
+    if counts:
+        click.echo("\ntraffic scaling on roundabout_merge (zombies on all four entries):")
+        results = bench_traffic(counts, ticks)
+        base = next((r for r in results if r.zombies == 5), results[0])
+        for r in results:
+            click.echo(f"{'zombies=' + str(r.zombies):28} {r.zombies:7d} {r.ticks_per_s:9.0f} {r.ms_per_tick:8.3f}"
+                       f"  x{r.ms_per_tick / base.ms_per_tick:.2f} vs {base.zombies}")
+
+
+if __name__ == "__main__":
+    sys.exit(main())

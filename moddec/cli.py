@@ -17,7 +17,7 @@ class ModdecError(click.ClickException):
 
 
 def _scenario_list(name: str, speed: float | None):
-    from common.scenarios import SCENARIOS, all_variants, get_scenario
+    from common.scenarios import all_variants, get_scenario
 
     try:
         if name == "all":
@@ -29,7 +29,7 @@ def _scenario_list(name: str, speed: float | None):
             return [cfg]
         return [cfg.variant(v) for v in cfg.speed_envs]
     except (KeyError, ValueError) as e:
-        raise ModdecError(str(e).strip('"') + ("" if name in SCENARIOS else "")) from None
+        raise ModdecError(str(e).strip('"')) from None
 
 
 @click.group(context_settings={"help_option_names": ["-h", "--help"]})
@@ -64,16 +64,20 @@ def scenarios(as_json: bool) -> None:
 @click.option("--seed", type=int, default=0, show_default=True)
 @click.option("--episodes", "-n", type=int, default=1, show_default=True, help="Episodes per sub-environment.")
 @click.option("--out", type=click.Path(file_okay=False, path_type=Path), default=Path("outputs/sim"),
-              show_default=True, help="Folder for GIFs and metrics.")
-@click.option("--gif/--no-gif", default=True, show_default=True, help="Write a GIF of the first episode.")
+              show_default=True, help="Folder for videos, path plots and metrics.")
+@click.option("--video", type=click.Choice(["gif", "mp4", "none"]), default="gif", show_default=True,
+              help="Video of each sub-environment's first episode.")
 @click.option("--camera", type=click.Choice(["chase", "birdseye"]), default="birdseye", show_default=True)
-@click.option("--fps", type=int, default=10, show_default=True, help="GIF frames per simulated second.")
+@click.option("--fps", type=int, default=10, show_default=True, help="Video frames per simulated second.")
+@click.option("--time-limit", type=float, default=None, help="Override the scenarios' time limits (s).")
 @click.option("--gui", is_flag=True, help="Show the PyBullet GUI (needs a display).")
-def sim(name, speed, seed, episodes, out, gif, camera, fps, gui) -> None:
-    """Drive scenarios with the simple scripted autopilot; write GIFs and per-episode metrics."""
+def sim(name, speed, seed, episodes, out, video, camera, fps, time_limit, gui) -> None:
+    """Drive scenarios with the simple scripted autopilot; write videos, path plots and metrics."""
     from tqdm import tqdm
 
     from common.sim.autopilot import Autopilot
+    from common.sim.episode import drive_episode
+    from common.sim.plots import plot_paths
     from common.sim.render import VideoWriter, annotate, birdseye_frame, chase_frame
     from common.sim.scene import Scene
 
@@ -81,7 +85,11 @@ def sim(name, speed, seed, episodes, out, gif, camera, fps, gui) -> None:
         raise ModdecError("--episodes must be at least 1")
     if fps < 1 or fps > 20:
         raise ModdecError("--fps must be between 1 and 20")
+    if time_limit is not None and time_limit <= 0:
+        raise ModdecError("--time-limit must be positive")
     configs = _scenario_list(name, speed)
+    if time_limit is not None:
+        configs = [c.model_copy(update={"time_limit": time_limit}) for c in configs]
     out.mkdir(parents=True, exist_ok=True)
     rows = []
     driver = Autopilot()
@@ -91,37 +99,44 @@ def sim(name, speed, seed, episodes, out, gif, camera, fps, gui) -> None:
         except RuntimeError as e:
             raise ModdecError(str(e)) from None
         every = max(1, round(1.0 / (fps * scene.sim.tick)))
+        stem = cfg.label.replace("@", "_")
+        paths = []
         for ep in range(episodes):
-            scene.reset(seed + ep)
-            writer = VideoWriter(out / f"{cfg.label.replace('@', '_')}.gif", fps=fps) if gif and ep == 0 else None
-            bar = tqdm(total=int(cfg.time_limit / scene.sim.tick), desc=f"{cfg.label} ep{ep}", unit="tick",
-                       leave=False, disable=None)
-            tick = 0
-            while True:
-                report = scene.step(driver.act(scene))
-                bar.update(1)
-                if writer is not None and tick % every == 0:
-                    st = scene.state
-                    frame = (birdseye_frame(scene.client, (st.x, st.y), 70.0) if camera == "birdseye"
-                             else chase_frame(scene.client, st.x, st.y, st.yaw))
-                    writer.add(annotate(frame, [cfg.title, f"t {scene.time:5.1f} s  v {st.speed * 3.6:4.1f} km/h"]))
-                tick += 1
-                if report.termination is not None:
-                    break
-            bar.close()
-            m = scene.metrics().as_dict()
-            rows.append(m)
+            writer = VideoWriter(out / f"{stem}.{video}", fps=fps) if video != "none" and ep == 0 else None
+
+            def record(sc: Scene, writer=writer) -> None:
+                if writer is None or round(sc.time / sc.sim.tick) % every:
+                    return
+                st = sc.state
+                frame = (birdseye_frame(sc.client, (st.x, st.y), 70.0) if camera == "birdseye"
+                         else chase_frame(sc.client, st.x, st.y, st.yaw))
+                writer.add(annotate(frame, [cfg.title, f"t {sc.time:5.1f} s  v {st.speed * 3.6:4.1f} km/h"]))
+
+            with tqdm(total=round(cfg.time_limit / scene.sim.tick), desc=f"{cfg.label} ep{ep}", unit="tick",
+                      leave=False, disable=None) as bar:
+                try:
+                    metrics, path = drive_episode(scene, driver.act, seed + ep, on_tick=record, progress=bar)
+                except BaseException:
+                    if writer is not None:
+                        writer.abort()
+                    raise
             if writer is not None:
                 writer.close()
+            m = metrics.as_dict()
+            rows.append(m)
+            paths.append(path)
             click.echo(f"{cfg.label:28} seed {seed + ep:<4} {m['reason']:16} t={m['time_taken']:6.1f}s "
                        f"completion={m['route_completion']:.2f} |a|={m['mean_abs_accel']:.2f} "
                        f"|jerk|={m['mean_abs_jerk']:.2f} vehicle={m['vehicle']}")
+        plot_paths(scene.network, paths, [f"seed {seed + i}: {r['reason']}" for i, r in enumerate(rows[-episodes:])],
+                   out / f"{stem}_paths.png", title=f"{cfg.title} — autopilot")
         scene.close()
     path = out / "metrics.jsonl"
     with path.open("w") as f:
         for m in rows:
             f.write(json.dumps(m) + "\n")
-    click.echo(f"wrote {len(rows)} episode records to {path}" + (f" and GIFs to {out}/" if gif else ""))
+    click.echo(f"wrote {len(rows)} episode records to {path}, path plots" + (" and videos" if video != "none" else "")
+               + f" to {out}/")
 
 
 @main.group()
@@ -135,23 +150,25 @@ def bench() -> None:
 @click.option("--scenario", "-s", "name", default="all", show_default=True)
 def bench_sim(ticks: int, zombies: str, name: str) -> None:
     """Scene step rate per scenario on one core, and its growth with the number of zombies."""
-    from common.sim.bench import bench_scenario, bench_traffic
+    from common.sim.bench import bench_scenario, bench_traffic, pin_to_one_core
 
+    core = pin_to_one_core()
+    click.echo(f"pinned to core {core}; median of 3 runs of {ticks} ticks each; only Scene.step is timed")
     try:
         counts = tuple(int(z) for z in zombies.split(",") if z.strip())
     except ValueError:
         raise ModdecError(f"--zombies must be comma-separated integers, got {zombies!r}") from None
-    click.echo(f"{'scenario':28} {'zombies':>7} {'ticks/s':>9} {'ms/tick':>8}")
+    click.echo(f"{'scenario':28} {'zombies':>7} {'ticks/s':>9} {'ms/tick':>8} {'episodes':>8}")
     for cfg in _scenario_list(name, None):
         r = bench_scenario(cfg, ticks)
-        click.echo(f"{r.label:28} {r.zombies:7d} {r.ticks_per_s:9.0f} {r.ms_per_tick:8.3f}")
+        click.echo(f"{r.label:28} {r.zombies:7d} {r.ticks_per_s:9.0f} {r.ms_per_tick:8.3f} {r.episodes:8d}")
     if counts:
-        click.echo("\ntraffic scaling on roundabout_merge (zombies on all four entries):")
+        click.echo("\ntraffic scaling on roundabout_merge (zombies queued on the other three entries):")
         results = bench_traffic(counts, ticks)
         base = next((r for r in results if r.zombies == 5), results[0])
         for r in results:
             click.echo(f"{'zombies=' + str(r.zombies):28} {r.zombies:7d} {r.ticks_per_s:9.0f} {r.ms_per_tick:8.3f}"
-                       f"  x{r.ms_per_tick / base.ms_per_tick:.2f} vs {base.zombies}")
+                       f" {r.episodes:8d}  x{r.ms_per_tick / base.ms_per_tick:.2f} vs {base.zombies}")
 
 
 if __name__ == "__main__":

@@ -108,6 +108,32 @@ class Route:
                 n = self.network.right_neighbour(n)
         return left, right
 
+    def section_offsets(self, index: int) -> list[tuple[Lane, float]]:
+        """The same-direction lanes beside route lane ``index`` (itself included; none inside a
+        junction) with their centre-line offsets from it, left to right."""
+        lane = self.lanes[index]
+        out = [(lane, 0.0)]
+        if lane.junction is not None:
+            return out
+        net = self.network
+        edge, n = lane.width / 2, net.left_neighbour(lane.id)
+        while n is not None:
+            ln = net.lane(n)
+            out.insert(0, (ln, edge + ln.width / 2))
+            edge += ln.width
+            n = net.left_neighbour(n)
+        edge, n = -lane.width / 2, net.right_neighbour(lane.id)
+        while n is not None:
+            ln = net.lane(n)
+            out.append((ln, edge - ln.width / 2))
+            edge -= ln.width
+            n = net.right_neighbour(n)
+        return out
+
+    def lane_at(self, pos: RoutePosition) -> tuple[Lane, float]:
+        """The lane of the section the point is in (nearest centre line) and its offset."""
+        return min(self.section_offsets(pos.index), key=lambda lo: abs(lo[1] - pos.d))
+
     def legal_offsets(self, index: int) -> tuple[float, float]:
         return self._legal[index]
 

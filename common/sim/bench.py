@@ -7,6 +7,8 @@ own computation and episode resets are outside the clock.
 from __future__ import annotations
 
 import math
+import os
+import statistics
 import time
 from dataclasses import dataclass
 
@@ -21,6 +23,7 @@ class BenchResult:
     zombies: int
     ticks: int
     seconds: float
+    episodes: int = 1
 
     @property
     def ticks_per_s(self) -> float:
@@ -31,11 +34,12 @@ class BenchResult:
         return 1000.0 * self.seconds / self.ticks
 
 
-def time_scene(scene: Scene, ticks: int, seed: int = 0) -> float:
-    """Seconds spent inside ``scene.step`` over ``ticks`` ticks (resetting when an episode ends)."""
+def time_scene(scene: Scene, ticks: int, seed: int = 0) -> tuple[float, int]:
+    """Seconds spent inside ``scene.step`` over ``ticks`` ticks (resetting when an episode ends),
+    and the number of episodes those ticks spanned."""
     driver = Autopilot()
     scene.reset(seed)
-    spent = 0.0
+    spent, episodes = 0.0, 1
     for _ in range(ticks):
         u = driver.act(scene)
         t0 = time.perf_counter()
@@ -43,24 +47,37 @@ def time_scene(scene: Scene, ticks: int, seed: int = 0) -> float:
         spent += time.perf_counter() - t0
         if report.termination is not None:
             seed += 1
+            episodes += 1
             scene.reset(seed)
-    return spent
+    return spent, episodes
 
 
-def bench_scenario(cfg: ScenarioConfig, ticks: int) -> BenchResult:
+def pin_to_one_core() -> int | None:
+    """Run the benchmark on a single core (the figure is "per core"); returns the core used."""
+    if not hasattr(os, "sched_setaffinity"):
+        return None
+    core = min(os.sched_getaffinity(0))
+    os.sched_setaffinity(0, {core})
+    return core
+
+
+def bench_scenario(cfg: ScenarioConfig, ticks: int, repeats: int = 3) -> BenchResult:
+    """Median over ``repeats`` timed runs of ``ticks`` ticks, after a warm-up."""
     scene = Scene(cfg, visuals=True)
     try:
-        time_scene(scene, min(100, ticks))  # warm-up
-        secs = time_scene(scene, ticks)
+        time_scene(scene, min(100, ticks))
+        runs = [time_scene(scene, ticks, seed=r) for r in range(repeats)]
     finally:
         scene.close()
-    return BenchResult(cfg.label, sum(g.count for g in cfg.zombies), ticks, secs)
+    return BenchResult(cfg.label, sum(g.count for g in cfg.zombies), ticks,
+                       statistics.median(r[0] for r in runs), max(r[1] for r in runs))
 
 
 def traffic_scaling_config(n: int) -> ScenarioConfig:
-    """Roundabout Merge with ``n`` zombies spread over all four entries."""
+    """Roundabout Merge with ``n`` zombies queued on the three entries the ego does not use, flowing
+    through the roundabout and respawning (so the count stays near ``n``)."""
     base = SCENARIOS["roundabout_merge"]
-    arms = (0, 90, 180, 270)
+    arms = (90, 180, 270)
     per_arm = math.ceil(n / len(arms))
     groups = []
     left = n
@@ -70,7 +87,7 @@ def traffic_scaling_config(n: int) -> ScenarioConfig:
         if count == 0:
             continue
         groups.append(ZombieGroup(path=(f"arm{deg}:b0", f"arm{(deg + 180) % 360}:f0"), count=count,
-                                  first_s=20.0 + 9.0 * (count - 1), spacing=9.0, start_speed=20.0, speed=25.0,
+                                  first_s=3.0 + 9.0 * (count - 1), spacing=9.0, start_speed=20.0, speed=25.0,
                                   continuous=True, spawn_gap=9.0))
     return base.model_copy(update={"zombies": tuple(groups), "capacity": max(1, n), "speed": 25.0,
                                    "time_limit": 1e6, "stall_time": 1e6})

@@ -126,17 +126,37 @@ class Scene:
         yaw = float(self.route.heading(s0)[0])
         self.ego.reset(x, y, yaw, cfg.ego_start_speed / 3.6)
         self._spawn_traffic()
+        self.traffic_xy, self.traffic_yaw = self.traffic.poses()
+        self._parked = np.zeros(self.traffic.capacity, dtype=bool)  # forces a full sync below
         self.time = 0.0
         self.route_pos = self.route.locate(x, y, 0)
         self._start_s = self.route_pos.s
         self._slow_time = 0.0
         self._distance = 0.0
         self.state = self.ego.state()
+        self.last_control = (0.0, 0.0)
+        self.ego_accel = 0.0  # longitudinal, from the speed change over the last tick
         self._metrics = EpisodeMetrics(cfg.label, seed, model.name, cfg.speed)
         self._acc = MetricsAccumulator(self.sim.tick)
         self.done: Termination | None = None
         self._sync_visuals()
         return StepReport(None, self.route_pos, self.time)
+
+    def place_ego(self, x: float, y: float, yaw: float, speed: float) -> None:
+        """Put the ego somewhere else mid-episode (crafted situations, tests): the route position is
+        searched from the start and the progress counters (stall, distance, start) restart."""
+        self.ego.reset(x, y, yaw, speed)
+        self.state = self.ego.state()
+        best = min((self.route.locate(x, y, i) for i in range(len(self.route))),
+                   key=lambda rp: abs(rp.d) + max(0.0, -rp.s_lane) + max(0.0, rp.s_lane - self.route.lanes[rp.index].length))
+        self.route_pos = best
+        self._start_s = best.s
+        self._slow_time = 0.0
+        self._distance = 0.0
+
+    def zombie_group(self, slot: int) -> int:
+        """Which of the scenario's zombie groups a traffic slot belongs to (-1: none)."""
+        return int(self._group_of[slot])
 
     def _group_speed(self, g: ZombieGroup) -> float:
         base = g.speed if g.speed is not None else (self.config.speed or (self.config.speed_envs or (25.0,))[0])
@@ -169,7 +189,9 @@ class Scene:
             if last < self._next_spawn_gap[gi]:
                 continue
             target = max(1.0, self._group_speed(g) + g.speed_std * float(self.rng.standard_normal()))
-            slot = self.traffic.spawn(path, 0.0, target / 3.6, target / 3.6, *ZOMBIE_SIZE[:2])
+            # enter no faster than the group's last car, so a queue ahead does not force a hard brake
+            entry = min(target / 3.6, float(self.traffic.v[mine][np.argmin(self.traffic.s[mine])])) if mine.any() else target / 3.6
+            slot = self.traffic.spawn(path, 0.0, entry, target / 3.6, *ZOMBIE_SIZE[:2])
             if slot >= 0:
                 self._group_of[slot] = gi
             self._next_spawn_gap[gi] = g.spawn_gap + g.spawn_jitter * float(self.rng.random())
@@ -195,8 +217,11 @@ class Scene:
             p.stepSimulation(physicsClientId=self.client)
         self.traffic.step(self.sim.tick, self._ego_occupancy())
         self._respawn()
+        self.traffic_xy, self.traffic_yaw = self.traffic.poses()
         prev = self.state
         self.state = self.ego.state()
+        self.last_control = (steer, throttle)
+        self.ego_accel = (self.state.speed - prev.speed) / self.sim.tick
         self.time += self.sim.tick
         self._distance += math.hypot(self.state.x - prev.x, self.state.y - prev.y)
         self.route_pos = self.route.locate(self.state.x, self.state.y, self.route_pos.index)
@@ -212,7 +237,7 @@ class Scene:
         if not act.any():
             return math.inf, math.inf
         st, m = self.state, self.ego.model
-        xy, yaw = self.traffic.poses()
+        xy, yaw = self.traffic_xy, self.traffic_yaw
         rel = xy[act] - (st.x, st.y)
         c, s = math.cos(st.yaw), math.sin(st.yaw)
         lon = rel[:, 0] * c + rel[:, 1] * s
@@ -230,7 +255,7 @@ class Scene:
         cfg, st, m = self.config, self.state, self.ego.model
         act = self.traffic.active
         if act.any():
-            xy, yaw = self.traffic.poses()
+            xy, yaw = self.traffic_xy, self.traffic_yaw
             near = act & (np.hypot(xy[:, 0] - st.x, xy[:, 1] - st.y) < 15.0)
             if near.any() and boxes_overlap((st.x, st.y, st.yaw, m.length, m.width), xy[near, 0], xy[near, 1],
                                             yaw[near], self.traffic.length[near], self.traffic.width[near]).any():
@@ -265,14 +290,20 @@ class Scene:
         return out
 
     def _sync_visuals(self) -> None:
+        """Move the active zombies' bodies; park newly inactive ones once."""
         if not self._zombie_bodies:
             return
-        xy, yaw = self.traffic.poses()
         act = self.traffic.active
-        x = np.where(act, xy[:, 0], PARKED[0])
-        y = np.where(act, xy[:, 1], PARKED[1])
-        z = np.where(act, 0.0, PARKED[2])
-        move_vehicle_visuals(self.client, self._zombie_bodies, x, y, yaw, z)
+        move = act | ~self._parked
+        if not move.any():
+            return
+        idx = np.flatnonzero(move)
+        xy, yaw = self.traffic_xy[idx], self.traffic_yaw[idx]
+        x = np.where(act[idx], xy[:, 0], PARKED[0])
+        y = np.where(act[idx], xy[:, 1], PARKED[1])
+        z = np.where(act[idx], 0.0, PARKED[2])
+        move_vehicle_visuals(self.client, [self._zombie_bodies[i] for i in idx], x, y, yaw, z)
+        self._parked = ~act
 
     # ---- results --------------------------------------------------------------------------------
     def metrics(self) -> EpisodeMetrics:

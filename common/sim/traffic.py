@@ -4,7 +4,10 @@ Everything is a numpy array over cars, so the per-tick cost stays near-flat in t
 each car's path is resampled every ``PATH_STEP`` metres into one padded table, leaders are found
 through a (car x lane) matrix of lane start offsets along each path, and yielding checks a
 (conflict x lane) matrix of distances to each conflict point. Whatever occupies a lane — another
-zombie, the ego (on every lane its footprint covers) — is a potential leader.
+zombie, the ego (on every lane its footprint covers) — is a potential leader. A car that has
+committed to a conflict (it can no longer stop, or has set off from its stop line) and the priority
+zombies see each other mirrored across the conflict point, as if the two approaches were one lane,
+so neither drives into the other.
 """
 
 from __future__ import annotations
@@ -20,6 +23,8 @@ from common.road.network import RoadNetwork
 PATH_STEP = 0.5           # m between path table samples
 LOOKAHEAD = 120.0         # m: leaders further away are ignored
 WATCH_DISTANCE = 80.0     # m upstream of a conflict point that a yielding car looks at
+STOP_SLACK = 0.5          # m past its stop point where a yielding car may still come to rest
+CLEAR_MARGIN = 2.0        # m past a conflict point that a crossing car's rear must reach to be clear
 
 
 @dataclass(frozen=True)
@@ -34,6 +39,17 @@ class IDMParams:
     delta: float = 4.0
     accept_time_gap: float = 3.5  # s: a conflict is free when priority traffic is farther than this
     stop_margin: float = 1.0      # m before a conflict point where a yielding car stops
+
+
+@dataclass(frozen=True)
+class _PathTables:
+    xy: np.ndarray             # (samples, 2) every PATH_STEP metres
+    yaw: np.ndarray            # (samples,) unwrapped
+    lane_at: np.ndarray        # (samples,) lane index under each sample
+    lane_start_at: np.ndarray  # (samples,) path s where that lane starts
+    lane_offset: np.ndarray    # (lanes,) path s of each lane's start, NaN if not on the path
+    length: float
+    stops: list[tuple[float, int]]  # (path s of the stop line, conflict index) for yield points
 
 
 @dataclass
@@ -71,10 +87,17 @@ class Traffic:
         self._lane_start_at = np.zeros((capacity, 2))
         self.conflicts: list[Conflict] = find_conflicts(network)
         self._watch = self._watch_matrix()
+        lane_index = lambda lane_id: self.network.lane(lane_id).index  # noqa: E731
+        self._yield_lane = np.array([lane_index(c.yield_lane) for c in self.conflicts], dtype=np.int64)
+        self._yield_s = np.array([c.yield_s for c in self.conflicts], dtype=float)
+        self._priority_lane = np.array([lane_index(c.priority_lane) for c in self.conflicts], dtype=np.int64)
+        self._priority_s = np.array([c.priority_s for c in self.conflicts], dtype=float)
         # per-car conflict points on its path: flattened (owner, path s, conflict index)
         self._stop_owner = np.zeros(0, dtype=np.int64)
         self._stop_s = np.zeros(0)
         self._stop_conflict = np.zeros(0, dtype=np.int64)
+        self._paths: dict[tuple[str, ...], _PathTables] = {}
+        self._slot_path: list[_PathTables | None] = [None] * capacity
 
     # ---- setup --------------------------------------------------------------------------------
     def _watch_matrix(self) -> np.ndarray:
@@ -105,66 +128,87 @@ class Traffic:
         self._lane_start_at = np.pad(self._lane_start_at, ((0, 0), (0, pad)), mode="edge")
         self._max_samples = samples
 
-    def spawn(self, path: list[str], s: float, speed: float, target_speed: float,
-              length: float = 4.5, width: float = 1.8) -> int:
-        """Put a car on ``path`` (lane ids, each a successor of the one before) at distance s.
-        Returns its slot, or -1 when the pool is full."""
-        free = np.flatnonzero(~self.active)
-        if len(free) == 0:
-            return -1
-        i = int(free[0])
+    def _path_tables(self, path: tuple[str, ...]) -> _PathTables:
+        """Resampled geometry of a path, computed once per distinct path (continuous traffic
+        respawns on the same few paths)."""
+        cached = self._paths.get(path)
+        if cached is not None:
+            return cached
+        if not path:
+            raise ValueError("zombie path is empty: give at least one lane id")
         lanes = [self.network.lane(lid) for lid in path]
         for a, b in zip(path, path[1:]):
             if b not in self.network.successors(a):
                 raise ValueError(f"zombie path: {b!r} does not follow {a!r}")
         starts = np.concatenate([[0.0], np.cumsum([ln.length for ln in lanes])])
         total = float(starts[-1])
-        if not 0.0 <= s < total:
-            raise ValueError(f"zombie start s={s:.1f} outside its path (length {total:.1f} m)")
-        n = int(math.ceil(total / PATH_STEP)) + 2
-        self._grow_tables(n)
-        st = np.minimum(np.arange(self._max_samples) * PATH_STEP, total)
+        st = np.minimum(np.arange(int(math.ceil(total / PATH_STEP)) + 2) * PATH_STEP, total)
         idx = np.clip(np.searchsorted(starts, st, side="right") - 1, 0, len(lanes) - 1)
-        xy = np.empty((self._max_samples, 2))
-        yaw = np.empty(self._max_samples)
+        xy = np.empty((len(st), 2))
+        yaw = np.empty(len(st))
         for j, ln in enumerate(lanes):
             m = idx == j
             xy[m] = ln.geometry.position(st[m] - starts[j])
             yaw[m] = ln.geometry.heading(st[m] - starts[j])
-        self._xy[i], self._yaw[i] = xy, np.unwrap(yaw)
-        self._lane_at[i] = [lanes[j].index for j in idx]
-        self._lane_start_at[i] = starts[idx]
-        self._lane_offset[i] = np.nan
+        offsets = np.full(len(self.network.lanes), np.nan)
         for j, ln in enumerate(lanes):
-            if np.isnan(self._lane_offset[i, ln.index]):
-                self._lane_offset[i, ln.index] = starts[j]
+            if np.isnan(offsets[ln.index]):
+                offsets[ln.index] = starts[j]
+        stops = [(float(offsets[self.network.lane(c.stop_lane).index]), k)
+                 for k, c in enumerate(self.conflicts)
+                 if not np.isnan(offsets[self.network.lane(c.yield_lane).index])
+                 and not np.isnan(offsets[self.network.lane(c.stop_lane).index])]
+        tables = _PathTables(xy, np.unwrap(yaw), np.array([lanes[j].index for j in idx], dtype=np.int64),
+                             starts[idx], offsets, total, stops)
+        self._paths[path] = tables
+        return tables
+
+    def spawn(self, path: list[str] | tuple[str, ...], s: float, speed: float, target_speed: float,
+              length: float = 4.5, width: float = 1.8) -> int:
+        """Put a car on ``path`` (lane ids, each a successor of the one before) at distance s.
+        Returns its slot, or -1 when the pool is full."""
+        tables = self._path_tables(tuple(path))
+        if not 0.0 <= s < tables.length:
+            raise ValueError(f"zombie start s={s:.1f} outside its path (length {tables.length:.1f} m)")
+        free = np.flatnonzero(~self.active)
+        if len(free) == 0:
+            return -1
+        i = int(free[0])
+        n = len(tables.xy)
+        self._grow_tables(n)
+        self._xy[i, :n], self._xy[i, n:] = tables.xy, tables.xy[-1]
+        self._yaw[i, :n], self._yaw[i, n:] = tables.yaw, tables.yaw[-1]
+        self._lane_at[i, :n], self._lane_at[i, n:] = tables.lane_at, tables.lane_at[-1]
+        self._lane_start_at[i, :n], self._lane_start_at[i, n:] = tables.lane_start_at, tables.lane_start_at[-1]
+        self._lane_offset[i] = tables.lane_offset
+        self._slot_path[i] = tables
         self.active[i] = True
         self.s[i], self.v[i], self.a[i] = s, speed, 0.0
         self.v_target[i], self.length[i], self.width[i] = target_speed, length, width
-        self.path_len[i] = total
+        self.path_len[i] = tables.length
         self._rebuild_stops()
         return i
 
     def despawn(self, i: int) -> None:
         self.active[i] = False
         self._lane_offset[i] = np.nan
+        self._slot_path[i] = None
         self._rebuild_stops()
 
     def clear(self) -> None:
         self.active[:] = False
         self._lane_offset[:] = np.nan
+        self._slot_path = [None] * self.capacity
         self._rebuild_stops()
 
     def _rebuild_stops(self) -> None:
         """Yield points on each car's path: it waits at the stop line (the entry of the junction
         lane chain), not at the conflict point itself, so a waiting car never blocks the junction."""
         owners, ss, ks = [], [], []
-        for k, c in enumerate(self.conflicts):
-            on_path = self._lane_offset[:, self.network.lane(c.yield_lane).index]
-            stop = self._lane_offset[:, self.network.lane(c.stop_lane).index]
-            for i in np.flatnonzero(~np.isnan(on_path) & ~np.isnan(stop) & self.active):
+        for i in np.flatnonzero(self.active):
+            for stop_s, k in self._slot_path[i].stops:
                 owners.append(i)
-                ss.append(stop[i])
+                ss.append(stop_s)
                 ks.append(k)
         self._stop_owner = np.array(owners, dtype=np.int64)
         self._stop_s = np.array(ss)
@@ -206,6 +250,7 @@ class Traffic:
         if not act.any():
             return
         p = self.params
+        rows = np.arange(self.capacity)
         lane, s_lane = self.lane_positions()
         zi = np.flatnonzero(act)
         e_lane = np.concatenate([lane[zi], [o.lane for o in others]]).astype(np.int64)
@@ -214,32 +259,63 @@ class Traffic:
         e_len = np.concatenate([self.length[zi], [o.length for o in others]])
         e_owner = np.concatenate([zi, np.full(len(others), -1)])
 
-        # leaders: where each entry sits along each car's path
-        along = self._lane_offset[:, e_lane] + e_s[None, :]             # (cars, entries)
-        gap = along - self.s[:, None] - 0.5 * (self.length[:, None] + e_len[None, :])
-        raw = along - self.s[:, None]
-        ok = (raw > 0.0) & (raw < LOOKAHEAD) & (e_owner[None, :] != np.arange(self.capacity)[:, None])
-        gap = np.where(ok, gap, np.inf)
-        j = np.argmin(gap, axis=1)
-        rows = np.arange(self.capacity)
-        lead_gap = gap[rows, j]
-        lead_dv = self.v - e_v[j]
-        accel = self._idm(self.v, self.v_target, lead_gap, lead_dv)
-
         # yielding: a conflict is blocked while priority traffic is close to its point
+        stopping = None
+        img_lane, img_s, img_v, img_len, img_owner = (np.zeros(0, dtype=np.int64), np.zeros(0), np.zeros(0),
+                                                      np.zeros(0), np.zeros(0, dtype=np.int64))
+        seen_gap, seen_v = np.full((self.capacity, 0), np.inf), np.zeros(0)
         if len(self._stop_owner):
             dist = self._watch[:, e_lane] - e_s[None, :]                   # (conflicts, entries)
             near = (dist >= -(e_len[None, :] + 2.0)) & (dist <= e_v[None, :] * p.accept_time_gap + 5.0)
             blocked = np.any(near, axis=1)
-            own = self._stop_owner
+            own, k = self._stop_owner, self._stop_conflict
             stop_gap = self._stop_s - self.s[own] - 0.5 * self.length[own] - p.stop_margin
             v_own = self.v[own]
-            can_stop = stop_gap > v_own ** 2 / (2 * p.max_brake) - 0.5  # past that the car commits
-            stopping = blocked[self._stop_conflict] & (stop_gap > -0.5) & can_stop
-            if stopping.any():
-                a_stop = self._idm(v_own[stopping], self.v_target[own[stopping]],
-                                   np.maximum(stop_gap[stopping], 0.0) + p.min_gap, v_own[stopping])
-                np.minimum.at(accel, own[stopping], a_stop)
+            # a car has committed once it cannot stop near its stop point any more, or has set off
+            # from it (accelerating there: a car stopping for the point is braking or at rest)
+            set_off = (stop_gap < STOP_SLACK) & (self.a[own] > 0.0)
+            can_stop = (stop_gap > v_own ** 2 / (2 * p.max_brake) - STOP_SLACK) & ~set_off
+            stopping = blocked[k] & can_stop
+            # a committed car and the priority traffic see each other mirrored across the conflict
+            # point, as if both approaches were one lane, until the crosser's rear has cleared it
+            to_point = self._lane_offset[own, self._yield_lane[k]] + self._yield_s[k] - self.s[own]
+            crossing = ~can_stop & (to_point > -(0.5 * self.length[own] + CLEAR_MARGIN))
+            c_own, c_k, c_to = own[crossing], k[crossing], to_point[crossing]
+            # ... the crosser as an image on the priority lane, for the priority traffic behind it
+            img_lane, img_s, img_owner = self._priority_lane[c_k], self._priority_s[c_k] - c_to, c_own
+            img_v, img_len = self.v[c_own], self.length[c_own]
+            # ... and the priority zombies nearer the point than the crosser, as leaders on its path
+            nz = len(zi)
+            d_prio = dist[c_k, :nz]                                          # (crossers, zombies)
+            on_priority_path = ~np.isnan(self._lane_offset[zi[None, :], self._priority_lane[c_k][:, None]])
+            ahead = on_priority_path & (d_prio < c_to[:, None]) & (zi[None, :] != c_own[:, None])
+            g = c_to[:, None] - d_prio - 0.5 * (self.length[c_own][:, None] + e_len[None, :nz])
+            g = np.where(ahead, g, np.inf)
+            jb = np.argmin(g, axis=1)
+            seen_gap = np.full((self.capacity, len(c_own)), np.inf)     # (cars, crossers)
+            seen_gap[c_own, np.arange(len(c_own))] = g[np.arange(len(c_own)), jb]
+            seen_v = e_v[jb]
+
+        # leaders: where each entry (and each crosser's image) sits along each car's path
+        l_lane = np.concatenate([e_lane, img_lane])
+        l_s = np.concatenate([e_s, img_s])
+        l_len = np.concatenate([e_len, img_len])
+        l_owner = np.concatenate([e_owner, img_owner])
+        along = self._lane_offset[:, l_lane] + l_s[None, :]             # (cars, entries)
+        gap = along - self.s[:, None] - 0.5 * (self.length[:, None] + l_len[None, :])
+        raw = along - self.s[:, None]
+        ok = (raw > 0.0) & (raw < LOOKAHEAD) & (l_owner[None, :] != rows[:, None])
+        gap = np.hstack([np.where(ok, gap, np.inf), seen_gap])
+        l_v = np.concatenate([e_v, img_v, seen_v])
+        j = np.argmin(gap, axis=1)
+        accel = self._idm(self.v, self.v_target, gap[rows, j], self.v - l_v[j])
+        # the hard cap below is for real leaders only: images are braked for, never jumped to a stop
+        lead_gap = gap[:, :len(e_lane)].min(axis=1)
+
+        if stopping is not None and stopping.any():
+            a_stop = self._idm(v_own[stopping], self.v_target[own[stopping]],
+                               np.maximum(stop_gap[stopping], 0.0) + p.min_gap, v_own[stopping])
+            np.minimum.at(accel, own[stopping], a_stop)
 
         accel = np.clip(accel, -p.max_brake, p.max_accel)
         v_new = np.maximum(self.v + accel * dt, 0.0)

@@ -1,0 +1,3 @@
+from moddec.cli import main
+
+main()

@@ -14,7 +14,7 @@ $(VENV)/.installed: pyproject.toml
 	@touch $@
 
 run: $(VENV)/.installed  ## every scenario driven by the scripted autopilot: GIFs + metrics in outputs/sim
-	$(BIN)/moddec sim --scenario all --out outputs/sim
+	$(BIN)/moddec sim --scenario all --fps 5 --out outputs/sim
 
 test: $(VENV)/.installed
 	$(BIN)/python -m pytest

@@ -1,0 +1,100 @@
+"""The decision space: which lane, how far, how fast — three independent categoricals.
+
+A decision is three indices (lateral, goal distance, target speed). Masks remove what is illegal
+at the current state (no lane on that side, a solid line, inside or close to a junction, a speed
+above the limit); ``check_decision`` refuses a masked or out-of-range decision, so a masked
+decision can never reach the planner.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from pydantic import Field, field_validator
+
+from common.config import Frozen
+from common.road.network import LineType
+
+LATERAL = ("left", "keep", "right")
+KEEP = 1
+
+
+class DecisionSpace(Frozen):
+    goal_distances: tuple[float, ...] = Field((10.0, 20.0, 30.0, 40.0), min_length=1,
+                                              description="m along the target lane")
+    target_speeds: tuple[float, ...] = Field((0.0, 10.0, 20.0, 30.0, 40.0), min_length=1, description="km/h")
+    junction_clearance: float = Field(20.0, ge=0.0, description="no lane change this close to a junction, m")
+
+    @field_validator("goal_distances")
+    @classmethod
+    def _positive(cls, v):
+        if any(d <= 0 for d in v):
+            raise ValueError("goal distances must be positive")
+        return v
+
+    @field_validator("target_speeds")
+    @classmethod
+    def _non_negative(cls, v):
+        if any(s < 0 for s in v):
+            raise ValueError("target speeds must be non-negative")
+        return v
+
+    @property
+    def sizes(self) -> tuple[int, int, int]:
+        return len(LATERAL), len(self.goal_distances), len(self.target_speeds)
+
+
+@dataclass(frozen=True)
+class Decision:
+    lateral: int
+    distance: int
+    speed: int
+
+    def as_tuple(self) -> tuple[int, int, int]:
+        return self.lateral, self.distance, self.speed
+
+
+@dataclass(frozen=True)
+class DecisionMasks:
+    """True where a choice is allowed, one boolean array per head."""
+
+    lateral: np.ndarray
+    distance: np.ndarray
+    speed: np.ndarray
+
+    def heads(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        return self.lateral, self.distance, self.speed
+
+
+def compute_masks(space: DecisionSpace, scene) -> DecisionMasks:
+    """What may be decided now: lane changes need a same-direction lane on that side behind a
+    dashed line and no junction within ``junction_clearance``; speeds may not exceed the limit."""
+    route, rp, net = scene.route, scene.route_pos, scene.network
+    lane = route.lanes[rp.index]
+    lateral = np.array([False, True, False])
+    dist_to_junction, _ = route.next_junction(rp.s)
+    if lane.junction is None and dist_to_junction > space.junction_clearance:
+        current, _ = route.lane_at(rp)
+        left, right = net.left_neighbour(current.id), net.right_neighbour(current.id)
+        lateral[0] = left is not None and current.left_line is LineType.DASHED
+        lateral[2] = right is not None and current.right_line is LineType.DASHED
+    limit_kmh = lane.speed_limit * 3.6 + 1e-6
+    speed = np.array([v <= limit_kmh for v in space.target_speeds])
+    if not speed.any():
+        speed[int(np.argmin(space.target_speeds))] = True
+    return DecisionMasks(lateral, np.ones(len(space.goal_distances), dtype=bool), speed)
+
+
+def check_decision(space: DecisionSpace, decision, masks: DecisionMasks) -> Decision:
+    """A valid, allowed decision, or a ValueError that says which head is wrong and why."""
+    try:
+        d = decision if isinstance(decision, Decision) else Decision(*[int(x) for x in decision])
+    except (TypeError, ValueError):
+        raise ValueError(f"a decision is three integers (lateral, distance, speed), got {decision!r}") from None
+    for head, value, size, mask in zip(("lateral", "distance", "speed"), d.as_tuple(), space.sizes, masks.heads()):
+        if not 0 <= value < size:
+            raise ValueError(f"decision {head} index {value} out of range [0, {size})")
+        if not mask[value]:
+            raise ValueError(f"decision {head}={value} is masked (not allowed here)")
+    return d

@@ -1,0 +1,134 @@
+"""The decision module's inputs and outputs: the local-map observation and the masked decision space."""
+
+import math
+
+import numpy as np
+import pytest
+
+from common.scenarios import get_scenario
+from common.sim.scene import Scene
+from common.stack.decision import DecisionSpace, check_decision, compute_masks
+from common.stack.observation import LAYOUT, LAYOUT_VERSION, SLOT_DISTANCES, LocalMapObserver, validate_observation
+
+
+@pytest.fixture
+def overtake():
+    scene = Scene(get_scenario("overtake"), visuals=False)
+    scene.reset(0)
+    yield scene
+    scene.close()
+
+
+def test_layout_names_every_index():
+    assert LAYOUT.size == 4 * 16 * 3 + 6 * 11 + 6 + 6 == len(set(LAYOUT.names))
+    assert LAYOUT.index("lanes.ego_left.0.x") == 0
+    assert LAYOUT.index("vehicles.0.present") == 192
+    assert LAYOUT.names[LAYOUT.slice("ego")][0] == "ego.speed"
+    assert LAYOUT.names[-1] == "route.goal_distance"
+    assert SLOT_DISTANCES[0] == pytest.approx(1.3) and SLOT_DISTANCES[-1] == pytest.approx(66.54, abs=0.01)
+    assert LAYOUT_VERSION
+    with pytest.raises(KeyError, match="no observation element"):
+        LAYOUT.index("lanes.ego_middle.0.x")
+
+
+def test_lane_points_in_the_ego_frame_on_a_straight_three_lane_road(overtake):
+    obs = LocalMapObserver().observe(overtake)
+    lanes = LAYOUT.view(obs, "lanes")  # (line, slot, xyz)
+    assert np.allclose(lanes[:, :, 0], SLOT_DISTANCES[None, :], atol=0.05)  # straight ahead
+    assert np.allclose(lanes[0, :, 1], 1.75, atol=0.02) and np.allclose(lanes[1, :, 1], -1.75, atol=0.02)
+    assert np.allclose(lanes[2, :, 1], 5.25, atol=0.02) and np.allclose(lanes[3, :, 1], -5.25, atol=0.02)
+    assert np.all(lanes[:, :, 2] == 0.0)
+
+
+def test_nearest_vehicles_with_presence_flags(overtake):
+    obs = LocalMapObserver().observe(overtake)
+    veh = LAYOUT.view(obs, "vehicles")
+    present = veh[:, 0] == 1.0
+    assert present.sum() == 2 and np.all(veh[~present] == 0.0)
+    leader, fast = veh[0], veh[1]
+    assert leader[1] == pytest.approx(30.0, abs=0.5) and leader[2] == pytest.approx(0.0, abs=0.05)
+    assert fast[1] == pytest.approx(60.0, abs=0.5) and fast[2] == pytest.approx(3.5, abs=0.05)
+    assert leader[9:11].tolist() == pytest.approx([4.5, 1.8])
+
+
+def test_ego_and_route_blocks():
+    scene = Scene(get_scenario("crossroad_merge@21"), visuals=False)
+    try:
+        scene.reset(0)
+        for _ in range(5):
+            scene.step((0.0, -0.5))
+        obs = LocalMapObserver().observe(scene)
+        ego = LAYOUT.view(obs, "ego")
+        assert ego[0] == pytest.approx(scene.state.speed, abs=1e-5)
+        assert ego[1] < -1.0  # braking
+        assert ego[5] == pytest.approx(-0.5)
+        route = LAYOUT.view(obs, "route")
+        assert 0.0 < route[0] < 100.0 and route[3] == 1.0 and route[1] == route[2] == 0.0  # a right turn ahead
+        validate_observation(obs)
+    finally:
+        scene.close()
+
+
+def test_bad_observations_are_refused():
+    with pytest.raises(ValueError, match="shape"):
+        validate_observation(np.zeros(10))
+    bad = np.zeros(LAYOUT.size)
+    bad[LAYOUT.index("ego.speed")] = math.nan
+    with pytest.raises(ValueError, match="ego.speed"):
+        validate_observation(bad)
+
+
+def test_masks_follow_lanes_lines_and_junctions(overtake):
+    space = DecisionSpace()
+    m = compute_masks(space, overtake)  # middle of three same-direction lanes
+    assert m.lateral.tolist() == [True, True, True]
+    overtake.place_ego(50.0, -8.75, 0.0, 8.0)  # the rightmost lane: nothing to the right
+    assert compute_masks(space, overtake).lateral.tolist() == [True, True, False]
+    overtake.place_ego(50.0, -1.75, 0.0, 8.0)  # the fast lane: the solid centre line is to the left
+    assert compute_masks(space, overtake).lateral.tolist() == [False, True, True]
+    single = Scene(get_scenario("crossroad_merge@21"), visuals=False)
+    try:
+        single.reset(0)
+        assert compute_masks(space, single).lateral.tolist() == [False, True, False]
+    finally:
+        single.close()
+    limited = DecisionSpace(target_speeds=(0.0, 30.0, 70.0))
+    assert compute_masks(limited, overtake).speed.tolist() == [True, True, False]  # 60 km/h road
+
+
+def test_no_lane_change_close_to_or_inside_a_junction():
+    scene = Scene(get_scenario("two_lane_following"), visuals=False)
+    try:
+        scene.reset(0)
+        assert compute_masks(DecisionSpace(), scene).lateral.tolist() == [True, True, False]
+    finally:
+        scene.close()
+    town = Scene(get_scenario("empty_town"), visuals=False)
+    try:
+        town.reset(0)
+        space = DecisionSpace()
+        for _ in range(200):
+            dist, _ = town.route.next_junction(town.route_pos.s)
+            m = compute_masks(space, town)
+            if dist <= space.junction_clearance:
+                assert m.lateral.tolist() == [False, True, False]
+            town.step((0.0, 0.2))
+            if town.done:
+                break
+    finally:
+        town.close()
+
+
+def test_check_decision_refuses_masked_and_out_of_range(overtake):
+    space = DecisionSpace()
+    overtake.place_ego(50.0, -1.75, 0.0, 8.0)
+    m = compute_masks(space, overtake)
+    assert check_decision(space, (2, 0, 4), m).as_tuple() == (2, 0, 4)
+    with pytest.raises(ValueError, match="lateral=0 is masked"):
+        check_decision(space, (0, 0, 0), m)
+    with pytest.raises(ValueError, match="distance index 4 out of range"):
+        check_decision(space, (1, 4, 0), m)
+    with pytest.raises(ValueError, match="three integers"):
+        check_decision(space, (1, 2), m)
+    with pytest.raises(ValueError, match="positive"):
+        DecisionSpace(goal_distances=(0.0, 10.0))

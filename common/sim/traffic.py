@@ -236,6 +236,15 @@ class Traffic:
         lane = self._lane_at[rows, k]
         return lane, self.s - self._lane_start_at[rows, k]
 
+    def approach_distances(self, k: int) -> tuple[np.ndarray, np.ndarray]:
+        """Active cars approaching conflict k along its priority lane (or past it by up to a car
+        length): their slots and their distances to the conflict point (negative once past)."""
+        lane, s_lane = self.lane_positions()
+        act = np.flatnonzero(self.active)
+        dist = self._watch[k, lane[act]] - s_lane[act]
+        keep = ~np.isnan(dist) & (dist >= -(self.length[act] + CLEAR_MARGIN))
+        return act[keep], dist[keep]
+
     # ---- dynamics -----------------------------------------------------------------------------
     def _idm(self, v, v0, gap, dv) -> np.ndarray:
         p = self.params

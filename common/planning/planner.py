@@ -1,0 +1,134 @@
+"""The planner the decision module drives: Bezier path + QP speed profile -> a timed trajectory.
+
+One ``Planner`` per vehicle: it owns the OSQP workspace, so consecutive plans warm-start.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from common.planning.path import BezierPathBuilder, LaneLine, Path, PathConfig, frenet_bezier_path
+from common.planning.speed_qp import SpeedProfile, SpeedQP, SpeedQPConfig
+from common.road.geometry import wrap_angle
+from common.road.route import Route
+
+
+@dataclass(frozen=True)
+class PlannerConfig:
+    path: PathConfig = field(default_factory=PathConfig)
+    speed: SpeedQPConfig = field(default_factory=SpeedQPConfig)
+    lane_step: float = 1.0
+    """m between the target lane's centre-line samples."""
+    extension_margin: float = 10.0
+    """Metres of lane beyond the farthest distance the horizon can need (max speed * horizon)."""
+    v_now_tolerance: float = 0.1
+    """Measured speeds in [-tolerance, 0) are treated as 0 (standstill noise); below that is an error."""
+    lateral_accel_max: float = 2.5
+    """m/s^2: the path's curvature caps the speed at sqrt(a_lat / |curvature|) ..."""
+    curve_decel: float = 2.0
+    """m/s^2: ... and the speed now at what can still brake down to that cap where it applies."""
+    frame: str = "frenet"
+    """Where the Bezier is laid: "frenet" (route frame, follows curves; the default) or "world"
+    (the paper's literal construction, which cuts the chord of tight turns)."""
+
+    def __post_init__(self) -> None:
+        if self.frame not in ("frenet", "world"):
+            raise ValueError(f"PlannerConfig.frame must be 'frenet' or 'world', got {self.frame!r}")
+    standstill_speed: float = 0.05
+    """Below this speed a negative a_now (brakes held at a stop) is planned from as 0."""
+
+    def __post_init__(self) -> None:
+        if self.lane_step <= 0.0 or self.extension_margin < 0.0:
+            raise ValueError("lane_step must be > 0 and extension_margin >= 0")
+        if self.v_now_tolerance < 0.0 or self.standstill_speed < 0.0:
+            raise ValueError("v_now_tolerance and standstill_speed must be >= 0")
+
+
+@dataclass(frozen=True)
+class Trajectory:
+    """Samples every ``dt`` over the horizon (t[0] = 0 is the current state); ``s`` is the arc
+    length along ``path``. ``heading`` is continuous (unwrapped), not wrapped to [-pi, pi)."""
+
+    t: np.ndarray
+    x: np.ndarray
+    y: np.ndarray
+    heading: np.ndarray
+    curvature: np.ndarray
+    v: np.ndarray
+    a: np.ndarray
+    s: np.ndarray
+    path: Path
+    speed: SpeedProfile
+
+    @property
+    def used_fallback(self) -> bool:
+        return self.speed.used_fallback
+
+
+def _check_finite(**values: float) -> None:
+    for name, val in values.items():
+        if not math.isfinite(val):
+            raise ValueError(f"{name} is not finite: {val}")
+
+
+class Planner:
+    def __init__(self, cfg: PlannerConfig = PlannerConfig()) -> None:
+        self.cfg = cfg
+        self.speed_qp = SpeedQP(cfg.speed)
+        self.path_builder = BezierPathBuilder(cfg.path)
+        self._lane: LaneLine | None = None
+
+    def lane_line(self, route: Route, offset: float) -> LaneLine:
+        """The target lane's sampled centre line, kept while route (the same object) and offset (the
+        same value) stay the same; a new one costs about a millisecond per 600 m of route."""
+        if self._lane is None or not self._lane.matches(route, offset):
+            self._lane = LaneLine(route, offset, self.cfg.lane_step)
+        return self._lane
+
+    def curve_speed_limit(self, path: Path, v_limit: float) -> float:
+        """The speed limit for this plan: the road's, lowered ahead of curves so that the car can
+        brake comfortably to sqrt(a_lat,max / |curvature|) by the time it reaches each of them."""
+        k = np.abs(path.curvature)
+        v_curve = np.sqrt(self.cfg.lateral_accel_max / np.maximum(k, 1e-6))
+        envelope = np.sqrt(v_curve ** 2 + 2.0 * self.cfg.curve_decel * np.maximum(path.s, 0.0))
+        return float(min(v_limit, envelope.min()))
+
+    def plan(self, ego_x: float, ego_y: float, ego_yaw: float, v_now: float, a_now: float, route: Route,
+             s_ego: float, target_offset: float, goal_distance: float, target_speed: float,
+             v_limit: float) -> Trajectory:
+        """Trajectory from the ego state to the target lane ``goal_distance`` metres ahead (route
+        station s_ego + goal_distance, lateral offset ``target_offset`` from the route lane: 0 keep,
+        +width one lane left, -width right), ending at min(target_speed, v_limit)."""
+        _check_finite(ego_x=ego_x, ego_y=ego_y, ego_yaw=ego_yaw, v_now=v_now, a_now=a_now, s_ego=s_ego,
+                      target_offset=target_offset, goal_distance=goal_distance, target_speed=target_speed,
+                      v_limit=v_limit)
+        if goal_distance <= 0.0:
+            raise ValueError(f"goal_distance must be > 0, got {goal_distance}")
+        if target_speed < 0.0:
+            raise ValueError(f"target_speed must be >= 0, got {target_speed}")
+        if v_limit <= 0.0:
+            raise ValueError(f"v_limit must be > 0, got {v_limit}")
+        if v_now < -self.cfg.v_now_tolerance:
+            raise ValueError(f"v_now must be >= 0 (reversing is not planned), got {v_now}")
+        v_now = max(v_now, 0.0)
+        if v_now < self.cfg.standstill_speed:
+            a_now = max(a_now, 0.0)   # a stopped vehicle does not roll backwards: no braking to plan from
+        v_goal = min(target_speed, v_limit)
+        scfg = self.cfg.speed
+
+        extension = max(v_now, v_goal, v_limit) * scfg.horizon_s + self.cfg.extension_margin
+        lane = self.lane_line(route, target_offset)
+        if self.cfg.frame == "frenet":
+            rp = route.locate(ego_x, ego_y, int(route.index_at(s_ego)))
+            rel = float(wrap_angle(ego_yaw - route.heading(rp.s)[0]))
+            path = frenet_bezier_path(route, rp.s, rp.d, rel, lane, goal_distance, extension)
+        else:
+            path = self.path_builder.build(ego_x, ego_y, ego_yaw, lane, s_ego + goal_distance, extension)
+        v_limit = self.curve_speed_limit(path, v_limit)
+        v_goal = min(v_goal, v_limit)
+        prof = self.speed_qp.solve(v_now, a_now, v_goal, v_limit, path.bezier_s, path.bezier_u)
+        x, y, h, k = path.sample(prof.s)
+        return Trajectory(prof.t, x, y, h, k, prof.v, prof.a, prof.s, path, prof)

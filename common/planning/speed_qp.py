@@ -1,0 +1,445 @@
+"""The paper's speed profile: a piecewise-quartic s(t) from a small QP solved with OSQP.
+
+Formulation
+-----------
+The horizon [0, T] is split into ``n`` segments of equal duration D = T/n. Each segment is a
+quartic written in *normalised* time tau = t_local / D in [0, 1]:
+
+    s_i(tau) = c_i0 + c_i1 tau + c_i2 tau^2 + c_i3 tau^3 + c_i4 tau^4        (all c_ik in metres)
+
+so the paper's coefficients are a_i = c_i0, b_i = c_i1 / D, c_i = c_i2 / D^2, d_i = c_i3 / D^3,
+e_i = c_i4 / D^4, and ds/dt = s'/D, d2s/dt2 = s''/D^2, d3s/dt3 = s'''/D^3.
+
+Variables (5n + 2n): the coefficients, and per segment one speed slack sigma_i (units D*m/s) and
+one acceleration slack rho_i (D^2*m/s^2), all >= 0.
+
+Cost, in physical units (in the normalised variables it is a fixed pattern scaled by powers of D):
+
+    sum_i int_0^D (w_acc sdd^2 + w_jerk sddd^2) dt      = sum_i w_acc/D^3 c_i'H2 c_i + w_jerk/D^5 c_i'H3 c_i
+  + w_fit sum_{k=1..n} (s(kD) - s_fit_k)^2
+  + sum_i w_slack_lin sigma_i/D + w_slack_quad (sigma_i/D)^2
+  + sum_i w_slack_acc_lin rho_i/D^2 + w_slack_acc_quad (rho_i/D^2)^2
+
+H2, H3 are the closed-form Gram matrices of the 2nd and 3rd derivatives of 1, tau, ..., tau^4 on
+[0, 1] (``_gram``). Constraints: s(0) = 0, ds/dt(0) = v_now, d2s/dt2(0) = a_now, ds/dt(T) = v_goal,
+d2s/dt2(T) = 0 (``terminal_accel_zero``; not in the paper, it makes the constant-v_goal continuation
+after T continuous in acceleration), continuity of s, s', s'' at every inner knot, and the soft
+bounds
+
+    0 - sigma_i <= ds/dt <= v_limit + sigma_i,     a_min - rho_i <= d2s/dt2 <= a_max + rho_i
+
+imposed on the Bernstein coefficients of s' (cubic: 4 per segment) and s'' (quadratic: 3 per
+segment). A polynomial lies inside the hull of its Bernstein coefficients, so the bounds hold on the
+*whole* continuous profile, not only at the knots and midpoints (point checks at knots and midpoints
+let the profile overshoot between them by up to 0.25 m/s^2). Shared end coefficients are bounded
+once; the first one is the initial state and gets no row.
+
+The linear slack weights act as an exact penalty: they exceed the bounds' Lagrange multipliers of
+the hard problem (measured below 15 per m/s or m/s^2 over random instances, against weights of
+1e3 and 1e4), so whenever the hard problem is feasible the soft optimum *is* the hard optimum
+(checked against an independent solver in the tests); when it is not (the ego already faster than
+the limit, braking at standstill) the QP still returns the least violating profile, and
+``bound_violation`` says by how much. Acceleration slack costs ten times speed slack: from above the
+limit the profile brakes at a_min (not harder) and stays above the limit as briefly as that allows.
+
+Fitting targets and time (our reading of "sample points from the Bezier with a temporal unit")
+---------------------------------------------------------------------------------------------
+The Bezier parameter u acts as normalised time. The goal (the Bezier's arc length l) is to be
+reached at t_goal = 2 l / (v_now + v_goal), the time a linear speed change from v_now to v_goal
+needs to cover l. The QP horizon is T = t_goal clipped to [t_min, t_max] = [1 s, 8 s] by default,
+but first stretched to |v_goal - v_now| / (accel_usage * limit) when the speed change needs longer
+(otherwise v(T) = v_goal would force the acceleration bound to be broken). The target at knot time
+t_k = kT/n is
+
+    s_fit_k = arc length at Bezier parameter u = t_k / t_goal       (t_k <= t_goal)
+            = l + v_goal (t_k - t_goal)                              (after the goal: onward at v_goal)
+
+clipped to the band reachable from v_now with ``accel_usage`` of the acceleration limits. When
+T = t_goal these are exactly the path's arc lengths at u = k/n. Why: the paper's control points
+(handles of chord/3) make the parameterisation near-uniform (exactly uniform on a straight line),
+so equal steps of u are an even progression through the manoeuvre, and the fit keeps the profile
+from lingering or rushing while the boundary conditions set the speeds. Continuing at v_goal and
+clipping to the reachable band keep the targets consistent with the boundary speeds and limits, so
+the fit never fights the bounds (which would need an ever larger penalty to stay exact). After T
+the output continues at constant v_goal until ``horizon_s``: every plan has the same length.
+
+Time handling: fixed matrices
+-----------------------------
+In normalised time every constraint row is independent of D: the continuity rows are the same for
+all D and the initial/terminal/bound rows only scale their right-hand sides (D*v_now, D^2*a_max, ...).
+So A is built once and never changes. P depends on D (D^-3 acceleration, D^-5 jerk, D^-2 / D^-4 the
+quadratic slack weights) but its sparsity does not: its values are a fixed combination of
+precomputed component vectors on one pattern, pushed with ``update(Px=...)`` when D changed (OSQP
+then refactors its KKT matrix, tens of microseconds; a new workspace costs about a millisecond).
+Warm starting also works across different T because the normalised coefficients of consecutive
+plans are similar (~25 ADMM iterations per replanning cycle, then polishing).
+
+Solver outcome
+--------------
+The status is always checked. ``solved`` is accepted; ``solved inaccurate`` only if the solution
+passes a sanity check (finite, initial state met within 1e-3). Anything else (maximum iterations,
+time limit, "infeasible" from numerical trouble) gives the fallback: a jerk-limited ramp from
+(v_now, a_now) toward min(v_goal, v_limit) within the acceleration limits, ignoring the fitting
+targets. ``SpeedProfile.used_fallback`` and ``status`` say which one was used.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import osqp
+import scipy.sparse as sp
+
+_SOLVED = osqp.SolverStatus.OSQP_SOLVED
+_SOLVED_INACCURATE = osqp.SolverStatus.OSQP_SOLVED_INACCURATE
+_D1 = np.array([0.0, 1.0, 2.0, 3.0, 4.0])      # s'(1) row
+_D2 = np.array([0.0, 0.0, 2.0, 6.0, 12.0])     # s''(1) row
+_POWERS = np.arange(5.0)
+# _DERIV[j, 5*d + k] = perm(k, d) if j == k - d: tau^j (row) -> the d-th derivative of tau^k (column)
+_DERIV = np.zeros((5, 20))
+for _d in range(4):
+    for _k in range(_d, 5):
+        _DERIV[_k - _d, 5 * _d + _k] = math.perm(_k, _d)
+
+
+def _inv_powers(D: float) -> np.ndarray:
+    """1, 1/D, 1/D^2, 1/D^3: normalised-time derivatives to physical ones."""
+    return np.array([1.0, 1.0 / D, 1.0 / (D * D), 1.0 / (D * D * D)])
+
+
+# Bernstein coefficients of s'(tau) (cubic) and s''(tau) (quadratic) as rows acting on c_0..c_4: the
+# polynomial lies in the hull of its coefficients, so bounding them bounds the whole segment
+_BERN_V = np.array([[0.0, 1.0, 0.0, 0.0, 0.0],
+                    [0.0, 1.0, 2.0 / 3.0, 0.0, 0.0],
+                    [0.0, 1.0, 4.0 / 3.0, 1.0, 0.0],
+                    [0.0, 1.0, 2.0, 3.0, 4.0]])
+_BERN_A = np.array([[0.0, 0.0, 2.0, 0.0, 0.0],
+                    [0.0, 0.0, 2.0, 3.0, 0.0],
+                    [0.0, 0.0, 2.0, 6.0, 12.0]])
+
+
+@dataclass(frozen=True)
+class SpeedQPConfig:
+    n_segments: int = 10
+    a_min: float = -4.0                   # m/s^2
+    a_max: float = 2.0                    # m/s^2
+    w_acc: float = 1.0
+    w_jerk: float = 1.0
+    w_fit: float = 1.0                    # per fitting point, 1/m^2
+    # slack penalties per segment; the acceleration bounds (what the vehicle can do) weigh ten times
+    # the speed bounds (a rule), so a start above the limit brakes at a_min rather than harder
+    w_slack_lin: float = 1e3              # per m/s over a speed bound
+    w_slack_quad: float = 10.0            # per (m/s)^2
+    w_slack_acc_lin: float = 1e4          # per m/s^2 over an acceleration bound
+    w_slack_acc_quad: float = 1e4         # per (m/s^2)^2
+    terminal_accel_zero: bool = True
+    t_min: float = 1.0                    # s, clip range of the QP horizon T
+    t_max: float = 8.0
+    accel_usage: float = 0.7              # share of a_max / -a_min a speed change may plan with (see timing)
+    horizon_s: float = 8.0                # s, length of the output profile (>= t_max)
+    dt: float = 0.05                      # s, output sampling
+    fallback_jerk: float = 2.0            # m/s^3
+    eps_abs: float = 1e-6
+    eps_rel: float = 1e-6
+    max_iter: int = 4000
+    check_termination: int = 5            # OSQP checks convergence every k iterations (warm solves take ~25)
+    time_limit_s: float | None = None     # OSQP time limit per solve (s); None = none
+
+    def __post_init__(self) -> None:
+        if self.n_segments < 1:
+            raise ValueError("n_segments must be >= 1")
+        if not self.a_min < 0.0 < self.a_max:
+            raise ValueError(f"need a_min < 0 < a_max, got {self.a_min}, {self.a_max}")
+        if not 0.0 < self.t_min <= self.t_max <= self.horizon_s:
+            raise ValueError("need 0 < t_min <= t_max <= horizon_s")
+        if self.dt <= 0.0 or self.fallback_jerk <= 0.0:
+            raise ValueError("dt and fallback_jerk must be > 0")
+        if not 0.0 < self.accel_usage <= 1.0:
+            raise ValueError(f"accel_usage must be in (0, 1], got {self.accel_usage}")
+
+
+@dataclass(frozen=True)
+class SpeedProfile:
+    """s(t) sampled every ``dt`` over the whole horizon; ``T`` is the QP (polynomial) horizon,
+    ``t_goal`` when the fitting targets reach the goal."""
+
+    t: np.ndarray
+    s: np.ndarray
+    v: np.ndarray
+    a: np.ndarray
+    jerk: np.ndarray
+    T: float
+    t_goal: float
+    status: str
+    used_fallback: bool
+    coefficients: np.ndarray | None    # (n, 5) paper's a..e per segment (local t); None for the fallback
+    iterations: int = 0
+    bound_violation: float = 0.0       # largest relaxation of a soft bound (m/s or m/s^2); 0 if all hold
+
+
+def _gram(order: int) -> np.ndarray:
+    """int_0^1 (d^order tau^j)(d^order tau^k) dtau for j, k = 0..4."""
+    g = np.zeros((5, 5))
+    for j in range(order, 5):
+        for k in range(order, 5):
+            fj = math.perm(j, order)
+            fk = math.perm(k, order)
+            g[j, k] = fj * fk / (j + k - 2 * order + 1)
+    return g
+
+
+def timing(goal_length: float, v_now: float, v_goal: float, cfg: SpeedQPConfig) -> tuple[float, float]:
+    """(t_goal, T): when the fitting targets reach the goal, and the QP horizon.
+
+    t_goal = 2 l / (v_now + v_goal), the time a linear speed change from v_now to v_goal needs to
+    cover l (infinite when both are 0). T = t_goal clipped to [t_min, t_max], stretched first (up to
+    t_max) to |v_goal - v_now| / (accel_usage * limit) when the speed change needs longer, so that
+    v(T) = v_goal stays reachable within the bounds. t_goal itself is not clipped: the targets then
+    stay consistent with the boundary speeds (see ``fit_targets``).
+    """
+    vsum = v_now + v_goal
+    t_goal = math.inf if vsum <= 1e-9 else 2.0 * goal_length / vsum
+    dv = v_goal - v_now
+    a_lim = cfg.a_max if dv > 0.0 else -cfg.a_min
+    t_dyn = abs(dv) / (cfg.accel_usage * a_lim)
+    return float(t_goal), float(min(max(t_goal, t_dyn, cfg.t_min), cfg.t_max))
+
+
+def fit_targets(t: np.ndarray, t_goal: float, ref_u: np.ndarray, ref_s: np.ndarray, v_now: float,
+                v_goal: float, v_limit: float, cfg: SpeedQPConfig) -> np.ndarray:
+    """Reference distance at times t: the path's arc length at Bezier parameter t / t_goal up to the
+    goal, then onward at v_goal; clipped to the band reachable from v_now with ``accel_usage`` of the
+    acceleration limits (speeding up to at most max(v_limit, v_now), braking down to standstill).
+
+    The clip keeps the fit from pulling against the bounds when the request is out of reach (a
+    short goal with a large speed change): the bounds' multipliers then stay well below the slack
+    penalty, so the soft bounds remain exact.
+    """
+    u = t / t_goal
+    onward = ref_s[-1] + v_goal * np.maximum(t - t_goal, 0.0)   # (t_goal may be infinite)
+    s = np.where(u <= 1.0, np.interp(np.minimum(u, 1.0), ref_u, ref_s), onward)
+    acc, brake = cfg.accel_usage * cfg.a_max, -cfg.accel_usage * cfg.a_min
+    v_top = max(v_limit, v_now)
+    t_up = np.minimum(t, (v_top - v_now) / acc)
+    s_hi = v_now * t_up + 0.5 * acc * t_up * t_up + v_top * (t - t_up)
+    t_dn = np.minimum(t, v_now / brake)
+    s_lo = v_now * t_dn - 0.5 * brake * t_dn * t_dn
+    return np.minimum(np.maximum(s, s_lo), s_hi)
+
+
+class SpeedQP:
+    """Holds the OSQP workspace; one instance per planner (it carries the warm start)."""
+
+    def __init__(self, cfg: SpeedQPConfig = SpeedQPConfig()) -> None:
+        self.cfg = cfg
+        n = self.n = cfg.n_segments
+        # bound rows: Bernstein coefficients of s' (cubic: b0, b1, b2 per segment + the last b3) and
+        # of s'' (quadratic: b0, b1 per segment + the last b2); the segment-end coefficient equals the
+        # next segment's b0 by continuity, so it is bounded only once; the very first b0 is the initial
+        # state (fixed by the equalities), so it gets no row: a start outside the bounds is not a
+        # violation the QP could reduce
+        self.v_rows = np.concatenate([np.tile(_BERN_V[:3], (n, 1, 1)).reshape(-1, 5), _BERN_V[3:]])[1:]
+        self.a_rows = np.concatenate([np.tile(_BERN_A[:2], (n, 1, 1)).reshape(-1, 5), _BERN_A[2:]])[1:]
+        self.v_seg = np.concatenate([np.repeat(np.arange(n), 3), [n - 1]])[1:]
+        self.a_seg = np.concatenate([np.repeat(np.arange(n), 2), [n - 1]])[1:]
+        mv, ma = len(self.v_seg), len(self.a_seg)
+        nc = 5 * n
+        # one speed and one acceleration slack per segment, shared by that segment's rows
+        self.n_var = nvar = nc + 2 * n
+        iv, ia = nc, nc + n       # first speed / acceleration slack
+        self._iv, self._ia = iv, ia
+
+        # ---- A (fixed) ------------------------------------------------------------------------
+        rows, cols, vals = [], [], []
+
+        def add(row, col0, coef):
+            for j, a in enumerate(coef):
+                if a != 0.0:
+                    rows.append(row), cols.append(col0 + j), vals.append(float(a))
+
+        add(0, 0, [1.0])      # s(0)
+        add(1, 1, [1.0])      # s'(0) = D v_now
+        add(2, 2, [2.0])      # s''(0) = D^2 a_now
+        r = 3
+        for i in range(n - 1):
+            for d_row, k in ((np.ones(5), 0), (_D1, 1), (_D2, 2)):
+                add(r, 5 * i, d_row)
+                add(r, 5 * (i + 1) + k, [-math.factorial(k)])
+                r += 1
+        self._row_vgoal = r
+        add(r, 5 * (n - 1), _D1); r += 1
+        if cfg.terminal_accel_zero:
+            add(r, 5 * (n - 1), _D2); r += 1
+        self.n_eq = r
+        self._rows_v = r
+        for p in range(mv):
+            i = self.v_seg[p]
+            add(r, 5 * i, self.v_rows[p]); add(r, iv + i, [1.0]); r += 1     # v + sigma >= 0
+            add(r, 5 * i, self.v_rows[p]); add(r, iv + i, [-1.0]); r += 1    # v - sigma <= v_lim
+        self._rows_a = r
+        for p in range(ma):
+            i = self.a_seg[p]
+            add(r, 5 * i, self.a_rows[p]); add(r, ia + i, [1.0]); r += 1     # a + rho >= a_min
+            add(r, 5 * i, self.a_rows[p]); add(r, ia + i, [-1.0]); r += 1    # a - rho <= a_max
+        self._rows_slack = r
+        for p in range(2 * n):
+            add(r, iv + p, [1.0]); r += 1                                    # slacks >= 0
+        self.n_con = r
+        self._A = sp.csc_matrix((vals, (rows, cols)), shape=(r, nvar))
+
+        # ---- P components on one fixed upper-triangular pattern -------------------------------
+        comp = np.zeros((5, nvar, nvar))   # acc, jerk, fit, speed-slack, acc-slack (dense: tiny)
+        h2, h3 = 2.0 * _gram(2), 2.0 * _gram(3)
+        for i in range(n):
+            b = slice(5 * i, 5 * i + 5)
+            comp[0, b, b] = cfg.w_acc * h2
+            comp[1, b, b] = cfg.w_jerk * h3
+        self._fit_rows = np.zeros((n, nvar))     # s(kD) for k = 1..n as rows of x
+        for k in range(1, n):
+            self._fit_rows[k - 1, 5 * k] = 1.0
+        self._fit_rows[n - 1, 5 * (n - 1):5 * n] = 1.0
+        comp[2] = 2.0 * cfg.w_fit * self._fit_rows.T @ self._fit_rows
+        comp[3, range(iv, ia), range(iv, ia)] = 2.0 * cfg.w_slack_quad
+        comp[4, range(ia, nvar), range(ia, nvar)] = 2.0 * cfg.w_slack_acc_quad
+        pat = np.triu(np.abs(comp).sum(axis=0)) > 0.0
+        pr, pc = np.nonzero(pat)
+        order = np.lexsort((pr, pc))             # CSC order: by column, then row
+        pr, pc = pr[order], pc[order]
+        self._P_comp = comp[:, pr, pc]           # (5, nnz) values in CSC order
+        self._P_rows, self._P_cols = pr, pc
+        self._D = None
+
+        # ---- vectors; the parts that do not depend on the call are set here -------------------
+        self._l = np.full(r, -np.inf)
+        self._u = np.full(r, np.inf)
+        self._l[:self.n_eq] = self._u[:self.n_eq] = 0.0
+        self._l[self._rows_v:self._rows_a:2] = 0.0
+        self._l[self._rows_slack:] = 0.0
+        self._q = np.zeros(nvar)
+        self._t = np.arange(0.0, cfg.horizon_s + 0.5 * cfg.dt, cfg.dt)
+        self._k = np.arange(1.0, n + 1)            # knots of the fitting points, in units of D
+        self._solver: osqp.OSQP | None = None
+        self._settings = dict(verbose=False, eps_abs=cfg.eps_abs, eps_rel=cfg.eps_rel, polishing=True,
+                              warm_starting=True, max_iter=cfg.max_iter, adaptive_rho=True,
+                              check_termination=cfg.check_termination)
+        if cfg.time_limit_s is not None:
+            self._settings["time_limit"] = cfg.time_limit_s
+
+    # ---- per-call data ------------------------------------------------------------------------
+    def _p_values(self, D: float) -> np.ndarray:
+        scale = np.array([D ** -3, D ** -5, 1.0, D ** -2, D ** -4])
+        return scale @ self._P_comp
+
+    def _vectors(self, D, v_now, a_now, v_goal, v_limit, s_fit):
+        cfg = self.cfg
+        l, u, q = self._l, self._u, self._q
+        l[1] = u[1] = D * v_now
+        l[2] = u[2] = D * D * a_now
+        l[self._row_vgoal] = u[self._row_vgoal] = D * v_goal
+        u[self._rows_v + 1:self._rows_a:2] = D * v_limit
+        l[self._rows_a:self._rows_slack:2] = D * D * cfg.a_min
+        u[self._rows_a + 1:self._rows_slack:2] = D * D * cfg.a_max
+        q[:] = (-2.0 * cfg.w_fit) * (s_fit @ self._fit_rows)
+        q[self._iv:self._ia] = cfg.w_slack_lin / D
+        q[self._ia:] = cfg.w_slack_acc_lin / (D * D)
+        return q, l, u
+
+    def setup(self, D: float) -> None:
+        """(Re)build the OSQP workspace — the cold path; normal calls only update vectors."""
+        P = sp.csc_matrix((self._p_values(D), (self._P_rows, self._P_cols)), shape=(self.n_var, self.n_var))
+        self._solver = osqp.OSQP()
+        self._solver.setup(P, self._q, self._A, self._l, self._u, **self._settings)
+        self._D = D
+
+    def reset(self) -> None:
+        """Drop the workspace (and with it the warm start)."""
+        self._solver, self._D = None, None
+
+    # ---- the solve ----------------------------------------------------------------------------
+    def solve(self, v_now: float, a_now: float, v_goal: float, v_limit: float, ref_s, ref_u=None) -> SpeedProfile:
+        """Profile from the current state (v_now >= 0, a_now signed) to v_goal under v_limit.
+
+        ``ref_s`` are path arc lengths at Bezier parameters ``ref_u`` (default: evenly spaced on
+        [0, 1]; at least 2 values, increasing), ``ref_s[-1]`` being the goal distance along the path.
+        """
+        cfg = self.cfg
+        for name, val in (("v_now", v_now), ("a_now", a_now), ("v_goal", v_goal), ("v_limit", v_limit)):
+            if not math.isfinite(val):
+                raise ValueError(f"{name} is not finite: {val}")
+        if v_now < 0.0 or v_goal < 0.0 or v_limit <= 0.0:
+            raise ValueError(f"need v_now >= 0, v_goal >= 0 and v_limit > 0, got {v_now}, {v_goal}, {v_limit}")
+        ref_s = np.asarray(ref_s, dtype=float)
+        ref_u = np.linspace(0.0, 1.0, ref_s.size) if ref_u is None else np.asarray(ref_u, dtype=float)
+        if ref_s.ndim != 1 or ref_s.size < 2 or ref_u.shape != ref_s.shape:
+            raise ValueError(f"ref_s must be 1-D with >= 2 values matching ref_u, got {ref_s.shape}, {ref_u.shape}")
+        if not (np.all(np.isfinite(ref_s)) and ref_s[-1] > 0.0 and ref_u[0] == 0.0 and ref_u[-1] == 1.0):
+            raise ValueError("ref_s must be finite with a positive goal distance, ref_u must run from 0 to 1")
+        t_goal, T = timing(float(ref_s[-1]), v_now, v_goal, cfg)
+        D = T / self.n
+        s_fit = fit_targets(self._k * D, t_goal, ref_u, ref_s, v_now, v_goal, v_limit, cfg)
+        q, l, u = self._vectors(D, v_now, a_now, v_goal, v_limit, s_fit)
+        if self._solver is None:
+            self.setup(D)
+        elif D != self._D:
+            self._solver.update(q=q, l=l, u=u, Px=self._p_values(D))
+            self._D = D
+        else:
+            self._solver.update(q=q, l=l, u=u)
+        res = self._solver.solve(raise_error=False)
+        status = res.info.status_val
+        x = res.x
+        if status == _SOLVED or (status == _SOLVED_INACCURATE and self._sane(x, D, v_now, a_now)):
+            viol = max(float(x[self._iv:self._ia].max()) / D, float(x[self._ia:].max()) / (D * D), 0.0)
+            return self._sample(x[:5 * self.n].reshape(self.n, 5), D, T, t_goal, v_goal, res.info.status,
+                                res.info.iter, viol)
+        # a failed solve leaves an iterate that would poison the next warm start: start it from zero
+        self._solver.warm_start(x=np.zeros(self.n_var), y=np.zeros(self.n_con))
+        return self._fallback(v_now, a_now, v_goal, v_limit, T, t_goal, f"fallback ({res.info.status})")
+
+    def _sane(self, x, D, v_now, a_now) -> bool:
+        return bool(np.all(np.isfinite(x)) and abs(x[0]) < 1e-3 and abs(x[1] / D - v_now) < 1e-3
+                    and abs(2.0 * x[2] / D ** 2 - a_now) < 1e-3)
+
+    def _sample(self, C, D, T, t_goal, v_goal, status, iters, viol) -> SpeedProfile:
+        """s, v, a, jerk on the output grid: the polynomials up to T, constant v_goal after it."""
+        t = self._t
+        k = int(np.searchsorted(t, T))                 # samples with t < T
+        ti = t[:k] * (1.0 / D)
+        i = np.minimum(ti.astype(np.intp), self.n - 1)
+        tau = ti - i
+        basis = (tau[:, None] ** _POWERS) @ _DERIV       # (k, 4*5): derivative bases of the monomials
+        out = np.empty((4, t.size))
+        out[:, :k] = np.einsum("mdk,mk->dm", basis.reshape(k, 4, 5), C[i]) * _inv_powers(D)[:, None]
+        out[0, k:] = C[-1].sum() + v_goal * (t[k:] - T)
+        out[1, k:] = v_goal
+        out[2:, k:] = 0.0
+        return SpeedProfile(t.copy(), out[0], out[1], out[2], out[3], T, t_goal, status, False,
+                            C * D ** -np.arange(5.0), int(iters), viol)
+
+    def _fallback(self, v_now, a_now, v_goal, v_limit, T, t_goal, status) -> SpeedProfile:
+        """Jerk-limited ramp toward min(v_goal, v_limit); speeds outside [0, v_limit] and accelerations
+        outside [a_min, a_max] are brought back as fast as the jerk limit allows."""
+        cfg = self.cfg
+        t = self._t
+        dt, jmax = cfg.dt, cfg.fallback_jerk
+        target = min(max(v_goal, 0.0), v_limit)
+        v, a = max(v_now, 0.0), a_now
+        ss, vs, as_ = np.empty(t.size), np.empty(t.size), np.empty(t.size)
+        s = 0.0
+        for k in range(t.size):
+            ss[k], vs[k], as_[k] = s, v, a
+            err = target - v
+            # acceleration that would still stop at the target under the jerk limit
+            a_des = math.copysign(math.sqrt(2.0 * jmax * abs(err)), err)
+            a_des = min(max(a_des, cfg.a_min), cfg.a_max)
+            a_new = a + min(max(a_des - a, -jmax * dt), jmax * dt)
+            v_new = v + 0.5 * (a + a_new) * dt
+            if v_new < 0.0:
+                v_new, a_new = 0.0, 0.0
+            s += 0.5 * (v + v_new) * dt
+            v, a = v_new, a_new
+        jerk = np.gradient(as_, dt)
+        viol = max(float(np.max(vs - v_limit)), float(np.max(as_ - cfg.a_max)), float(np.max(cfg.a_min - as_)), 0.0)
+        return SpeedProfile(t.copy(), ss, vs, as_, jerk, T, t_goal, status, True, None, 0, viol)

@@ -1,0 +1,76 @@
+"""The downstream of the decision: decision -> Bezier + QP plan -> PID control (the paper's g_s).
+
+``ModularDriver.execute`` refuses a masked decision, resolves it to a concrete target (lane
+offset, goal distance, speed), plans from the current state and returns the control. The
+controller state advances only through ``commit``, so ``preview`` can evaluate any decision from
+the same state (used to invert g_s for decision inference).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+from common.control.pid import ControllerConfig, ControllerState, ControlOutput, control
+from common.planning.planner import Planner, PlannerConfig, Trajectory
+from common.stack.decision import KEEP, Decision, DecisionMasks, DecisionSpace, check_decision
+
+
+@dataclass(frozen=True)
+class Target:
+    """A decision made concrete at the state where it was taken."""
+
+    lateral_offset: float  # of the target lane's centre from the route lane's, m
+    goal_distance: float   # m
+    speed: float           # m/s
+
+
+@dataclass
+class ModularDriver:
+    space: DecisionSpace = field(default_factory=DecisionSpace)
+    planner_config: PlannerConfig = field(default_factory=PlannerConfig)
+    controller_config: ControllerConfig = field(default_factory=ControllerConfig)
+
+    def __post_init__(self) -> None:
+        self.planner = Planner(self.planner_config)
+        self.controller_state = ControllerState()
+        self.last_plan: Trajectory | None = None
+
+    def reset(self) -> None:
+        self.controller_state = ControllerState()
+        self.last_plan = None
+
+    def target(self, decision: Decision, scene) -> Target:
+        route, rp = scene.route, scene.route_pos
+        lane, offset = route.lane_at(rp)
+        if decision.lateral != KEEP:
+            section = route.section_offsets(rp.index)
+            i = next(k for k, (ln, _) in enumerate(section) if ln is lane)
+            j = i - 1 if decision.lateral == 0 else i + 1  # section runs left to right
+            offset = section[j][1]
+        return Target(offset, self.space.goal_distances[decision.distance],
+                      self.space.target_speeds[decision.speed] / 3.6)
+
+    def plan(self, target: Target, scene) -> Trajectory:
+        st, rp = scene.state, scene.route_pos
+        limit = scene.route.lanes[rp.index].speed_limit
+        return self.planner.plan(st.x, st.y, st.yaw, max(st.speed, 0.0), scene.ego_accel, scene.route, rp.s,
+                                 target.lateral_offset, target.goal_distance, target.speed, limit)
+
+    def preview(self, target: Target, scene) -> ControlOutput:
+        """The control this target would give now, without advancing the controller."""
+        plan = self.plan(target, scene)
+        self.last_plan = plan
+        return control(self.controller_config, scene.ego.model, scene.sim.tick, plan, scene.state,
+                       self.controller_state)
+
+    def commit(self, out: ControlOutput) -> tuple[float, float]:
+        self.controller_state = out.state
+        return out.u
+
+    def execute(self, decision, masks: DecisionMasks, scene) -> tuple[Decision, Target, ControlOutput]:
+        """Check, resolve, plan and control; the controller state advances."""
+        d = check_decision(self.space, decision, masks)
+        target = self.target(d, scene)
+        out = self.preview(target, scene)
+        self.commit(out)
+        return d, target, out

@@ -1,0 +1,115 @@
+"""GENERATE-TRAJ (the paper's Algorithm 2): observe, decide, plan, control, step — one loop for
+evaluation now and for the actors later.
+
+Each tick records the observation s, the decision d with its per-head log-probability and the
+masks it was taken under, and the control u that the planner and controller produced; the episode
+ends with its termination and metrics.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Protocol
+
+import numpy as np
+
+from common.sim.outcome import EpisodeMetrics
+from common.sim.scene import Scene
+from common.stack.decision import Decision, DecisionMasks, check_decision, compute_masks
+from common.stack.modular import ModularDriver, Target
+from common.stack.observation import LocalMapObserver
+
+
+@dataclass(frozen=True)
+class AgentOutput:
+    decision: tuple[int, int, int]
+    log_prob: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    """Per-head log-probability of the decision (0 for deterministic agents)."""
+
+
+class DecisionAgent(Protocol):
+    def reset(self, scene: Scene) -> None: ...
+
+    def act(self, obs: np.ndarray, masks: DecisionMasks, scene: Scene) -> AgentOutput: ...
+
+
+@dataclass
+class Rollout:
+    obs: np.ndarray        # (T, obs) float32
+    decision: np.ndarray   # (T, 3) int
+    log_prob: np.ndarray   # (T, 3) float32
+    decided: np.ndarray    # (T,) bool: a new decision was taken at this tick
+    mask_lateral: np.ndarray
+    mask_distance: np.ndarray
+    mask_speed: np.ndarray
+    control: np.ndarray    # (T, 2) float32
+    path: np.ndarray       # (T + 1, 2) ego positions
+    metrics: EpisodeMetrics
+    planner_fallbacks: int
+
+    @property
+    def termination(self) -> str:
+        return self.metrics.reason
+
+    def __len__(self) -> int:
+        return len(self.control)
+
+
+def generate_traj(scene: Scene, agent: DecisionAgent, seed: int, driver: ModularDriver | None = None,
+                  observer: LocalMapObserver | None = None, hold: int = 1,
+                  on_tick: Callable[[Scene], None] | None = None, progress=None) -> Rollout:
+    """One episode. A decision is taken every ``hold`` ticks and re-planned from the current state
+    every tick in between; a held decision that the masks now forbid is replaced at once."""
+    if hold < 1:
+        raise ValueError(f"hold must be >= 1 tick, got {hold}")
+    driver = driver or ModularDriver()
+    observer = observer or LocalMapObserver()
+    scene.reset(seed)
+    driver.reset()
+    agent.reset(scene)
+    rec: dict[str, list] = {k: [] for k in ("obs", "decision", "log_prob", "decided", "ml", "md", "ms", "u")}
+    path = [(scene.state.x, scene.state.y)]
+    held: tuple[Decision, Target, AgentOutput] | None = None
+    fallbacks = 0
+    if on_tick is not None:
+        on_tick(scene)
+    tick = 0
+    while True:
+        obs = observer.observe(scene)
+        masks = compute_masks(driver.space, scene)
+        decide = held is None or tick % hold == 0
+        if not decide:
+            try:
+                check_decision(driver.space, held[0], masks)
+            except ValueError:
+                decide = True
+        if decide:
+            out = agent.act(obs, masks, scene)
+            d = check_decision(driver.space, out.decision, masks)
+            held = (d, driver.target(d, scene), out)
+        d, target, out = held
+        control = driver.preview(target, scene)
+        fallbacks += int(driver.last_plan.used_fallback)
+        u = driver.commit(control)
+        rec["obs"].append(obs)
+        rec["decision"].append(d.as_tuple())
+        rec["log_prob"].append(out.log_prob)
+        rec["decided"].append(decide)
+        rec["ml"].append(masks.lateral)
+        rec["md"].append(masks.distance)
+        rec["ms"].append(masks.speed)
+        rec["u"].append(u)
+        report = scene.step(u)
+        path.append((scene.state.x, scene.state.y))
+        tick += 1
+        if progress is not None:
+            progress.update(1)
+        if on_tick is not None:
+            on_tick(scene)
+        if report.termination is not None:
+            break
+    return Rollout(np.array(rec["obs"], dtype=np.float32), np.array(rec["decision"], dtype=np.int64),
+                   np.array(rec["log_prob"], dtype=np.float32), np.array(rec["decided"]),
+                   np.array(rec["ml"]), np.array(rec["md"]), np.array(rec["ms"]),
+                   np.array(rec["u"], dtype=np.float32), np.array(path), scene.metrics(), fallbacks)

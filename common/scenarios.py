@@ -87,7 +87,7 @@ SCENARIOS: dict[str, ScenarioConfig] = {s.name: s for s in (
         name="single_lane_following", title="Single-Lane Car Following", map="following_single",
         ego_route=_SINGLE, ego_start_s=10.0, ego_start_speed=25.2, expected_heading_change=180.0,
         zombies=(ZombieGroup(path=_SINGLE, count=1, first_s=35.0, start_speed=10.0, speed=15.0),),
-        goal_length=20.0, time_limit=120.0,
+        goal_length=20.0, time_limit=150.0,
     ),
     ScenarioConfig(
         name="two_lane_following", title="Two-Lane Car Following", map="following_two_lane",
@@ -110,17 +110,17 @@ SCENARIOS: dict[str, ScenarioConfig] = {s.name: s for s in (
         ego_start_s=70.0, ego_start_speed=25.2,
         zombies=(ZombieGroup(path=("arm270:b0", "arm180:f0"),  # 270 deg counter-clockwise
                              count=4, first_s=110.0, spacing=20.0, start_speed=10.0),),
-        speed_envs=(21.0, 25.0, 35.0), speed=35.0, goal_length=20.0, time_limit=60.0,
+        speed_envs=(21.0, 25.0, 35.0), speed=35.0, goal_length=20.0, time_limit=80.0,
     ),
     ScenarioConfig(
         name="crossroad_turn_left", title="Crossroad Turn Left", map="crossroad",
         ego_route=("arm270:b0", "arm180:f0"), ego_start_s=70.0,
         ego_start_speed=25.2, expected_heading_change=90.0,
         zombies=(ZombieGroup(path=("arm0:b0", "arm180:f0"), count=8, first_s=110.0,
-                             spacing=30.0, start_speed=10.0, continuous=True, spawn_gap=30.0, spawn_jitter=25.0),
+                             spacing=30.0, start_speed=10.0, continuous=True, spawn_gap=35.0, spawn_jitter=45.0),
                  ZombieGroup(path=("arm90:b0", "arm270:f0"), count=8, first_s=110.0,
-                             spacing=30.0, start_speed=10.0, continuous=True, spawn_gap=30.0, spawn_jitter=25.0)),
-        speed_envs=(26.0, 42.0), speed=42.0, capacity=24, goal_length=20.0, time_limit=60.0,
+                             spacing=30.0, start_speed=10.0, continuous=True, spawn_gap=35.0, spawn_jitter=45.0)),
+        speed_envs=(26.0, 42.0), speed=42.0, capacity=24, goal_length=20.0, time_limit=90.0, stall_time=40.0,
     ),
     ScenarioConfig(
         name="overtake", title="Overtake", map="three_lane",

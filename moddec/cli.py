@@ -8,6 +8,7 @@ import sys
 from pathlib import Path
 
 import click
+import numpy as np
 
 
 class ModdecError(click.ClickException):
@@ -137,6 +138,47 @@ def sim(name, speed, seed, episodes, out, video, camera, fps, time_limit, gui) -
             f.write(json.dumps(m) + "\n")
     click.echo(f"wrote {len(rows)} episode records to {path}, path plots" + (" and videos" if video != "none" else "")
                + f" to {out}/")
+
+
+@main.command()
+@click.option("--agent", "-a", default="rule-based", show_default=True, help="rule-based or autopilot.")
+@click.option("--scenario", "-s", "name", default="all", show_default=True,
+              help="Scenario name, NAME@SPEED, or 'all' (every scenario and speed sub-environment).")
+@click.option("--all", "all_", is_flag=True, help="Same as --scenario all.")
+@click.option("--episodes", "-n", type=int, default=100, show_default=True, help="Episodes per sub-environment.")
+@click.option("--seed", type=int, default=0, show_default=True, help="Episode i uses seed + i.")
+@click.option("--workers", "-j", type=int, default=2, show_default=True, help="Worker processes.")
+@click.option("--out", type=click.Path(file_okay=False, path_type=Path), default=None,
+              help="Output folder (default outputs/eval/AGENT).")
+def evaluate(agent, name, all_, episodes, seed, workers, out) -> None:
+    """Evaluate an agent: one JSON row per episode, the paper's summary table, plots."""
+    from tqdm import tqdm
+
+    from common.evaluation import AGENTS, evaluate as run_eval, plan_jobs, plot_summary, summarise, summary_markdown, write_rows
+    from common.road.maps import build_map
+    from common.sim.plots import plot_paths
+
+    if agent not in AGENTS:
+        raise ModdecError(f"unknown agent {agent!r}; valid: {', '.join(AGENTS)}")
+    if episodes < 1 or workers < 1:
+        raise ModdecError("--episodes and --workers must be at least 1")
+    configs = _scenario_list("all" if all_ else name, None)
+    out = out or Path("outputs/eval") / agent
+    jobs = plan_jobs(agent, configs, episodes, seed)
+    with tqdm(total=len(configs) * episodes, desc=f"evaluate {agent}", unit="episode", disable=None) as bar:
+        results = run_eval(jobs, workers, progress=bar)
+    rows = [r for r, _ in results]
+    write_rows(rows, out / "episodes.jsonl")
+    summaries = summarise(rows)
+    table = summary_markdown(agent, summaries)
+    (out / "summary.md").write_text(table)
+    plot_summary(agent, summaries, out / "summary.png")
+    for cfg in configs:
+        mine = [(r, p) for r, p in results if r["scenario"] == cfg.label][:10]
+        plot_paths(build_map(cfg.map), [np.asarray(p) for _, p in mine], [f"seed {r['seed']}: {r['reason']}" for r, _ in mine],
+                   out / f"paths_{cfg.label.replace('@', '_')}.png", title=f"{cfg.title} — {agent}")
+    click.echo(table)
+    click.echo(f"wrote {len(rows)} rows to {out / 'episodes.jsonl'}, summary.md, summary.png and path plots to {out}/")
 
 
 @main.group()

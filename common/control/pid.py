@@ -42,7 +42,8 @@ class ControllerConfig:
     """On the speed error (m/s) -> acceleration command (m/s^2), added to the plan's acceleration."""
     speed_preview: float = 0.25     # s ahead on the plan where the speed reference is read
     accel_feedforward: float = 1.0
-    hold_speed: float = 0.3         # m/s: below this with a zero speed reference the car is held
+    hold_speed: float = 0.3         # m/s: the car is held at rest while the plan stays below this ...
+    hold_horizon: float = 1.0       # s ... over this much of its start
     hold_brake: float = 0.4         # brake used to hold the car at rest
 
 
@@ -91,12 +92,15 @@ def control(cfg: ControllerConfig, model: VehicleModel, dt: float, plan: Traject
     # ---- lateral: errors of the ego's previewed pose against the plan ------------------------
     # the preview point is where the ego will be after ``preview_time`` on its current heading;
     # steering corrects that point's cross-track and heading error, on top of the curvature there
+    # (the ego keeps turning at its yaw rate meanwhile, so the preview compares like with like on curves)
     ahead = max(cfg.min_preview, max(st.speed, 0.0) * cfg.preview_time)
-    px, py = st.x + ahead * math.cos(st.yaw), st.y + ahead * math.sin(st.yaw)
+    turn = st.yaw_rate * ahead / max(st.speed, 0.5)
+    yaw_p = st.yaw + turn
+    px, py = st.x + ahead * math.cos(st.yaw + turn / 2), st.y + ahead * math.sin(st.yaw + turn / 2)
     j = _nearest(plan, px, py)
     hj = plan.heading[j]
     cross_track = -(px - plan.x[j]) * math.sin(hj) + (py - plan.y[j]) * math.cos(hj)  # > 0: left of the plan
-    heading_error = (hj - st.yaw + math.pi) % (2 * math.pi) - math.pi
+    heading_error = (hj - yaw_p + math.pi) % (2 * math.pi) - math.pi
     lat_error = heading_error + math.atan2(-cfg.cross_track_gain * cross_track,
                                            max(st.speed, 0.0) + cfg.cross_track_softening)
     feedforward = math.atan(model.wheelbase * plan.curvature[j])
@@ -108,7 +112,8 @@ def control(cfg: ControllerConfig, model: VehicleModel, dt: float, plan: Traject
     k = min(int(round(cfg.speed_preview / max(plan.t[1] - plan.t[0], 1e-6))), len(plan.t) - 1)
     v_ref, a_ref = float(plan.v[k]), float(plan.a[k])
     speed_error = v_ref - st.speed
-    if v_ref < 1e-3 and st.speed < cfg.hold_speed:
+    soon = plan.v[: max(2, int(round(cfg.hold_horizon / max(plan.t[1] - plan.t[0], 1e-6))))]
+    if float(soon.max()) < cfg.hold_speed and st.speed < cfg.hold_speed:
         throttle = -cfg.hold_brake
         lon_integral = 0.0
     else:

@@ -23,8 +23,11 @@ LEFT, RIGHT = 0, 2
 class RuleConfig:
     rss: rss.RSSParams = field(default_factory=rss.RSSParams)
     cruise_speed: float = 30.0 / 3.6      # m/s, the basket driven on free road
-    follow_margin: float = 1.5            # follow at the leader's speed inside margin * RSS distance
-    junction_lookahead: float = 60.0      # m before a stop line where yielding starts
+    follow_margin: float = 1.5            # follow at the leader's speed inside margin * RSS distance ...
+    follow_release: float = 2.5           # ... until the gap exceeds release * RSS distance
+    junction_lookahead: float = 60.0      # m before a stop line where the ego starts to care
+    decision_zone: float = 6.0            # m before the stop line where gaps are judged
+    approach_speed: float = 20.0 / 3.6    # m/s towards a stop line with priority traffic about
     crossing_margin: float = 1.5          # s between the ego clearing a crossing and a car arriving
     overtake_trigger_gap: float = 45.0    # m: a slow leader this close starts an overtake
     overtake_speed_deficit: float = 5.0 / 3.6
@@ -53,9 +56,11 @@ class RuleBasedAgent:
         self.space = space or DecisionSpace()
         self.cfg = cfg or RuleConfig()
         self.overtaking = False
+        self.following = False
 
     def reset(self, scene: Scene) -> None:
         self.overtaking = False
+        self.following = False
 
     # ---- perception from the scene ------------------------------------------------------------
     def _lane_neighbours(self, scene: Scene, offset: float, width: float) -> tuple[Neighbour | None, Neighbour | None]:
@@ -80,34 +85,45 @@ class RuleBasedAgent:
         return ahead, behind
 
     # ---- rules --------------------------------------------------------------------------------
-    def _follow_speed(self, v_ego: float, leader: Neighbour | None, desired: float) -> float:
+    def _follow_speed(self, v_ego: float, leader: Neighbour | None, desired: float) -> tuple[float, bool]:
+        """Target speed and whether it must be rounded down (closer than the RSS distance).
+
+        Following starts inside ``follow_margin`` x the RSS distance and ends only beyond
+        ``follow_release`` x it (hysteresis, so the decision does not chatter between baskets)."""
         if leader is None:
-            return desired
+            self.following = False
+            return desired, False
         d_min = rss.longitudinal_same_direction(v_ego, max(leader.speed, 0.0), self.cfg.rss)
         if leader.gap < d_min:
-            return 0.0 if leader.gap < 0.5 * d_min else max(0.0, leader.speed - 2.0)
-        if leader.gap < self.cfg.follow_margin * d_min:
-            return min(desired, leader.speed)
-        return desired
+            self.following = True
+            return (0.0 if leader.gap < 0.5 * d_min else max(0.0, leader.speed - 2.0)), True
+        limit = self.cfg.follow_release if self.following else self.cfg.follow_margin
+        self.following = leader.gap < limit * d_min
+        return (min(desired, leader.speed), False) if self.following else (desired, False)
 
-    def _junction_blocked(self, scene: Scene) -> float | None:
-        """Distance to the stop line where the ego must wait, or None when it may go."""
+    def _junction(self, scene: Scene) -> tuple[float | None, float | None]:
+        """(distance to the stop line where the ego must wait or None, speed cap or None).
+
+        Far from a stop line with priority traffic the ego approaches at ``approach_speed``; within
+        ``decision_zone`` of it, it judges every conflict: a merge needs the RSS gap to the car that
+        will be behind it once merged, a crossing needs the car to arrive ``crossing_margin`` after
+        the ego has cleared the point."""
         route, rp, tr = scene.route, scene.route_pos, scene.traffic
-        v_ego = max(scene.state.speed, 1.0)
+        cap = None
         for k, c in enumerate(tr.conflicts):
-            if c.yield_lane not in route.lane_ids[rp.index:rp.index + 6]:
+            if c.yield_lane not in route.lane_ids[rp.index:rp.index + 6] or c.stop_lane not in route.lane_ids:
                 continue
-            stop_idx = route.lane_ids.index(c.stop_lane) if c.stop_lane in route.lane_ids else None
             yield_idx = route.lane_ids.index(c.yield_lane)
-            to_stop = (route.starts[stop_idx] - rp.s) if stop_idx is not None else -1.0
+            to_stop = route.starts[route.lane_ids.index(c.stop_lane)] - rp.s
             to_point = route.starts[yield_idx] + c.yield_s - rp.s
-            if to_point < -(scene.ego.model.length + 2.0) or to_stop > self.cfg.junction_lookahead:
-                continue
-            braking = v_ego ** 2 / (2 * self.cfg.rss.brake_min)
-            if to_stop < braking - 1.0 and to_stop < 0.0 or to_stop < -0.5:
-                continue  # committed: past the stop line
+            if to_stop > self.cfg.junction_lookahead or to_stop < -0.5:
+                continue  # too far to care, or past the stop line: committed
             slots, dists = tr.approach_distances(k)
-            # time the ego needs to reach and clear the point from here (starting slowly if stopped)
+            if len(slots) == 0:
+                continue
+            if to_stop > self.cfg.decision_zone:
+                cap = self.cfg.approach_speed
+                continue
             v_avg = max(0.5 * (scene.state.speed + self.cfg.cruise_speed), 2.0)
             t_clear = (max(to_point, 0.0) + scene.ego.model.length + 2.0) / v_avg
             merge = math.isclose(c.yield_s, route.lanes[yield_idx].length)
@@ -115,15 +131,15 @@ class RuleBasedAgent:
                 v_z = float(tr.v[i])
                 if dist < 0.0:
                     if merge and -dist < rss.longitudinal_same_direction(self.cfg.cruise_speed, v_z, self.cfg.rss):
-                        return max(to_stop, 0.0)  # just merged ahead of us: keep the RSS gap
+                        return max(to_stop, 0.0), cap  # just merged ahead of us: let it get away first
                     continue
                 if merge:
                     need = v_z * t_clear + rss.longitudinal_same_direction(v_z, self.cfg.cruise_speed, self.cfg.rss)
                 else:
                     need = v_z * (t_clear + self.cfg.crossing_margin)
                 if dist < need:
-                    return max(to_stop, 0.0)
-        return None
+                    return max(to_stop, 0.0), cap
+        return None, cap
 
     def act(self, obs, masks: DecisionMasks, scene: Scene) -> AgentOutput:
         cfg, space = self.cfg, self.space
@@ -164,13 +180,15 @@ class RuleBasedAgent:
             target_off = section[idx - 1][1] if lateral == LEFT else section[idx + 1][1]
             width = (section[idx - 1] if lateral == LEFT else section[idx + 1])[0].width
             leader, _ = self._lane_neighbours(scene, target_off, width)
-        speed = self._follow_speed(st.speed, leader, desired)
+        stop_at, cap = self._junction(scene)
+        if cap is not None:
+            desired = min(desired, cap)
+        speed, round_down = self._follow_speed(st.speed, leader, desired)
         goal = 20.0
-        stop_at = self._junction_blocked(scene)
         if stop_at is not None:
-            speed = 0.0
+            speed, round_down = 0.0, True
             goal = max(stop_at, 1.0)
         if speed == 0.0 and leader is not None and stop_at is None:
             goal = max(leader.gap - 3.0, 1.0)
         return AgentOutput((lateral, _nearest_basket(space.goal_distances, goal, below=True),
-                            _nearest_basket(space.target_speeds, speed * 3.6, below=True)))
+                            _nearest_basket(space.target_speeds, speed * 3.6, below=round_down)))

@@ -1,0 +1,199 @@
+"""The evaluation harness: run an agent on scenarios for many seeded episodes, in parallel worker
+processes, and summarise the paper's way (collision rate, success rate, time taken, mean
+|acceleration|, mean |jerk|).
+
+An agent is named in ``AGENTS``: decision agents drive through GENERATE-TRAJ (decision -> plan ->
+control); control-level drivers (the scripted autopilot, later the experts) drive directly.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections.abc import Callable, Iterable
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import dataclass
+from multiprocessing import get_context
+from pathlib import Path
+
+import numpy as np
+
+from common.scenarios import ScenarioConfig
+from common.sim.outcome import EpisodeMetrics
+from common.sim.scene import Scene
+
+EpisodeRunner = Callable[[Scene, int], tuple[EpisodeMetrics, np.ndarray]]
+
+
+def _rule_based() -> EpisodeRunner:
+    from common.stack.modular import ModularDriver
+    from common.stack.rollout import generate_traj
+    from common.stack.rule_based import RuleBasedAgent
+
+    agent, driver = RuleBasedAgent(), ModularDriver()
+
+    def run(scene: Scene, seed: int):
+        r = generate_traj(scene, agent, seed, driver=driver)
+        return r.metrics, r.path
+
+    return run
+
+
+def _autopilot() -> EpisodeRunner:
+    from common.sim.autopilot import Autopilot
+    from common.sim.episode import drive_episode
+
+    driver = Autopilot()
+    return lambda scene, seed: drive_episode(scene, driver.act, seed)
+
+
+AGENTS: dict[str, Callable[[], EpisodeRunner]] = {"rule-based": _rule_based, "autopilot": _autopilot}
+
+
+def make_runner(agent: str) -> EpisodeRunner:
+    try:
+        return AGENTS[agent]()
+    except KeyError:
+        raise KeyError(f"unknown agent {agent!r}; valid: {', '.join(AGENTS)}") from None
+
+
+@dataclass(frozen=True)
+class Job:
+    agent: str
+    scenario: ScenarioConfig
+    seeds: tuple[int, ...]
+
+
+def run_job(job: Job) -> list[tuple[dict, list]]:
+    """One worker's share: episodes of one scenario (one Scene reused), as (row, path) pairs."""
+    runner = make_runner(job.agent)
+    scene = Scene(job.scenario, visuals=False)
+    out = []
+    try:
+        for seed in job.seeds:
+            metrics, path = runner(scene, seed)
+            row = metrics.as_dict()
+            row["agent"] = job.agent
+            out.append((row, path[:: max(1, len(path) // 400)].tolist()))
+    finally:
+        scene.close()
+    return out
+
+
+def plan_jobs(agent: str, scenarios: Iterable[ScenarioConfig], episodes: int, seed: int,
+              chunk: int = 10) -> list[Job]:
+    """Episode i of every scenario uses seed + i, so scenarios are comparable seed by seed."""
+    jobs = []
+    for cfg in scenarios:
+        seeds = [seed + i for i in range(episodes)]
+        for k in range(0, len(seeds), chunk):
+            jobs.append(Job(agent, cfg, tuple(seeds[k:k + chunk])))
+    return jobs
+
+
+def evaluate(jobs: list[Job], workers: int, progress=None) -> list[tuple[dict, list]]:
+    """Run the jobs (in ``workers`` processes when > 1); results in job order."""
+    if workers <= 1:
+        results = []
+        for job in jobs:
+            part = run_job(job)
+            results.append(part)
+            if progress is not None:
+                progress.update(len(part))
+        return [r for part in results for r in part]
+    slots: list[list | None] = [None] * len(jobs)
+    with ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn")) as pool:
+        futures = {pool.submit(run_job, job): i for i, job in enumerate(jobs)}
+        for fut in as_completed(futures):
+            slots[futures[fut]] = fut.result()
+            if progress is not None:
+                progress.update(len(slots[futures[fut]]))
+    return [r for part in slots for r in part]
+
+
+@dataclass(frozen=True)
+class Summary:
+    scenario: str
+    episodes: int
+    success_rate: float
+    collision_rate: float
+    time_mean: float
+    time_std: float
+    accel_mean: float
+    accel_std: float
+    jerk_mean: float
+    jerk_std: float
+    reasons: dict[str, int]
+
+
+def summarise(rows: list[dict]) -> list[Summary]:
+    """Per scenario; time taken over successful episodes (NaN when none succeeded), comfort over all."""
+    out = []
+    for name in dict.fromkeys(r["scenario"] for r in rows):
+        rs = [r for r in rows if r["scenario"] == name]
+        ok = [r["time_taken"] for r in rs if r["success"]]
+        acc = [r["mean_abs_accel"] for r in rs]
+        jerk = [r["mean_abs_jerk"] for r in rs]
+        reasons: dict[str, int] = {}
+        for r in rs:
+            reasons[r["reason"]] = reasons.get(r["reason"], 0) + 1
+        out.append(Summary(name, len(rs), 100.0 * len(ok) / len(rs), 100.0 * sum(r["collision"] for r in rs) / len(rs),
+                           float(np.mean(ok)) if ok else math.nan, float(np.std(ok)) if ok else math.nan,
+                           float(np.mean(acc)), float(np.std(acc)), float(np.mean(jerk)), float(np.std(jerk)),
+                           reasons))
+    return out
+
+
+def summary_markdown(agent: str, summaries: list[Summary]) -> str:
+    lines = [f"### {agent}", "",
+             "| scenario | episodes | collision % | success % | time taken (s) | accel (m/s²) | jerk (m/s³) | outcomes |",
+             "|---|---:|---:|---:|---:|---:|---:|---|"]
+    for s in summaries:
+        outcomes = ", ".join(f"{k} {v}" for k, v in sorted(s.reasons.items(), key=lambda kv: -kv[1]))
+        time = "–" if math.isnan(s.time_mean) else f"{s.time_mean:.2f} ± {s.time_std:.2f}"
+        lines.append(f"| {s.scenario} | {s.episodes} | {s.collision_rate:.1f} | {s.success_rate:.1f} | {time} | "
+                     f"{s.accel_mean:.2f} ± {s.accel_std:.2f} | {s.jerk_mean:.2f} ± {s.jerk_std:.2f} | {outcomes} |")
+    return "\n".join(lines) + "\n"
+
+
+def plot_summary(agent: str, summaries: list[Summary], out: Path) -> Path:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    names = [s.scenario for s in summaries]
+    fig, axes = plt.subplots(1, 4, figsize=(16, max(3.0, 0.45 * len(names) + 1.5)), sharey=True)
+    y = np.arange(len(names))
+    panels = [("collision / success (%)", None), ("time taken (s)", ("time_mean", "time_std")),
+              ("mean |accel| (m/s²)", ("accel_mean", "accel_std")), ("mean |jerk| (m/s³)", ("jerk_mean", "jerk_std"))]
+    for ax, (title, fields) in zip(axes, panels):
+        if fields is None:
+            ax.barh(y - 0.2, [s.collision_rate for s in summaries], 0.4, color="#d62728", label="collision")
+            ax.barh(y + 0.2, [s.success_rate for s in summaries], 0.4, color="#2ca02c", label="success")
+            ax.set_xlim(0, 100)
+            ax.legend(fontsize=8)
+        else:
+            vals = [getattr(s, fields[0]) for s in summaries]
+            errs = [getattr(s, fields[1]) for s in summaries]
+            ax.barh(y, np.nan_to_num(vals), xerr=np.nan_to_num(errs), color="#1f77b4")
+        ax.set_title(title, fontsize=10)
+        ax.grid(axis="x", alpha=0.3)
+    axes[0].set_yticks(y, names, fontsize=8)
+    axes[0].invert_yaxis()
+    fig.suptitle(f"{agent}: {summaries[0].episodes if summaries else 0} episodes per scenario")
+    fig.tight_layout()
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=100)
+    plt.close(fig)
+    return out
+
+
+def write_rows(rows: list[dict], path: Path) -> Path:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    with tmp.open("w") as f:
+        for r in rows:
+            f.write(json.dumps(r) + "\n")
+    tmp.replace(path)
+    return path

@@ -13,7 +13,7 @@ $(VENV)/.installed: pyproject.toml
 	$(BIN)/pip install --quiet -e '.[test]'
 	@touch $@
 
-run: $(VENV)/.installed  ## every scenario driven by the scripted autopilot: GIFs + metrics in outputs/sim
+run: $(VENV)/.installed  ## every scenario driven by the rule-based modular stack: GIFs, path plots, metrics in outputs/sim
 	$(BIN)/moddec sim --scenario all --fps 5 --out outputs/sim
 
 test: $(VENV)/.installed

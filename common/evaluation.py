@@ -22,7 +22,8 @@ from common.scenarios import ScenarioConfig
 from common.sim.outcome import EpisodeMetrics
 from common.sim.scene import Scene
 
-EpisodeRunner = Callable[[Scene, int], tuple[EpisodeMetrics, np.ndarray]]
+EpisodeRunner = Callable[..., tuple[EpisodeMetrics, np.ndarray]]
+"""run(scene, seed, on_tick=None, progress=None) -> (episode record, ego path)."""
 
 
 def _rule_based() -> EpisodeRunner:
@@ -32,8 +33,8 @@ def _rule_based() -> EpisodeRunner:
 
     agent, driver = RuleBasedAgent(), ModularDriver()
 
-    def run(scene: Scene, seed: int):
-        r = generate_traj(scene, agent, seed, driver=driver)
+    def run(scene: Scene, seed: int, on_tick=None, progress=None):
+        r = generate_traj(scene, agent, seed, driver=driver, on_tick=on_tick, progress=progress)
         return r.metrics, r.path
 
     return run
@@ -44,7 +45,11 @@ def _autopilot() -> EpisodeRunner:
     from common.sim.episode import drive_episode
 
     driver = Autopilot()
-    return lambda scene, seed: drive_episode(scene, driver.act, seed)
+
+    def run(scene: Scene, seed: int, on_tick=None, progress=None):
+        return drive_episode(scene, driver.act, seed, on_tick=on_tick, progress=progress)
+
+    return run
 
 
 AGENTS: dict[str, Callable[[], EpisodeRunner]] = {"rule-based": _rule_based, "autopilot": _autopilot}

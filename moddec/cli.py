@@ -71,13 +71,14 @@ def scenarios(as_json: bool) -> None:
 @click.option("--camera", type=click.Choice(["chase", "birdseye"]), default="birdseye", show_default=True)
 @click.option("--fps", type=int, default=10, show_default=True, help="Video frames per simulated second.")
 @click.option("--time-limit", type=float, default=None, help="Override the scenarios' time limits (s).")
+@click.option("--agent", "-a", default="rule-based", show_default=True,
+              help="rule-based (the modular stack with RSS decisions) or autopilot (a scripted lane follower).")
 @click.option("--gui", is_flag=True, help="Show the PyBullet GUI (needs a display).")
-def sim(name, speed, seed, episodes, out, video, camera, fps, time_limit, gui) -> None:
-    """Drive scenarios with the simple scripted autopilot; write videos, path plots and metrics."""
+def sim(name, speed, seed, episodes, out, video, camera, fps, time_limit, agent, gui) -> None:
+    """Drive scenarios with an agent; write videos, path plots and per-episode metrics."""
     from tqdm import tqdm
 
-    from common.sim.autopilot import Autopilot
-    from common.sim.episode import drive_episode
+    from common.evaluation import AGENTS, make_runner
     from common.sim.plots import plot_paths
     from common.sim.render import VideoWriter, annotate, birdseye_frame, chase_frame
     from common.sim.scene import Scene
@@ -91,9 +92,11 @@ def sim(name, speed, seed, episodes, out, video, camera, fps, time_limit, gui) -
     configs = _scenario_list(name, speed)
     if time_limit is not None:
         configs = [c.model_copy(update={"time_limit": time_limit}) for c in configs]
+    if agent not in AGENTS:
+        raise ModdecError(f"unknown agent {agent!r}; valid: {', '.join(AGENTS)}")
     out.mkdir(parents=True, exist_ok=True)
     rows = []
-    driver = Autopilot()
+    runner = make_runner(agent)
     for cfg in configs:
         try:
             scene = Scene(cfg, gui=gui)
@@ -116,7 +119,7 @@ def sim(name, speed, seed, episodes, out, video, camera, fps, time_limit, gui) -
             with tqdm(total=round(cfg.time_limit / scene.sim.tick), desc=f"{cfg.label} ep{ep}", unit="tick",
                       leave=False, disable=None) as bar:
                 try:
-                    metrics, path = drive_episode(scene, driver.act, seed + ep, on_tick=record, progress=bar)
+                    metrics, path = runner(scene, seed + ep, on_tick=record, progress=bar)
                 except BaseException:
                     if writer is not None:
                         writer.abort()
@@ -130,7 +133,7 @@ def sim(name, speed, seed, episodes, out, video, camera, fps, time_limit, gui) -
                        f"completion={m['route_completion']:.2f} |a|={m['mean_abs_accel']:.2f} "
                        f"|jerk|={m['mean_abs_jerk']:.2f} vehicle={m['vehicle']}")
         plot_paths(scene.network, paths, [f"seed {seed + i}: {r['reason']}" for i, r in enumerate(rows[-episodes:])],
-                   out / f"{stem}_paths.png", title=f"{cfg.title} — autopilot")
+                   out / f"{stem}_paths.png", title=f"{cfg.title} — {agent}")
         scene.close()
     path = out / "metrics.jsonl"
     with path.open("w") as f:
@@ -211,6 +214,32 @@ def bench_sim(ticks: int, zombies: str, name: str) -> None:
         for r in results:
             click.echo(f"{'zombies=' + str(r.zombies):28} {r.zombies:7d} {r.ticks_per_s:9.0f} {r.ms_per_tick:8.3f}"
                        f" {r.episodes:8d}  x{r.ms_per_tick / base.ms_per_tick:.2f} vs {base.zombies}")
+
+
+@bench.command("plan")
+@click.option("--calls", type=int, default=2000, show_default=True, help="Warm-started planning calls.")
+def bench_plan(calls: int) -> None:
+    """Planning time (Bezier path + OSQP speed QP): median and p95, warm and cold."""
+    from common.planning.bench import bench_planner, format_bench
+    from common.sim.bench import pin_to_one_core
+
+    click.echo(f"pinned to core {pin_to_one_core()}")
+    click.echo(format_bench(bench_planner(calls)))
+
+
+@bench.command("loop")
+@click.option("--ticks", type=int, default=2000, show_default=True, help="At least this many ticks per scenario.")
+@click.option("--scenario", "-s", "name", default="all", show_default=True)
+def bench_loop_cmd(ticks: int, name: str) -> None:
+    """Full-loop ticks/s with the rule-based agent: observe, decide, plan, control, step."""
+    from common.sim.bench import pin_to_one_core
+    from common.stack.rollout import bench_loop
+
+    click.echo(f"pinned to core {pin_to_one_core()}; whole episodes, resets included")
+    click.echo(f"{'scenario':28} {'ticks/s':>9} {'episodes':>8}")
+    for cfg in _scenario_list(name, None):
+        rate, episodes = bench_loop(cfg, ticks)
+        click.echo(f"{cfg.label:28} {rate:9.0f} {episodes:8d}")
 
 
 if __name__ == "__main__":

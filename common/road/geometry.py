@@ -129,7 +129,7 @@ class ArcGeometry(Geometry):
 
     def position(self, s, d=0.0):
         s = np.asarray(s, dtype=float)
-        phi = self._angle(np.clip(s, 0.0, self.length))
+        phi = self._angle(np.minimum(np.maximum(s, 0.0), self.length))
         r = self.radius - self.sign * np.asarray(d, dtype=float)
         x = self.center[0] + r * np.cos(phi)
         y = self.center[1] + r * np.sin(phi)
@@ -141,7 +141,7 @@ class ArcGeometry(Geometry):
         return out
 
     def heading(self, s):
-        return wrap_angle(self._angle(np.clip(s, 0.0, self.length)) + self.sign * math.pi / 2)
+        return wrap_angle(self._angle(np.minimum(np.maximum(s, 0.0), self.length)) + self.sign * math.pi / 2)
 
     def curvature(self, s):
         return np.full(np.shape(s), self.sign / self.radius)

@@ -36,13 +36,14 @@ class Route:
         self.starts = np.concatenate([[0.0], np.cumsum([lane.length for lane in self.lanes])])
         self.length = float(self.starts[-1])
         self._legal = [self._legal_offsets(lane) for lane in self.lanes]
+        self._legal_array = np.array(self._legal)
 
     def __len__(self) -> int:
         return len(self.lanes)
 
     # ---- route coordinates ------------------------------------------------------------------
     def index_at(self, s) -> np.ndarray:
-        return np.clip(np.searchsorted(self.starts, s, side="right") - 1, 0, len(self.lanes) - 1)
+        return np.minimum(np.maximum(np.searchsorted(self.starts, s, side="right") - 1, 0), len(self.lanes) - 1)
 
     def position(self, s, d=0.0) -> np.ndarray:
         """World points at route coordinates (vectorised; s beyond the ends extrapolates)."""
@@ -137,12 +138,16 @@ class Route:
     def legal_offsets(self, index: int) -> tuple[float, float]:
         return self._legal[index]
 
+    def legal_offsets_at(self, s) -> np.ndarray:
+        """(n, 2): the legal region's (left, right) border offsets at route stations s."""
+        return self._legal_array[self.index_at(np.atleast_1d(np.asarray(s, dtype=float)))]
+
     def legal_edges(self, s) -> tuple[np.ndarray, np.ndarray]:
         """World points of the legal region's left and right borders at route stations s."""
         s = np.atleast_1d(np.asarray(s, dtype=float))
-        idx = self.index_at(s)
-        offs = np.array(self._legal)[idx]
-        return self.position(s, offs[:, 0]), self.position(s, offs[:, 1])
+        offs = self.legal_offsets_at(s)
+        pts = self.position(np.concatenate([s, s]), np.concatenate([offs[:, 0], offs[:, 1]]))
+        return pts[: len(s)], pts[len(s):]
 
     def in_legal_region(self, pos: RoutePosition) -> bool:
         left, right = self._legal[pos.index]

@@ -120,12 +120,12 @@ class LocalMapObserver:
         stations = rp.s + SLOT_DISTANCES
         lane, offset = route.lane_at(rp)
         width = lane.width
-        ego_left = route.position(stations, offset + width / 2)
-        ego_right = route.position(stations, offset - width / 2)
-        legal_left, legal_right = route.legal_edges(stations)
+        legal = route.legal_offsets_at(stations)
+        offsets = np.concatenate([np.full(N_SLOTS, offset + width / 2), np.full(N_SLOTS, offset - width / 2),
+                                  legal[:, 0], legal[:, 1]])  # in LANE_LINES order, one call for all four
+        pts = route.position(np.tile(stations, len(LANE_LINES)), offsets)
         lanes = np.zeros((len(LANE_LINES), N_SLOTS, 3))
-        for k, pts in enumerate((ego_left, ego_right, legal_left, legal_right)):
-            lanes[k, :, :2] = to_ego(pts)
+        lanes[:, :, :2] = to_ego(pts).reshape(len(LANE_LINES), N_SLOTS, 2)
         out[LAYOUT.slice("lanes")] = lanes.ravel()
 
         out[LAYOUT.slice("vehicles")] = self._vehicles(scene, to_ego, c, s).ravel()

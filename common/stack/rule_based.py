@@ -55,12 +55,20 @@ class RuleBasedAgent:
     def __init__(self, space: DecisionSpace | None = None, cfg: RuleConfig | None = None) -> None:
         self.space = space or DecisionSpace()
         self.cfg = cfg or RuleConfig()
-        self.overtaking = False
+        self.stage = "follow"   # overtake stage: follow -> left -> pass -> right -> follow
         self.following = False
 
     def reset(self, scene: Scene) -> None:
-        self.overtaking = False
+        self.stage = "follow"
         self.following = False
+
+    def _side_is_safe(self, scene: Scene, side, v_ego: float) -> bool:
+        """RSS distances hold to the cars ahead and behind in the lane ``side`` = (lane, offset)."""
+        lane, offset = side
+        front, rear = self._lane_neighbours(scene, offset, lane.width)
+        p = self.cfg.rss
+        return ((front is None or front.gap > rss.longitudinal_same_direction(v_ego, max(front.speed, 0.0), p))
+                and (rear is None or -rear.gap > rss.longitudinal_same_direction(max(rear.speed, 0.0), v_ego, p)))
 
     # ---- perception from the scene ------------------------------------------------------------
     def _lane_neighbours(self, scene: Scene, offset: float, width: float) -> tuple[Neighbour | None, Neighbour | None]:
@@ -150,31 +158,35 @@ class RuleBasedAgent:
         leader, _ = self._lane_neighbours(scene, offset, lane.width)
         lateral = KEEP
 
-        # overtake: stage 1 follow; stage 2 change left when RSS allows; stage 3 return right
+        # overtake in the paper's three stages: follow; change left when the RSS distances to the
+        # cars in the left lane allow; pass, and return right once the gap behind in the home lane is safe
         section = route.section_offsets(rp.index)
         idx = next(k for k, (ln, _) in enumerate(section) if ln is lane)
         home = next(k for k, (ln, _) in enumerate(section) if ln is route.lanes[rp.index])
-        if idx > home or (not self.overtaking and leader is not None and leader.gap < cfg.overtake_trigger_gap
-                          and leader.speed < desired - cfg.overtake_speed_deficit and masks.lateral[LEFT]):
-            left_lane, left_off = section[idx - 1] if idx > 0 else (None, None)
-            if left_lane is not None and masks.lateral[LEFT]:
-                front, rear = self._lane_neighbours(scene, left_off, left_lane.width)
-                ok_front = front is None or front.gap > rss.longitudinal_same_direction(st.speed, front.speed, cfg.rss)
-                ok_rear = rear is None or -rear.gap > rss.longitudinal_same_direction(rear.speed, st.speed, cfg.rss)
-                if ok_front and ok_rear:
-                    lateral = LEFT
-                    self.overtaking = True
-        elif self.overtaking and idx < home and masks.lateral[RIGHT]:
-            right_lane, right_off = section[idx + 1]
-            front, rear = self._lane_neighbours(scene, right_off, right_lane.width)
-            ok_front = front is None or front.gap > rss.longitudinal_same_direction(st.speed, front.speed, cfg.rss)
-            ok_rear = rear is None or -rear.gap > rss.longitudinal_same_direction(rear.speed, st.speed, cfg.rss)
-            if ok_front and ok_rear:
-                lateral = RIGHT
-        if self.overtaking and idx < home:
+        if self.stage == "follow" and idx == home and leader is not None and masks.lateral[LEFT] \
+                and leader.gap < cfg.overtake_trigger_gap and leader.speed < desired - cfg.overtake_speed_deficit \
+                and self._side_is_safe(scene, section[idx - 1], st.speed):
+            self.stage = "left"
+        if self.stage == "left":
+            if idx < home:
+                self.stage = "pass"
+            elif masks.lateral[LEFT]:
+                lateral = LEFT
+            else:
+                self.stage = "follow"  # the lane change became illegal: give it up
+        if self.stage == "pass":
             desired = min(max(desired, cfg.overtake_speed), limit)
-        if self.overtaking and idx == home and lateral == KEEP:
-            self.overtaking = False
+            if idx >= home:
+                self.stage = "follow"
+            elif masks.lateral[RIGHT] and self._side_is_safe(scene, section[idx + 1], st.speed):
+                self.stage = "right"
+        if self.stage == "right":
+            if idx >= home:
+                self.stage = "follow"
+            elif masks.lateral[RIGHT]:
+                lateral = RIGHT
+            else:
+                self.stage = "pass"
 
         if lateral != KEEP:
             target_off = section[idx - 1][1] if lateral == LEFT else section[idx + 1][1]

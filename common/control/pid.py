@@ -32,8 +32,10 @@ class PIDGains:
 
 @dataclass(frozen=True)
 class ControllerConfig:
-    lateral: PIDGains = PIDGains(kp=0.9, ki=0.05, kd=0.02, integral_limit=0.3)
-    """On the lateral error (rad) -> front wheel angle (rad), added to the curvature feed-forward."""
+    lateral: PIDGains = PIDGains(kp=0.9, ki=0.05, kd=0.0, integral_limit=0.3)
+    """On the lateral error (rad) -> front wheel angle (rad), added to the curvature feed-forward.
+    No derivative term: the error already leads by the yaw-rate preview, and a derivative on top of
+    it made the steering alternate sign every tick (a period-2 limit cycle, about +-0.035 at 30 km/h)."""
     cross_track_gain: float = 2.0   # Stanley-style weight of the cross-track error, 1/s
     cross_track_softening: float = 1.0  # m/s added to the speed in the cross-track term
     preview_time: float = 0.2       # s of travel to the preview point (covers the steering lag)

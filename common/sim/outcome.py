@@ -84,7 +84,8 @@ class EpisodeMetrics:
     ticks: int = 0
 
     def as_dict(self) -> dict:
-        return asdict(self)
+        """JSON-safe: an unbounded gap or time-to-collision (no car ever ahead) becomes None."""
+        return {k: (None if isinstance(v, float) and not math.isfinite(v) else v) for k, v in asdict(self).items()}
 
 
 @dataclass

@@ -89,8 +89,11 @@ def compute_masks(space: DecisionSpace, scene) -> DecisionMasks:
 def check_decision(space: DecisionSpace, decision, masks: DecisionMasks) -> Decision:
     """A valid, allowed decision, or a ValueError that says which head is wrong and why."""
     try:
-        d = decision if isinstance(decision, Decision) else Decision(*[int(x) for x in decision])
-    except (TypeError, ValueError):
+        values = decision.as_tuple() if isinstance(decision, Decision) else tuple(decision)
+        if len(values) != 3 or any(float(x) != int(x) for x in values):
+            raise ValueError
+        d = Decision(*[int(x) for x in values])
+    except (TypeError, ValueError, OverflowError):
         raise ValueError(f"a decision is three integers (lateral, distance, speed), got {decision!r}") from None
     for head, value, size, mask in zip(("lateral", "distance", "speed"), d.as_tuple(), space.sizes, masks.heads()):
         if not 0 <= value < size:

@@ -18,7 +18,7 @@ from common.sim.outcome import EpisodeMetrics
 from common.sim.scene import Scene
 from common.stack.decision import Decision, DecisionMasks, check_decision, compute_masks
 from common.stack.modular import ModularDriver, Target
-from common.stack.observation import LocalMapObserver
+from common.stack.observation import LocalMapObserver, validate_observation
 
 
 @dataclass(frozen=True)
@@ -76,7 +76,7 @@ def generate_traj(scene: Scene, agent: DecisionAgent, seed: int, driver: Modular
         on_tick(scene)
     tick = 0
     while True:
-        obs = observer.observe(scene)
+        obs = validate_observation(observer.observe(scene))
         masks = compute_masks(driver.space, scene)
         decide = held is None or tick % hold == 0
         if not decide:
@@ -87,11 +87,13 @@ def generate_traj(scene: Scene, agent: DecisionAgent, seed: int, driver: Modular
         if decide:
             out = agent.act(obs, masks, scene)
             d = check_decision(driver.space, out.decision, masks)
+            if np.shape(out.log_prob) != (3,):
+                raise ValueError(f"log_prob must be three numbers (one per head), got {out.log_prob!r}")
             held = (d, driver.target(d, scene), out)
         d, target, out = held
         control = driver.preview(target, scene)
         fallbacks += int(driver.last_plan.used_fallback)
-        u = driver.commit(control)
+        u = driver.commit(control, scene.sim.tick)
         rec["obs"].append(obs)
         rec["decision"].append(d.as_tuple())
         rec["log_prob"].append(out.log_prob)

@@ -56,11 +56,28 @@ class RuleBasedAgent:
         self.space = space or DecisionSpace()
         self.cfg = cfg or RuleConfig()
         self.stage = "follow"   # overtake stage: follow -> left -> pass -> right -> follow
+        self.overtaken: int | None = None
         self.following = False
 
     def reset(self, scene: Scene) -> None:
         self.stage = "follow"
+        self.overtaken = None
         self.following = False
+
+    def _side_is_faster(self, scene: Scene, side, leader: Neighbour) -> bool:
+        """Overtaking only pays if the lane beside is not held up by a car as slow as the leader."""
+        lane, offset = side
+        front, _ = self._lane_neighbours(scene, offset, lane.width)
+        return front is None or front.speed > leader.speed + self.cfg.overtake_speed_deficit \
+            or front.gap > self.cfg.overtake_trigger_gap + leader.gap
+
+    def _passed(self, scene: Scene, side) -> bool:
+        """The overtaken car is behind the ego in the lane to return to (or has left the road)."""
+        if self.overtaken is None or not scene.traffic.active[self.overtaken]:
+            return True
+        lane, offset = side
+        front, _ = self._lane_neighbours(scene, offset, lane.width)
+        return front is None or front.slot != self.overtaken
 
     def _side_is_safe(self, scene: Scene, side, v_ego: float) -> bool:
         """RSS distances hold to the cars ahead and behind in the lane ``side`` = (lane, offset)."""
@@ -165,8 +182,10 @@ class RuleBasedAgent:
         home = next(k for k, (ln, _) in enumerate(section) if ln is route.lanes[rp.index])
         if self.stage == "follow" and idx == home and leader is not None and masks.lateral[LEFT] \
                 and leader.gap < cfg.overtake_trigger_gap and leader.speed < desired - cfg.overtake_speed_deficit \
-                and self._side_is_safe(scene, section[idx - 1], st.speed):
+                and self._side_is_safe(scene, section[idx - 1], st.speed) \
+                and self._side_is_faster(scene, section[idx - 1], leader):
             self.stage = "left"
+            self.overtaken = leader.slot
         if self.stage == "left":
             if idx < home:
                 self.stage = "pass"
@@ -178,7 +197,8 @@ class RuleBasedAgent:
             desired = min(max(desired, cfg.overtake_speed), limit)
             if idx >= home:
                 self.stage = "follow"
-            elif masks.lateral[RIGHT] and self._side_is_safe(scene, section[idx + 1], st.speed):
+            elif masks.lateral[RIGHT] and self._passed(scene, section[idx + 1]) \
+                    and self._side_is_safe(scene, section[idx + 1], st.speed):
                 self.stage = "right"
         if self.stage == "right":
             if idx >= home:

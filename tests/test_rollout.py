@@ -1,0 +1,260 @@
+"""GENERATE-TRAJ: masks are enforced, held decisions, what a Rollout records, determinism, bad input."""
+
+import math
+
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from common.scenarios import get_scenario
+from common.sim.scene import Scene
+from common.stack.decision import KEEP, DecisionMasks, DecisionSpace, check_decision, compute_masks
+from common.stack.modular import ModularDriver
+from common.stack.observation import LAYOUT, LocalMapObserver, validate_observation
+from common.stack.rollout import AgentOutput, generate_traj
+from common.stack.rule_based import RuleBasedAgent
+
+SPACE = DecisionSpace()
+SCENARIOS = ("overtake", "two_lane_following", "crossroad_merge@21", "roundabout_merge@25", "empty_town")
+
+
+class RandomAgent:
+    """Uniform over the *allowed* choices of each head; remembers what it proposed."""
+
+    def __init__(self, salt: int = 0) -> None:
+        self.salt = salt
+
+    def reset(self, scene) -> None:
+        self.rng = np.random.default_rng([scene.seed, self.salt])
+        self.proposed: list[AgentOutput] = []
+
+    def act(self, obs, masks, scene) -> AgentOutput:
+        picks, logp = [], []
+        for m in masks.heads():
+            allowed = np.flatnonzero(m)
+            picks.append(int(self.rng.choice(allowed)))
+            logp.append(-math.log(len(allowed)))
+        out = AgentOutput(tuple(picks), tuple(logp))
+        self.proposed.append(out)
+        return out
+
+
+class MaskBreaker(RandomAgent):
+    """Legal until ``at`` ticks have passed, then proposes a masked choice as soon as one exists."""
+
+    def __init__(self, at: int) -> None:
+        super().__init__(1)
+        self.at = at
+
+    def reset(self, scene) -> None:
+        super().reset(scene)
+        self.ticks = 0
+
+    def act(self, obs, masks, scene) -> AgentOutput:
+        self.ticks += 1
+        out = super().act(obs, masks, scene)
+        if self.ticks <= self.at:
+            return out
+        for h, m in enumerate(masks.heads()):
+            banned = np.flatnonzero(~m)
+            if len(banned):
+                d = list(out.decision)
+                d[h] = int(banned[0])
+                self.broke_at = scene.time
+                return AgentOutput(tuple(d))
+        return out
+
+
+class Scripted:
+    def __init__(self, fn) -> None:
+        self.fn = fn
+
+    def reset(self, scene) -> None:
+        pass
+
+    def act(self, obs, masks, scene):
+        return self.fn(masks)
+
+
+@pytest.fixture(scope="module")
+def scenes():
+    made: dict[str, Scene] = {}
+
+    def get(name: str, time_limit: float = 6.0) -> Scene:
+        key = f"{name}/{time_limit}"
+        if key not in made:
+            made[key] = Scene(get_scenario(name).model_copy(update={"time_limit": time_limit}), visuals=False)
+        return made[key]
+
+    yield get
+    for s in made.values():
+        s.close()
+
+
+def _check_masks_and_holds(r, agent: RandomAgent, hold: int) -> None:
+    T = len(r)
+    for t in range(T):  # every executed decision is allowed under the masks of its own tick
+        check_decision(SPACE, r.decision[t], _masks(r, t))
+    decided = np.flatnonzero(r.decided)
+    assert len(decided) == len(agent.proposed)  # the agent was asked exactly at the decided ticks
+    for t, out in zip(decided, agent.proposed):
+        assert tuple(r.decision[t]) == out.decision
+        assert np.array_equal(r.log_prob[t], np.float32(out.log_prob))  # copied from the agent
+    for t in range(1, T):
+        if t % hold == 0:
+            assert r.decided[t]
+        elif r.decided[t]:  # off schedule only because the held decision became masked
+            with pytest.raises(ValueError, match="masked"):
+                check_decision(SPACE, r.decision[t - 1], _masks(r, t))
+        else:
+            assert np.array_equal(r.decision[t], r.decision[t - 1]) and np.array_equal(r.log_prob[t], r.log_prob[t - 1])
+    assert r.decided[0]
+
+
+def _masks(r, t):
+    return DecisionMasks(r.mask_lateral[t], r.mask_distance[t], r.mask_speed[t])
+
+
+@settings(max_examples=20, deadline=None, derandomize=True, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(name=st.sampled_from(SCENARIOS), seed=st.integers(0, 10_000), hold=st.sampled_from([1, 2, 3, 5]))
+def test_random_legal_agent_never_executes_a_masked_decision(scenes, name, seed, hold):
+    agent = RandomAgent()
+    r = generate_traj(scenes(name), agent, seed, hold=hold)
+    assert len(r) >= 1
+    _check_masks_and_holds(r, agent, hold)
+
+
+def test_masks_change_while_driving_and_a_masked_hold_is_replaced(scenes):
+    """Hold a left change for 50 ticks from the middle of three lanes: once in the fast lane the solid
+    centre line masks 'left', and the held decision is replaced at once, off the 50-tick schedule."""
+    agent = Scripted(lambda m: AgentOutput((0 if m.lateral[0] else KEEP, 1, 3)))
+    r = generate_traj(scenes("overtake", 8.0), agent, 0, hold=50)
+    left = r.mask_lateral[:, 0]
+    assert left[0] and not left.all()
+    t = int(np.argmin(left))  # first tick where 'left' is masked
+    assert t % 50 != 0 and r.decided[t] and r.decision[t - 1, 0] == 0 and r.decision[t, 0] == KEEP
+    assert r.decided.sum() == len(range(0, len(r), 50)) + 1
+
+
+@pytest.mark.parametrize("name,at", [("crossroad_merge@21", 0), ("two_lane_following", 25)])
+def test_a_masked_proposal_is_refused_before_the_car_moves(scenes, name, at):
+    scene = scenes(name)
+    agent = MaskBreaker(at)
+    with pytest.raises(ValueError, match="is masked"):
+        generate_traj(scene, agent, 3)
+    assert scene.time == pytest.approx(agent.broke_at)  # no step was taken with it
+
+
+@pytest.mark.parametrize("decision,message", [
+    ((1, 4, 0), "distance index 4 out of range"),
+    ((-1, 0, 0), "lateral index -1 out of range"),
+    ((1, 0, 5), "speed index 5 out of range"),
+    ((1, 0), "three integers"),
+    ((1, float("nan"), 0), "three integers"),
+    ("keep", "three integers"),
+])
+def test_bad_decisions_from_an_agent_are_clear_errors(scenes, decision, message):
+    with pytest.raises(ValueError, match=message):
+        generate_traj(scenes("overtake"), Scripted(lambda m: AgentOutput(decision)), 0)
+
+
+def test_bad_log_prob_and_bad_hold_are_refused(scenes):
+    with pytest.raises(ValueError, match="log_prob"):
+        generate_traj(scenes("overtake"), Scripted(lambda m: AgentOutput((1, 1, 3), (0.0, 0.0))), 0)
+    with pytest.raises(ValueError, match="hold"):
+        generate_traj(scenes("overtake"), RandomAgent(), 0, hold=0)
+
+
+class BadObserver(LocalMapObserver):
+    def __init__(self, kind: str) -> None:
+        super().__init__()
+        self.kind = kind
+
+    def observe(self, scene):
+        obs = super().observe(scene)
+        if self.kind == "short":
+            return obs[:-1]
+        obs[LAYOUT.index("ego.yaw_rate")] = np.nan
+        return obs
+
+
+def test_bad_observations_stop_the_episode_with_a_clear_error(scenes):
+    with pytest.raises(ValueError, match=r"shape \(270,\)"):
+        generate_traj(scenes("overtake"), RandomAgent(), 0, observer=BadObserver("short"))
+    with pytest.raises(ValueError, match="ego.yaw_rate"):
+        generate_traj(scenes("overtake"), RandomAgent(), 0, observer=BadObserver("nan"))
+
+
+def test_validate_observation_and_check_decision_directly(scenes):
+    scene = scenes("overtake")
+    scene.reset(0)
+    obs = LocalMapObserver().observe(scene)
+    assert validate_observation(obs) is obs
+    with pytest.raises(ValueError, match="shape"):
+        validate_observation(obs.reshape(1, -1))
+    bad = obs.copy()
+    bad[LAYOUT.index("route.goal_distance")] = np.inf
+    with pytest.raises(ValueError, match="route.goal_distance"):
+        validate_observation(bad)
+    masks = compute_masks(SPACE, scene)
+    with pytest.raises(ValueError, match="speed index 7 out of range"):
+        check_decision(SPACE, (1, 0, 7), masks)
+
+
+def test_a_fractional_decision_index_is_refused(scenes):
+    scene = scenes("overtake")
+    scene.reset(0)
+    with pytest.raises(ValueError):
+        check_decision(SPACE, (0.9, 1, 3), compute_masks(SPACE, scene))
+
+
+def test_rollout_records(scenes):
+    scene = scenes("crossroad_merge@25", 12.0)
+    agent = RandomAgent()
+    r = generate_traj(scene, agent, 5, hold=4)
+    T = len(r)
+    assert T == r.metrics.ticks
+    shapes = {"obs": (T, LAYOUT.size), "decision": (T, 3), "log_prob": (T, 3), "decided": (T,),
+              "mask_lateral": (T, 3), "mask_distance": (T, len(SPACE.goal_distances)),
+              "mask_speed": (T, len(SPACE.target_speeds)), "control": (T, 2), "path": (T + 1, 2)}
+    dtypes = {"obs": np.float32, "decision": np.int64, "log_prob": np.float32, "decided": np.bool_,
+              "mask_lateral": np.bool_, "mask_distance": np.bool_, "mask_speed": np.bool_, "control": np.float32}
+    for name, shape in shapes.items():
+        assert getattr(r, name).shape == shape, name
+    for name, dtype in dtypes.items():
+        assert getattr(r, name).dtype == dtype, name
+    assert np.all(np.abs(r.control) <= 1.0) and np.all(np.isfinite(r.obs))
+    assert r.termination == r.metrics.reason == scene.done.value
+    assert r.metrics.time_taken == pytest.approx(T * scene.sim.tick)
+    assert r.metrics.scenario == "crossroad_merge@25" and r.metrics.seed == 5
+    assert np.allclose(r.path[-1], (scene.state.x, scene.state.y))
+    assert r.metrics.distance == pytest.approx(np.hypot(*np.diff(r.path, axis=0).T).sum())
+    assert np.allclose(r.obs[0], LocalMapObserver().observe(_fresh(scene, 5)))
+    assert np.array_equal(r.decided[::4], np.ones(len(r.decided[::4]), bool))
+    assert r.planner_fallbacks == 0
+
+
+def _fresh(scene, seed):
+    scene.reset(seed)
+    return scene
+
+
+def test_same_seed_same_rollout(scenes):
+    scene = scenes("crossroad_merge@25", 12.0)
+    driver, agent = ModularDriver(), RuleBasedAgent()
+    a = generate_traj(scene, agent, 2, driver=driver)
+    generate_traj(scene, agent, 7, driver=driver)  # a different episode in between
+    b = generate_traj(scene, agent, 2, driver=driver)
+    other = Scene(scene.config, visuals=False)
+    try:
+        c = generate_traj(other, RuleBasedAgent(), 2)  # a fresh scene, driver and agent
+    finally:
+        other.close()
+    d = generate_traj(scene, RandomAgent(), 2, driver=driver)
+    fields = ("obs", "decision", "log_prob", "decided", "mask_lateral", "mask_distance", "mask_speed", "control", "path")
+    for r in (b, c):
+        for f in fields:
+            assert np.array_equal(getattr(a, f), getattr(r, f)), f
+        assert r.metrics == a.metrics
+    assert not np.array_equal(a.control, d.control)

@@ -75,9 +75,8 @@ def bench_planner(n_calls: int = 2000, seed: int = 0, cfg: PlannerConfig = Plann
         v_goal = min(args["target_speed"], args["v_limit"])
         extension = max(v_now, v_goal, args["v_limit"]) * cfg.speed.horizon_s + cfg.extension_margin
         t0 = time.perf_counter()
-        lane = replay.lane_line(args["route"], args["target_offset"])
-        path = replay.path_builder.build(args["ego_x"], args["ego_y"], args["ego_yaw"], lane,
-                                         args["s_ego"] + args["goal_distance"], extension)
+        path = replay.build_path(args["ego_x"], args["ego_y"], args["ego_yaw"], args["route"], args["s_ego"],
+                                 args["target_offset"], args["goal_distance"], extension)
         t1 = time.perf_counter()
         prof = replay.speed_qp.solve(v_now, args["a_now"], v_goal, args["v_limit"], path.bezier_s, path.bezier_u)
         t2 = time.perf_counter()
@@ -104,7 +103,7 @@ def bench_planner(n_calls: int = 2000, seed: int = 0, cfg: PlannerConfig = Plann
 
     return {
         "plan_warm": _stats(plan_ms),
-        "path": _stats(path_ms),
+        f"path_{cfg.frame}": _stats(path_ms),
         "qp_warm": _stats(qp_ms),
         "qp_matrix_build": _stats(build_qp),
         "qp_cold_setup_solve": _stats(cold_qp),
@@ -118,7 +117,8 @@ def bench_planner(n_calls: int = 2000, seed: int = 0, cfg: PlannerConfig = Plann
 
 def format_bench(result: dict) -> str:
     lines = [f"{'':24s}{'median ms':>10s}{'p95 ms':>10s}{'max ms':>10s}{'n':>7s}"]
-    for key in ("plan_warm", "path", "qp_warm", "qp_matrix_build", "qp_cold_setup_solve", "plan_cold"):
+    path_key = next(k for k in result if k.startswith("path_"))
+    for key in ("plan_warm", path_key, "qp_warm", "qp_matrix_build", "qp_cold_setup_solve", "plan_cold"):
         r = result[key]
         lines.append(f"{key:24s}{r['median_ms']:10.3f}{r['p95_ms']:10.3f}{r['max_ms']:10.3f}{r['n']:7d}")
     lines.append(f"QP iterations median {result['qp_iterations_median']:.0f}, p95 {result['qp_iterations_p95']:.0f};"

@@ -241,7 +241,7 @@ class BezierPathBuilder:
         )
 
 
-FRENET_SAMPLES = 48          # Bezier parameter intervals of a Frenet-frame path
+FRENET_SAMPLES = 32          # Bezier parameter intervals of a Frenet-frame path
 MAX_FRENET_ANGLE = math.radians(60.0)  # start tangent clipped so s stays monotone along the Bezier
 
 
@@ -270,10 +270,18 @@ def frenet_bezier_path(route: Route, s_ego: float, d_ego: float, heading_rel: fl
     lane.ensure(s_ego, s_ego + ell + extension + lane.step)
     sl = lane.after(s_ego + ell, extension, 0.5 * lane.step)
     xy = np.concatenate([route.position(s_ego + sd[:, 0], sd[:, 1]), np.column_stack([lane.x[sl], lane.y[sl]])])
-    seg = np.hypot(*np.diff(xy, axis=0).T)
+    dxy = np.diff(xy, axis=0)
+    seg = np.hypot(dxy[:, 0], dxy[:, 1])
     s = np.concatenate([[0.0], np.cumsum(seg)])
-    heading = _unwrap(np.arctan2(*np.gradient(xy, axis=0).T[::-1]))
-    curvature = np.gradient(heading, s)
+    # heading at each point: the mean direction of its two chords (one at the ends)
+    mid = np.empty_like(xy)
+    mid[1:-1] = dxy[1:] + dxy[:-1]
+    mid[0], mid[-1] = dxy[0], dxy[-1]
+    heading = _unwrap(np.arctan2(mid[:, 1], mid[:, 0]))
+    curvature = np.empty_like(heading)
+    dh = np.diff(heading) / np.maximum(seg, 1e-9)
+    curvature[1:-1] = 0.5 * (dh[1:] + dh[:-1])
+    curvature[0], curvature[-1] = dh[0], dh[-1]
     n_b = len(u)
     return Path(s=s, x=xy[:, 0], y=xy[:, 1], heading=heading, curvature=curvature,
                 bezier_length=float(s[n_b - 1]), bezier_u=u, bezier_s=s[:n_b].copy(),

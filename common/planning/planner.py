@@ -88,6 +88,16 @@ class Planner:
             self._lane = LaneLine(route, offset, self.cfg.lane_step)
         return self._lane
 
+    def build_path(self, ego_x: float, ego_y: float, ego_yaw: float, route: Route, s_ego: float,
+                   target_offset: float, goal_distance: float, extension: float) -> Path:
+        """The Bezier to the goal on the target lane, then that lane, in the configured frame."""
+        lane = self.lane_line(route, target_offset)
+        if self.cfg.frame == "frenet":
+            rp = route.locate(ego_x, ego_y, int(route.index_at(s_ego)))
+            rel = float(wrap_angle(ego_yaw - route.heading(rp.s)[0]))
+            return frenet_bezier_path(route, rp.s, rp.d, rel, lane, goal_distance, extension)
+        return self.path_builder.build(ego_x, ego_y, ego_yaw, lane, s_ego + goal_distance, extension)
+
     def curve_speed_limit(self, path: Path, v_limit: float) -> float:
         """The speed limit for this plan: the road's, lowered ahead of curves so that the car can
         brake comfortably to sqrt(a_lat,max / |curvature|) by the time it reaches each of them."""
@@ -120,13 +130,7 @@ class Planner:
         scfg = self.cfg.speed
 
         extension = max(v_now, v_goal, v_limit) * scfg.horizon_s + self.cfg.extension_margin
-        lane = self.lane_line(route, target_offset)
-        if self.cfg.frame == "frenet":
-            rp = route.locate(ego_x, ego_y, int(route.index_at(s_ego)))
-            rel = float(wrap_angle(ego_yaw - route.heading(rp.s)[0]))
-            path = frenet_bezier_path(route, rp.s, rp.d, rel, lane, goal_distance, extension)
-        else:
-            path = self.path_builder.build(ego_x, ego_y, ego_yaw, lane, s_ego + goal_distance, extension)
+        path = self.build_path(ego_x, ego_y, ego_yaw, route, s_ego, target_offset, goal_distance, extension)
         v_limit = self.curve_speed_limit(path, v_limit)
         v_goal = min(v_goal, v_limit)
         prof = self.speed_qp.solve(v_now, a_now, v_goal, v_limit, path.bezier_s, path.bezier_u)

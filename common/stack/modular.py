@@ -10,8 +10,6 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
-import numpy as np
-
 from common.control.pid import ControllerConfig, ControllerState, ControlOutput, control
 from common.planning.planner import Planner, PlannerConfig, Trajectory
 from common.stack.decision import KEEP, Decision, DecisionMasks, DecisionSpace, check_decision
@@ -36,7 +34,6 @@ class ModularDriver:
         self.planner = Planner(self.planner_config)
         self.controller_state = ControllerState()
         self.last_plan: Trajectory | None = None
-        self.plan_accel: float | None = None
 
     def reset(self) -> None:
         """A fresh episode: controller state and the planner's warm start both restart, so an
@@ -44,7 +41,6 @@ class ModularDriver:
         self.planner = Planner(self.planner_config)
         self.controller_state = ControllerState()
         self.last_plan = None
-        self.plan_accel = None
 
     def target(self, decision: Decision, scene) -> Target:
         route, rp = scene.route, scene.route_pos
@@ -58,14 +54,10 @@ class ModularDriver:
                       self.space.target_speeds[decision.speed] / 3.6)
 
     def plan(self, target: Target, scene) -> Trajectory:
-        """Re-plan from the measured pose and speed, and from the acceleration the last committed
-        plan asked for now (not the measured one: planning from the measured acceleration let the
-        speed controller's correction feed back into every new plan, so braking escalated tick by
-        tick beyond the planner's limit)."""
+        """Re-plan from the measured state (receding horizon, as the authors did)."""
         st, rp = scene.state, scene.route_pos
         limit = scene.route.lanes[rp.index].speed_limit
-        a_now = scene.ego_accel if self.plan_accel is None else self.plan_accel
-        return self.planner.plan(st.x, st.y, st.yaw, max(st.speed, 0.0), a_now, scene.route, rp.s,
+        return self.planner.plan(st.x, st.y, st.yaw, max(st.speed, 0.0), scene.ego_accel, scene.route, rp.s,
                                  target.lateral_offset, target.goal_distance, target.speed, limit)
 
     def preview(self, target: Target, scene) -> ControlOutput:
@@ -75,13 +67,8 @@ class ModularDriver:
         return control(self.controller_config, scene.ego.model, scene.sim.tick, plan, scene.state,
                        self.controller_state)
 
-    def commit(self, out: ControlOutput, dt: float, plan: Trajectory | None = None) -> tuple[float, float]:
-        """Advance the controller; ``plan`` (default: the last previewed one, which produced
-        ``out``) becomes the reference the next plan starts from."""
+    def commit(self, out: ControlOutput) -> tuple[float, float]:
         self.controller_state = out.state
-        plan = plan or self.last_plan
-        if plan is not None:
-            self.plan_accel = float(np.interp(dt, plan.t, plan.a))
         return out.u
 
     def execute(self, decision, masks: DecisionMasks, scene) -> tuple[Decision, Target, ControlOutput]:
@@ -89,5 +76,5 @@ class ModularDriver:
         d = check_decision(self.space, decision, masks)
         target = self.target(d, scene)
         out = self.preview(target, scene)
-        self.commit(out, scene.sim.tick)
+        self.commit(out)
         return d, target, out

@@ -93,7 +93,7 @@ def generate_traj(scene: Scene, agent: DecisionAgent, seed: int, driver: Modular
         d, target, out = held
         control = driver.preview(target, scene)
         fallbacks += int(driver.last_plan.used_fallback)
-        u = driver.commit(control, scene.sim.tick)
+        u = driver.commit(control)
         rec["obs"].append(obs)
         rec["decision"].append(d.as_tuple())
         rec["log_prob"].append(out.log_prob)

@@ -478,3 +478,8 @@ def test_planner_config_is_frozen():
     cfg = PlannerConfig()
     with pytest.raises(Exception):
         cfg.lane_step = 2.0  # type: ignore[misc]
+
+
+def test_planner_config_refuses_an_unknown_frame():
+    with pytest.raises(ValueError, match="frame"):
+        PlannerConfig(frame="polar")

@@ -33,10 +33,6 @@ class PlannerConfig:
     frame: str = "frenet"
     """Where the Bezier is laid: "frenet" (route frame, follows curves; the default) or "world"
     (the paper's literal construction, which cuts the chord of tight turns)."""
-
-    def __post_init__(self) -> None:
-        if self.frame not in ("frenet", "world"):
-            raise ValueError(f"PlannerConfig.frame must be 'frenet' or 'world', got {self.frame!r}")
     standstill_speed: float = 0.05
     """Below this speed a negative a_now (brakes held at a stop) is planned from as 0."""
 
@@ -45,6 +41,10 @@ class PlannerConfig:
             raise ValueError("lane_step must be > 0 and extension_margin >= 0")
         if self.v_now_tolerance < 0.0 or self.standstill_speed < 0.0:
             raise ValueError("v_now_tolerance and standstill_speed must be >= 0")
+        if self.frame not in ("frenet", "world"):
+            raise ValueError(f"PlannerConfig.frame must be 'frenet' or 'world', got {self.frame!r}")
+        if self.lateral_accel_max <= 0.0 or self.curve_decel <= 0.0:
+            raise ValueError("lateral_accel_max and curve_decel must be > 0")
 
 
 @dataclass(frozen=True)

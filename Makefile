@@ -16,7 +16,8 @@ $(VENV)/.installed: pyproject.toml
 run: $(VENV)/.installed  ## every scenario driven by the rule-based modular stack: GIFs, path plots, metrics in outputs/sim
 	$(BIN)/moddec sim --scenario all --fps 5 --out outputs/sim
 
-test: $(VENV)/.installed
+test: $(VENV)/.installed  ## static checks (undefined names, redefinitions, syntax), then the test suite
+	$(BIN)/ruff check --select F,E9 common actor learner moddec tests
 	$(BIN)/python -m pytest
 
 bench: $(VENV)/.installed

@@ -35,7 +35,7 @@ class Route:
         self.lane_ids = list(lane_ids)
         self.starts = np.concatenate([[0.0], np.cumsum([lane.length for lane in self.lanes])])
         self.length = float(self.starts[-1])
-        self._legal = [self._legal_offsets(lane) for lane in self.lanes]
+        self._legal = [self._legal_offsets(i) for i in range(len(self.lanes))]
         self._legal_array = np.array(self._legal)
 
     def __len__(self) -> int:
@@ -95,19 +95,11 @@ class Route:
         return self.lane_ids[i], float(s - self.starts[i])
 
     # ---- legal region ------------------------------------------------------------------------
-    def _legal_offsets(self, lane: Lane) -> tuple[float, float]:
-        """(left, right) lateral offsets of the legal region's borders from the lane centre."""
-        left, right = lane.width / 2, -lane.width / 2
-        if lane.junction is None:
-            n = self.network.left_neighbour(lane.id)
-            while n is not None:
-                left += self.network.lane(n).width
-                n = self.network.left_neighbour(n)
-            n = self.network.right_neighbour(lane.id)
-            while n is not None:
-                right -= self.network.lane(n).width
-                n = self.network.right_neighbour(n)
-        return left, right
+    def _legal_offsets(self, index: int) -> tuple[float, float]:
+        """(left, right) lateral offsets of the legal region's borders from route lane ``index``:
+        the outer borders of its section."""
+        section = self.section_offsets(index)
+        return (max(off + ln.width / 2 for ln, off in section), min(off - ln.width / 2 for ln, off in section))
 
     def section_offsets(self, index: int) -> list[tuple[Lane, float]]:
         """The same-direction lanes beside route lane ``index`` (itself included; none inside a

@@ -52,7 +52,19 @@ def _autopilot() -> EpisodeRunner:
     return run
 
 
-AGENTS: dict[str, Callable[[], EpisodeRunner]] = {"rule-based": _rule_based, "autopilot": _autopilot}
+def _expert() -> EpisodeRunner:
+    from common.experts.scripted import ScriptedExpert
+    from common.sim.episode import drive_episode
+
+    expert = ScriptedExpert()
+
+    def run(scene: Scene, seed: int, on_tick=None, progress=None):
+        return drive_episode(scene, expert.act, seed, on_tick=on_tick, progress=progress, on_reset=expert.reset)
+
+    return run
+
+
+AGENTS: dict[str, Callable[[], EpisodeRunner]] = {"rule-based": _rule_based, "expert": _expert, "autopilot": _autopilot}
 
 
 def make_runner(agent: str) -> EpisodeRunner:

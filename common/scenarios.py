@@ -27,6 +27,8 @@ class ZombieGroup(Frozen):
     continuous: bool = Field(False, description="respawn at the path start whenever the entry is clear")
     spawn_gap: float = Field(25.0, gt=0.0, description="m of free entry needed to spawn (continuous)")
     spawn_jitter: float = Field(0.0, ge=0.0, description="m of uniform noise on each car's start")
+    spawn_headway: float = Field(0.0, ge=0.0, description="s at the target speed added to spawn_gap (continuous)")
+    spawn_headway_jitter: float = Field(0.0, ge=0.0, description="s of uniform noise on spawn_headway")
 
 
 class ScenarioConfig(Frozen):
@@ -117,9 +119,11 @@ SCENARIOS: dict[str, ScenarioConfig] = {s.name: s for s in (
         ego_route=("arm270:b0", "arm180:f0"), ego_start_s=70.0,
         ego_start_speed=25.2, expected_heading_change=90.0,
         zombies=(ZombieGroup(path=("arm0:b0", "arm180:f0"), count=8, first_s=110.0,
-                             spacing=30.0, start_speed=10.0, continuous=True, spawn_gap=35.0, spawn_jitter=45.0),
+                             spacing=60.0, start_speed=10.0, continuous=True,
+                             spawn_gap=10.0, spawn_jitter=40.0, spawn_headway=5.0, spawn_headway_jitter=8.0),
                  ZombieGroup(path=("arm90:b0", "arm270:f0"), count=8, first_s=110.0,
-                             spacing=30.0, start_speed=10.0, continuous=True, spawn_gap=35.0, spawn_jitter=45.0)),
+                             spacing=60.0, start_speed=10.0, continuous=True,
+                             spawn_gap=10.0, spawn_jitter=40.0, spawn_headway=5.0, spawn_headway_jitter=8.0)),
         speed_envs=(26.0, 42.0), speed=42.0, capacity=24, goal_length=20.0, time_limit=90.0, stall_time=40.0,
     ),
     ScenarioConfig(

@@ -144,7 +144,7 @@ def sim(name, speed, seed, episodes, out, video, camera, fps, time_limit, agent,
 
 
 @main.command()
-@click.option("--agent", "-a", default="rule-based", show_default=True, help="rule-based or autopilot.")
+@click.option("--agent", "-a", default="rule-based", show_default=True, help="rule-based, expert or autopilot.")
 @click.option("--scenario", "-s", "name", default="all", show_default=True,
               help="Scenario name, NAME@SPEED, or 'all' (every scenario and speed sub-environment).")
 @click.option("--all", "all_", is_flag=True, help="Same as --scenario all.")
@@ -241,6 +241,8 @@ def bench_loop_cmd(ticks: int, name: str) -> None:
         rate, episodes = bench_loop(cfg, ticks)
         click.echo(f"{cfg.label:28} {rate:9.0f} {episodes:8d}")
 
+
+from moddec import demos_cli  # noqa: E402,F401  (registers `demos`, `drive` and `bench collect`)
 
 if __name__ == "__main__":
     sys.exit(main())

@@ -178,7 +178,12 @@ class Scene:
                 if slot >= 0:
                     self._group_of[slot] = gi
                 s -= g.spacing + g.spawn_jitter * float(self.rng.random())
-            self._next_spawn_gap.append(g.spawn_gap + g.spawn_jitter * float(self.rng.random()))
+            self._next_spawn_gap.append(self._spawn_gap(g))
+
+    def _spawn_gap(self, g: ZombieGroup) -> float:
+        """Free entry (m) the next car of a continuous group needs: a distance plus a headway."""
+        u = float(self.rng.random())
+        return g.spawn_gap + g.spawn_jitter * u + self._group_speed(g) / 3.6 * (g.spawn_headway + g.spawn_headway_jitter * u)
 
     def _respawn(self) -> None:
         for gi, (g, path) in enumerate(zip(self.config.zombies, self._group_paths)):
@@ -194,7 +199,7 @@ class Scene:
             slot = self.traffic.spawn(path, 0.0, entry, target / 3.6, *ZOMBIE_SIZE[:2])
             if slot >= 0:
                 self._group_of[slot] = gi
-            self._next_spawn_gap[gi] = g.spawn_gap + g.spawn_jitter * float(self.rng.random())
+            self._next_spawn_gap[gi] = self._spawn_gap(g)
 
     # ---- stepping -------------------------------------------------------------------------------
     def _ego_occupancy(self) -> list[OccupancyEntry]:

@@ -236,11 +236,15 @@ class Traffic:
         lane = self._lane_at[rows, k]
         return lane, self.s - self._lane_start_at[rows, k]
 
-    def approach_distances(self, k: int) -> tuple[np.ndarray, np.ndarray]:
+    def approach_distances(self, k: int, signalled: bool = False) -> tuple[np.ndarray, np.ndarray]:
         """Active cars approaching conflict k along its priority lane (or past it by up to a car
-        length): their slots and their distances to the conflict point (negative once past)."""
+        length): their slots and their distances to the conflict point (negative once past).
+        ``signalled`` keeps only cars whose path takes the priority lane, as their indicators
+        would tell a driver (a car going straight does not threaten a turning lane's conflict)."""
         lane, s_lane = self.lane_positions()
         act = np.flatnonzero(self.active)
+        if signalled:
+            act = act[~np.isnan(self._lane_offset[act, self.network.lane(self.conflicts[k].priority_lane).index])]
         dist = self._watch[k, lane[act]] - s_lane[act]
         keep = ~np.isnan(dist) & (dist >= -(self.length[act] + CLEAR_MARGIN))
         return act[keep], dist[keep]

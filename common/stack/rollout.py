@@ -56,55 +56,85 @@ class Rollout:
         return len(self.control)
 
 
+@dataclass(frozen=True)
+class TickRecord:
+    obs: np.ndarray
+    masks: DecisionMasks
+    decision: Decision
+    output: AgentOutput
+    decided: bool
+    control: tuple[float, float]
+
+
+class StackDriver:
+    """The modular stack as a control-level driver: every tick observe, decide (a new decision
+    every ``hold`` ticks, or at once when the masks forbid the held one), plan and control.
+    GENERATE-TRAJ and the oracle demonstration expert both drive through it."""
+
+    def __init__(self, agent: DecisionAgent, driver: ModularDriver | None = None,
+                 observer: LocalMapObserver | None = None, hold: int = 1) -> None:
+        if hold < 1:
+            raise ValueError(f"hold must be >= 1 tick, got {hold}")
+        self.agent, self.hold = agent, hold
+        self.driver = driver or ModularDriver()
+        self.observer = observer or LocalMapObserver()
+
+    def reset(self, scene: Scene) -> None:
+        self.driver.reset()
+        self.agent.reset(scene)
+        self._held: tuple[Decision, Target, AgentOutput] | None = None
+        self._tick = 0
+        self.fallbacks = 0
+
+    def tick(self, scene: Scene, obs: np.ndarray | None = None) -> TickRecord:
+        """One tick's decision and control (the controller state advances; the scene does not)."""
+        obs = validate_observation(self.observer.observe(scene) if obs is None else obs)
+        space = self.driver.space
+        masks = compute_masks(space, scene)
+        decide = self._held is None or self._tick % self.hold == 0
+        if not decide:
+            try:
+                check_decision(space, self._held[0], masks)
+            except ValueError:
+                decide = True
+        if decide:
+            out = self.agent.act(obs, masks, scene)
+            d = check_decision(space, out.decision, masks)
+            if np.shape(out.log_prob) != (3,):
+                raise ValueError(f"log_prob must be three numbers (one per head), got {out.log_prob!r}")
+            self._held = (d, self.driver.target(d, scene), out)
+        d, target, out = self._held
+        control = self.driver.preview(target, scene)
+        self.fallbacks += int(self.driver.last_plan.used_fallback)
+        u = self.driver.commit(control)
+        self._tick += 1
+        return TickRecord(obs, masks, d, out, decide, u)
+
+
 def generate_traj(scene: Scene, agent: DecisionAgent, seed: int, driver: ModularDriver | None = None,
                   observer: LocalMapObserver | None = None, hold: int = 1,
                   on_tick: Callable[[Scene], None] | None = None, progress=None) -> Rollout:
     """One episode. A decision is taken every ``hold`` ticks and re-planned from the current state
     every tick in between; a held decision that the masks now forbid is replaced at once."""
-    if hold < 1:
-        raise ValueError(f"hold must be >= 1 tick, got {hold}")
-    driver = driver or ModularDriver()
-    observer = observer or LocalMapObserver()
+    stack = StackDriver(agent, driver, observer, hold)
     scene.reset(seed)
-    driver.reset()
-    agent.reset(scene)
+    stack.reset(scene)
     rec: dict[str, list] = {k: [] for k in ("obs", "decision", "log_prob", "decided", "ml", "md", "ms", "u")}
     path = [(scene.state.x, scene.state.y)]
-    held: tuple[Decision, Target, AgentOutput] | None = None
-    fallbacks = 0
     if on_tick is not None:
         on_tick(scene)
-    tick = 0
     while True:
-        obs = validate_observation(observer.observe(scene))
-        masks = compute_masks(driver.space, scene)
-        decide = held is None or tick % hold == 0
-        if not decide:
-            try:
-                check_decision(driver.space, held[0], masks)
-            except ValueError:
-                decide = True
-        if decide:
-            out = agent.act(obs, masks, scene)
-            d = check_decision(driver.space, out.decision, masks)
-            if np.shape(out.log_prob) != (3,):
-                raise ValueError(f"log_prob must be three numbers (one per head), got {out.log_prob!r}")
-            held = (d, driver.target(d, scene), out)
-        d, target, out = held
-        control = driver.preview(target, scene)
-        fallbacks += int(driver.last_plan.used_fallback)
-        u = driver.commit(control)
-        rec["obs"].append(obs)
-        rec["decision"].append(d.as_tuple())
-        rec["log_prob"].append(out.log_prob)
-        rec["decided"].append(decide)
-        rec["ml"].append(masks.lateral)
-        rec["md"].append(masks.distance)
-        rec["ms"].append(masks.speed)
-        rec["u"].append(u)
-        report = scene.step(u)
+        r = stack.tick(scene)
+        rec["obs"].append(r.obs)
+        rec["decision"].append(r.decision.as_tuple())
+        rec["log_prob"].append(r.output.log_prob)
+        rec["decided"].append(r.decided)
+        rec["ml"].append(r.masks.lateral)
+        rec["md"].append(r.masks.distance)
+        rec["ms"].append(r.masks.speed)
+        rec["u"].append(r.control)
+        report = scene.step(r.control)
         path.append((scene.state.x, scene.state.y))
-        tick += 1
         if progress is not None:
             progress.update(1)
         if on_tick is not None:
@@ -114,7 +144,7 @@ def generate_traj(scene: Scene, agent: DecisionAgent, seed: int, driver: Modular
     return Rollout(np.array(rec["obs"], dtype=np.float32), np.array(rec["decision"], dtype=np.int64),
                    np.array(rec["log_prob"], dtype=np.float32), np.array(rec["decided"]),
                    np.array(rec["ml"]), np.array(rec["md"]), np.array(rec["ms"]),
-                   np.array(rec["u"], dtype=np.float32), np.array(path), scene.metrics(), fallbacks)
+                   np.array(rec["u"], dtype=np.float32), np.array(path), scene.metrics(), stack.fallbacks)
 
 
 def bench_loop(scenario, ticks: int = 2000, seed: int = 0) -> tuple[float, int]:

@@ -11,6 +11,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from common.sim.perception import Neighbour, lane_neighbours
 from common.sim.scene import Scene
 from common.stack.decision import KEEP, DecisionMasks, DecisionSpace
 from common.stack.rollout import AgentOutput
@@ -32,13 +33,6 @@ class RuleConfig:
     overtake_trigger_gap: float = 45.0    # m: a slow leader this close starts an overtake
     overtake_speed_deficit: float = 5.0 / 3.6
     overtake_speed: float = 40.0 / 3.6
-
-
-@dataclass(frozen=True)
-class Neighbour:
-    slot: int
-    gap: float     # bumper to bumper along the route, > 0 ahead, < 0 behind
-    speed: float   # along the route
 
 
 def _nearest_basket(values, target: float, below: bool = False) -> int:
@@ -67,7 +61,7 @@ class RuleBasedAgent:
     def _side_is_faster(self, scene: Scene, side, leader: Neighbour) -> bool:
         """Overtaking only pays if the lane beside is not held up by a car as slow as the leader."""
         lane, offset = side
-        front, _ = self._lane_neighbours(scene, offset, lane.width)
+        front, _ = lane_neighbours(scene, offset, lane.width)
         return front is None or front.speed > leader.speed + self.cfg.overtake_speed_deficit \
             or front.gap > self.cfg.overtake_trigger_gap + leader.gap
 
@@ -76,38 +70,16 @@ class RuleBasedAgent:
         if self.overtaken is None or not scene.traffic.active[self.overtaken]:
             return True
         lane, offset = side
-        front, _ = self._lane_neighbours(scene, offset, lane.width)
+        front, _ = lane_neighbours(scene, offset, lane.width)
         return front is None or front.slot != self.overtaken
 
     def _side_is_safe(self, scene: Scene, side, v_ego: float) -> bool:
         """RSS distances hold to the cars ahead and behind in the lane ``side`` = (lane, offset)."""
         lane, offset = side
-        front, rear = self._lane_neighbours(scene, offset, lane.width)
+        front, rear = lane_neighbours(scene, offset, lane.width)
         p = self.cfg.rss
         return ((front is None or front.gap > rss.longitudinal_same_direction(v_ego, max(front.speed, 0.0), p))
                 and (rear is None or -rear.gap > rss.longitudinal_same_direction(max(rear.speed, 0.0), v_ego, p)))
-
-    # ---- perception from the scene ------------------------------------------------------------
-    def _lane_neighbours(self, scene: Scene, offset: float, width: float) -> tuple[Neighbour | None, Neighbour | None]:
-        """Nearest car ahead and behind in the lane at ``offset`` from the route lane."""
-        tr, route, rp = scene.traffic, scene.route, scene.route_pos
-        act = np.flatnonzero(tr.active)
-        ahead = behind = None
-        for i in act:
-            x, y = scene.traffic_xy[i]
-            if math.hypot(x - scene.state.x, y - scene.state.y) > 100.0:
-                continue
-            zp = route.locate(x, y, rp.index)
-            if abs(zp.d - offset) > width / 2 + 0.3 or zp.s_lane < -5.0 or zp.s_lane > route.lanes[zp.index].length + 5.0:
-                continue
-            gap = zp.s - rp.s
-            half = (scene.ego.model.length + tr.length[i]) / 2
-            v = tr.v[i] * math.cos(float(scene.traffic_yaw[i] - route.heading(zp.s)[0]))
-            if gap > 0 and (ahead is None or gap - half < ahead.gap):
-                ahead = Neighbour(int(i), gap - half, v)
-            elif gap <= 0 and (behind is None or gap + half > behind.gap):
-                behind = Neighbour(int(i), gap + half, v)
-        return ahead, behind
 
     # ---- rules --------------------------------------------------------------------------------
     def _follow_speed(self, v_ego: float, leader: Neighbour | None, desired: float) -> tuple[float, bool]:
@@ -172,7 +144,7 @@ class RuleBasedAgent:
         lane, offset = route.lane_at(rp)
         limit = route.lanes[rp.index].speed_limit
         desired = min(cfg.cruise_speed, limit)
-        leader, _ = self._lane_neighbours(scene, offset, lane.width)
+        leader, _ = lane_neighbours(scene, offset, lane.width)
         lateral = KEEP
 
         # overtake in the paper's three stages: follow; change left when the RSS distances to the
@@ -211,7 +183,7 @@ class RuleBasedAgent:
         if lateral != KEEP:
             target_off = section[idx - 1][1] if lateral == LEFT else section[idx + 1][1]
             width = (section[idx - 1] if lateral == LEFT else section[idx + 1])[0].width
-            leader, _ = self._lane_neighbours(scene, target_off, width)
+            leader, _ = lane_neighbours(scene, target_off, width)
         stop_at, cap = self._junction(scene)
         if cap is not None:
             desired = min(desired, cap)

@@ -1,0 +1,187 @@
+"""The paper's collection protocol: drive many seeded episodes, reject those with a collision, a
+rule violation or no success, keep the requested number, and say why each rejected one was rejected.
+
+Episode i of a sub-environment uses seed ``seed + i``. Work is split into blocks of seeds that run
+in worker processes; a sub-environment stops getting new blocks once it has enough accepted
+episodes, and the kept ones are always the first ``keep`` successes in seed order, so the dataset
+does not depend on the number of workers.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from collections import Counter
+from collections.abc import Iterator
+from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
+from dataclasses import dataclass
+from multiprocessing import get_context
+from pathlib import Path
+
+from common.demos.dataset import write_index
+from common.demos.drivers import ControlDriver, make_driver
+from common.demos.format import EpisodeRecorder
+from common.scenarios import ScenarioConfig, get_scenario
+from common.sim.outcome import EpisodeMetrics
+from common.sim.scene import Scene
+from common.stack.observation import LocalMapObserver
+
+BLOCK = 10  # seeds per worker task
+
+
+@dataclass(frozen=True)
+class CollectConfig:
+    episodes: int = 1000   # at most this many attempts per sub-environment
+    keep: int = 100        # accepted episodes wanted per sub-environment
+    seed: int = 0
+    driver: str = "expert"
+    workers: int = 1
+
+    def __post_init__(self) -> None:
+        if self.keep < 1 or self.episodes < self.keep:
+            raise ValueError(f"need 1 <= keep <= episodes, got keep={self.keep}, episodes={self.episodes}")
+        if self.workers < 1:
+            raise ValueError(f"workers must be >= 1, got {self.workers}")
+
+
+def rejection(metrics: EpisodeMetrics) -> str | None:
+    """Why an episode is not a demonstration (None: it is one)."""
+    if metrics.success:
+        return None
+    if metrics.collision:
+        return "collision"
+    if metrics.reason in ("timeout", "stall"):
+        return f"no success ({metrics.reason})"
+    return f"rule violation ({metrics.reason})"
+
+
+def episode_name(seed: int) -> str:
+    return f"ep_{seed:06d}.mcap"
+
+
+def record_episode(scene: Scene, driver: ControlDriver, seed: int, path: Path, keep_only_success: bool = True,
+                   observer: LocalMapObserver | None = None, on_tick=None) -> tuple[EpisodeMetrics, Path | None]:
+    """Drive and record one episode; the file is kept (under ``path``) unless it is rejected."""
+    observer = observer or LocalMapObserver()
+    scene.reset(seed)
+    driver.reset(scene, seed)
+    cfg = scene.config
+    meta = {"scenario": cfg.name, "label": cfg.label, "seed": str(seed), "driver": driver.kind,
+            "vehicle": scene.ego.model.name, **driver.describe()}
+    rec = EpisodeRecorder(path, scene, meta, oracle=driver.kind == "oracle")
+    try:
+        tick = 0
+        while True:
+            obs = observer.observe(scene)
+            u = driver.act(scene, obs)
+            rec.step(tick, obs, u, decision=driver.decision if driver.kind == "oracle" else None)
+            report = scene.step(u)
+            tick += 1
+            if on_tick is not None:
+                on_tick(scene)
+            if report.termination is not None:
+                break
+    except BaseException:
+        rec.abandon()  # what was recorded stays in the .partial file
+        raise
+    metrics = scene.metrics()
+    kept = rec.finish(metrics, keep=not keep_only_success or rejection(metrics) is None)
+    return metrics, kept
+
+
+def collect_block(label: str, driver_kind: str, seeds: tuple[int, ...], out_dir: str) -> list[dict]:
+    """One worker task: the given seeds of one sub-environment, recorded and filtered."""
+    scene = Scene(get_scenario(label), visuals=False)
+    driver = make_driver(driver_kind)
+    rows = []
+    try:
+        for seed in seeds:
+            metrics, kept = record_episode(scene, driver, seed, Path(out_dir) / label / episode_name(seed))
+            rows.append({"seed": seed, "rejected": rejection(metrics), "file": kept.name if kept else None,
+                         "ticks": metrics.ticks, "metrics": metrics.as_dict()})
+    finally:
+        scene.close()
+    return rows
+
+
+@dataclass
+class _Variant:
+    label: str
+    seeds: Iterator[tuple[int, ...]]
+    rows: list[dict]
+    accepted: int = 0
+    exhausted: bool = False
+
+
+def _blocks(cfg: CollectConfig) -> Iterator[tuple[int, ...]]:
+    for k in range(0, cfg.episodes, BLOCK):
+        yield tuple(range(cfg.seed + k, cfg.seed + min(k + BLOCK, cfg.episodes)))
+
+
+def _settle(v: _Variant, keep: int, out_dir: Path) -> dict:
+    """Keep the first ``keep`` accepted episodes in seed order; delete surplus files; the
+    protocol's view of the run (attempts and rejections up to the last kept seed)."""
+    rows = sorted(v.rows, key=lambda r: r["seed"])
+    kept, considered = [], []
+    for r in rows:
+        if len(kept) < keep:
+            considered.append(r)
+            if r["rejected"] is None:
+                kept.append(r)
+        elif r["file"]:
+            (out_dir / v.label / r["file"]).unlink(missing_ok=True)
+    reasons = Counter(r["rejected"] for r in considered if r["rejected"])
+    return {"label": v.label, "attempted": len(considered), "kept": kept,
+            "rejected": [{"seed": r["seed"], "reason": r["rejected"]} for r in considered if r["rejected"]],
+            "rejected_by_reason": dict(sorted(reasons.items()))}
+
+
+def collect(variants: list[ScenarioConfig], out_dir: Path, cfg: CollectConfig, progress=None) -> dict:
+    """Collect every sub-environment into ``out_dir/<label>/`` and write ``out_dir/index.json``."""
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    state = [_Variant(v.label, _blocks(cfg), []) for v in variants]
+    t0 = time.perf_counter()
+
+    def next_task() -> tuple[_Variant, tuple[int, ...]] | None:
+        for v in state:
+            if v.accepted >= cfg.keep or v.exhausted:
+                continue
+            block = next(v.seeds, None)
+            if block is None:
+                v.exhausted = True
+                continue
+            return v, block
+        return None
+
+    def absorb(v: _Variant, rows: list[dict]) -> None:
+        v.rows.extend(rows)
+        new = sum(r["rejected"] is None for r in rows)
+        v.accepted += new
+        if progress is not None:
+            progress.update(min(new, max(0, cfg.keep - (v.accepted - new))))
+            progress.set_postfix_str(f"{v.label} {v.accepted}/{len(v.rows)} accepted")
+
+    if cfg.workers <= 1:
+        while (task := next_task()) is not None:
+            v, block = task
+            absorb(v, collect_block(v.label, cfg.driver, block, str(out_dir)))
+    else:
+        with ProcessPoolExecutor(max_workers=cfg.workers, mp_context=get_context("spawn")) as pool:
+            running: dict[Future, _Variant] = {}
+            while True:
+                # keep every worker busy; a variant in flight counts its blocks as pending
+                while len(running) < cfg.workers and (task := next_task()) is not None:
+                    v, block = task
+                    running[pool.submit(collect_block, v.label, cfg.driver, block, str(out_dir))] = v
+                if not running:
+                    break
+                done, _ = wait(running, return_when=FIRST_COMPLETED)
+                for fut in done:
+                    absorb(running.pop(fut), fut.result())
+    results = [_settle(v, cfg.keep, out_dir) for v in state]
+    index = write_index(out_dir, variants, results, {"driver": cfg.driver, "seed": cfg.seed,
+                                                     "episodes": cfg.episodes, "keep": cfg.keep})
+    index["wall_s"] = time.perf_counter() - t0
+    (out_dir / "collect_report.json").write_text(json.dumps({"wall_s": index["wall_s"], "variants": results}, indent=1))
+    return index

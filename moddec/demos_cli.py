@@ -1,0 +1,147 @@
+"""``moddec demos ...`` and ``moddec drive``: collecting, inspecting and repairing demonstrations."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import click
+
+from moddec.cli import ModdecError, _scenario_list, bench, main
+
+DEFAULT_DATASET = Path("outputs/demos/expert")
+
+
+@main.group()
+def demos() -> None:
+    """Driver demonstrations: collect, statistics, salvage."""
+
+
+@demos.command()
+@click.option("--scenario", "-s", "name", default=None, help="Scenario name, NAME@SPEED (default every speed of it).")
+@click.option("--all", "all_", is_flag=True, help="Every scenario and speed sub-environment.")
+@click.option("--episodes", "-n", type=int, default=1000, show_default=True, help="At most this many attempts per sub-environment.")
+@click.option("--keep", "-k", type=int, default=100, show_default=True, help="Accepted episodes wanted per sub-environment.")
+@click.option("--seed", type=int, default=0, show_default=True, help="Episode i uses seed + i.")
+@click.option("--driver", type=click.Choice(["expert", "oracle"]), default="expert", show_default=True,
+              help="expert: scripted control-level drivers; oracle: the rule-based stack with its decisions recorded.")
+@click.option("--workers", "-j", type=int, default=2, show_default=True)
+@click.option("--out", type=click.Path(file_okay=False, path_type=Path), default=None,
+              help="Dataset folder (default outputs/demos/DRIVER).")
+def collect(name, all_, episodes, keep, seed, driver, workers, out) -> None:
+    """Run episodes, reject collisions, rule violations and failures, keep the requested number."""
+    from tqdm import tqdm
+
+    from common.demos.collect import CollectConfig, collect as run_collect
+    from common.demos.dataset import Dataset
+    from common.demos.stats import dataset_stats, stats_table
+
+    if not all_ and not name:
+        raise ModdecError("give --scenario NAME or --all")
+    try:
+        cfg = CollectConfig(episodes=episodes, keep=keep, seed=seed, driver=driver, workers=workers)
+    except ValueError as e:
+        raise ModdecError(str(e)) from None
+    configs = _scenario_list("all" if all_ else name, None)
+    out = out or Path("outputs/demos") / driver
+    with tqdm(total=keep * len(configs), desc=f"collect {driver}", unit="episode", disable=None) as bar:
+        index = run_collect(configs, out, cfg, progress=bar)
+    rows, _ = dataset_stats(Dataset(out))
+    click.echo(stats_table(rows))
+    short = [label for label, v in index["variants"].items() if v["episodes"] < keep]
+    click.echo(f"dataset {out} ({index['content_hash'][:12]}) in {index['wall_s']:.0f} s")
+    if short:
+        click.echo(f"warning: fewer than {keep} accepted episodes in {episodes} attempts for: {', '.join(short)}")
+
+
+@demos.command()
+@click.argument("dataset", type=click.Path(path_type=Path), default=DEFAULT_DATASET)
+@click.option("--png", type=click.Path(dir_okay=False, path_type=Path), default=None,
+              help="Trajectory picture (default DATASET/trajectories.png; comfort bars beside it).")
+@click.option("--verify/--no-verify", default=True, show_default=True, help="Check every file against the index hashes.")
+def stats(dataset, png, verify) -> None:
+    """The "Statistics of Expert Data" table and pictures of the trajectories."""
+    from common.demos.dataset import Dataset
+    from common.demos.stats import dataset_stats, plot_comfort, plot_dataset, stats_table
+    from common.recording.mcap_file import RecordingError
+
+    try:
+        ds = Dataset(dataset)
+        if verify:
+            ds.verify()
+        rows, paths = dataset_stats(ds)
+    except RecordingError as e:
+        raise ModdecError(str(e)) from None
+    click.echo(stats_table(rows))
+    png = png or dataset / "trajectories.png"
+    plot_dataset(ds, paths, png)
+    comfort = plot_comfort(rows, png.with_name("comfort.png"))
+    (dataset / "stats.json").write_text(json.dumps([r.__dict__ for r in rows], indent=1))
+    click.echo(f"wrote {png}, {comfort} and {dataset / 'stats.json'}")
+
+
+@demos.command()
+@click.argument("files", nargs=-1, required=True, type=click.Path(exists=True, dir_okay=False, path_type=Path))
+def salvage(files) -> None:
+    """Rewrite MCAP files truncated by a crash (``*.partial``) up to their last complete chunk."""
+    from common.recording.mcap_file import RecordingError, salvage as run_salvage
+
+    for f in files:
+        try:
+            out, n = run_salvage(f)
+        except RecordingError as e:
+            raise ModdecError(str(e)) from None
+        click.echo(f"{f} -> {out}: {n} messages recovered")
+
+
+@main.command()
+@click.option("--scenario", "-s", "name", required=True, help="Scenario name or NAME@SPEED.")
+@click.option("--input", "device", type=click.Choice(["keyboard", "joystick"]), default="keyboard", show_default=True)
+@click.option("--mapping", default="gamepad", show_default=True, help="Joystick axis mapping preset: gamepad or g29.")
+@click.option("--episodes", "-n", type=int, default=1, show_default=True)
+@click.option("--seed", type=int, default=0, show_default=True)
+@click.option("--out", type=click.Path(file_okay=False, path_type=Path), default=Path("outputs/demos/human"), show_default=True)
+def drive(name, device, mapping, episodes, seed, out) -> None:
+    """Drive a scenario yourself in the PyBullet window; every episode is recorded.
+
+    Keyboard: arrow keys steer, throttle and brake; q quits. Joystick: see --mapping."""
+    import pybullet as p
+
+    from common.demos.human import HumanDriver, JoystickInput, KeyboardInput, drive_session, follow_camera, get_mapping
+    from common.sim.scene import Scene
+
+    configs = _scenario_list(name, None)
+    if len(configs) != 1:
+        raise ModdecError(f"{name} has several speed sub-environments; pick one as NAME@SPEED")
+    try:
+        scene = Scene(configs[0], gui=True)
+    except Exception as e:  # no display
+        raise ModdecError(f"cannot open the PyBullet window ({e}); `moddec drive` needs a display") from None
+    try:
+        if device == "keyboard":
+            source = KeyboardInput(lambda: p.getKeyboardEvents(physicsClientId=scene.client), scene.sim.tick)
+        else:
+            try:
+                source = JoystickInput(get_mapping(mapping))
+            except ValueError as e:
+                raise ModdecError(str(e)) from None
+        results = drive_session(scene, HumanDriver(source), out, episodes, seed, realtime=True, on_tick=follow_camera)
+    finally:
+        scene.close()
+    for r in results:
+        click.echo(json.dumps(r))
+
+
+@bench.command("collect")
+@click.option("--ticks", type=int, default=3000, show_default=True, help="At least this many ticks per scenario.")
+@click.option("--scenario", "-s", "name", default="all", show_default=True)
+def bench_collect(ticks: int, name: str) -> None:
+    """Demonstration collection speed with the scripted expert (recording included), one core."""
+    from common.demos.bench import bench_collect as run
+    from common.sim.bench import pin_to_one_core
+
+    click.echo(f"pinned to core {pin_to_one_core()}; whole episodes recorded to MCAP; target >= 20x real time")
+    click.echo(f"{'scenario':28} {'ticks/s':>9} {'x real time':>11} {'episodes':>8}")
+    for cfg in _scenario_list(name, None):
+        rate, realtime, n = run(cfg, ticks)
+        click.echo(f"{cfg.label:28} {rate:9.0f} {realtime:11.1f} {n:8d}")

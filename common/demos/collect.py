@@ -21,7 +21,7 @@ from pathlib import Path
 from common.demos.dataset import write_index
 from common.demos.drivers import ControlDriver, make_driver
 from common.demos.format import EpisodeRecorder
-from common.scenarios import ScenarioConfig, get_scenario
+from common.scenarios import ScenarioConfig
 from common.sim.outcome import EpisodeMetrics
 from common.sim.scene import Scene
 from common.stack.observation import LocalMapObserver
@@ -89,9 +89,10 @@ def record_episode(scene: Scene, driver: ControlDriver, seed: int, path: Path, k
     return metrics, kept
 
 
-def collect_block(label: str, driver_kind: str, seeds: tuple[int, ...], out_dir: str) -> list[dict]:
+def collect_block(scenario: ScenarioConfig, driver_kind: str, seeds: tuple[int, ...], out_dir: str) -> list[dict]:
     """One worker task: the given seeds of one sub-environment, recorded and filtered."""
-    scene = Scene(get_scenario(label), visuals=False)
+    label = scenario.label
+    scene = Scene(scenario, visuals=False)
     driver = make_driver(driver_kind)
     rows = []
     try:
@@ -106,7 +107,7 @@ def collect_block(label: str, driver_kind: str, seeds: tuple[int, ...], out_dir:
 
 @dataclass
 class _Variant:
-    label: str
+    config: ScenarioConfig
     seeds: Iterator[tuple[int, ...]]
     rows: list[dict]
     accepted: int = 0
@@ -129,9 +130,9 @@ def _settle(v: _Variant, keep: int, out_dir: Path) -> dict:
             if r["rejected"] is None:
                 kept.append(r)
         elif r["file"]:
-            (out_dir / v.label / r["file"]).unlink(missing_ok=True)
+            (out_dir / v.config.label / r["file"]).unlink(missing_ok=True)
     reasons = Counter(r["rejected"] for r in considered if r["rejected"])
-    return {"label": v.label, "attempted": len(considered), "kept": kept,
+    return {"label": v.config.label, "attempted": len(considered), "kept": kept,
             "rejected": [{"seed": r["seed"], "reason": r["rejected"]} for r in considered if r["rejected"]],
             "rejected_by_reason": dict(sorted(reasons.items()))}
 
@@ -140,7 +141,7 @@ def collect(variants: list[ScenarioConfig], out_dir: Path, cfg: CollectConfig, p
     """Collect every sub-environment into ``out_dir/<label>/`` and write ``out_dir/index.json``."""
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    state = [_Variant(v.label, _blocks(cfg), []) for v in variants]
+    state = [_Variant(v, _blocks(cfg), []) for v in variants]
     t0 = time.perf_counter()
 
     def next_task() -> tuple[_Variant, tuple[int, ...]] | None:
@@ -160,12 +161,12 @@ def collect(variants: list[ScenarioConfig], out_dir: Path, cfg: CollectConfig, p
         v.accepted += new
         if progress is not None:
             progress.update(min(new, max(0, cfg.keep - (v.accepted - new))))
-            progress.set_postfix_str(f"{v.label} {v.accepted}/{len(v.rows)} accepted")
+            progress.set_postfix_str(f"{v.config.label} {v.accepted}/{len(v.rows)} accepted")
 
     if cfg.workers <= 1:
         while (task := next_task()) is not None:
             v, block = task
-            absorb(v, collect_block(v.label, cfg.driver, block, str(out_dir)))
+            absorb(v, collect_block(v.config, cfg.driver, block, str(out_dir)))
     else:
         with ProcessPoolExecutor(max_workers=cfg.workers, mp_context=get_context("spawn")) as pool:
             running: dict[Future, _Variant] = {}
@@ -173,7 +174,7 @@ def collect(variants: list[ScenarioConfig], out_dir: Path, cfg: CollectConfig, p
                 # keep every worker busy; a variant in flight counts its blocks as pending
                 while len(running) < cfg.workers and (task := next_task()) is not None:
                     v, block = task
-                    running[pool.submit(collect_block, v.label, cfg.driver, block, str(out_dir))] = v
+                    running[pool.submit(collect_block, v.config, cfg.driver, block, str(out_dir))] = v
                 if not running:
                     break
                 done, _ = wait(running, return_when=FIRST_COMPLETED)

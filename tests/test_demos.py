@@ -266,3 +266,19 @@ def test_schemas_in_proto_are_valid_json_schema():
                  "plot_sample.v1.schema.json", "foxglove/SceneUpdate.schema.json", "foxglove/PosesInFrame.schema.json"):
         jsonschema.Draft202012Validator.check_schema(schema(name))
     assert STEP.schema_file == "demo_step.v1.schema.json"
+
+
+def test_ensure_dataset_collects_once_then_reuses_and_rebuilds_when_tampered(tmp_path):
+    from common.demos.collect import ensure_dataset
+
+    variants = [_short("crossroad_merge@25", 40.0)]
+    cfg = CollectConfig(episodes=2, keep=1)
+    first = ensure_dataset(variants, tmp_path, cfg)
+    stamp = (tmp_path / INDEX).stat().st_mtime_ns
+    again = ensure_dataset(variants, tmp_path, cfg)
+    assert again.content_hash == first.content_hash and (tmp_path / INDEX).stat().st_mtime_ns == stamp
+    victim = first.files()[0]
+    victim.write_bytes(victim.read_bytes() + b"x")
+    rebuilt = ensure_dataset(variants, tmp_path, cfg)
+    assert (tmp_path / INDEX).stat().st_mtime_ns != stamp
+    rebuilt.verify()

@@ -186,3 +186,22 @@ def collect(variants: list[ScenarioConfig], out_dir: Path, cfg: CollectConfig, p
     index["wall_s"] = time.perf_counter() - t0
     (out_dir / "collect_report.json").write_text(json.dumps({"wall_s": index["wall_s"], "variants": results}, indent=1))
     return index
+
+
+def ensure_dataset(variants: list[ScenarioConfig], root: Path, cfg: CollectConfig, progress=None):
+    """The dataset at ``root`` if it already holds these sub-environments, collected the same way
+    with this observation layout; otherwise collect it first (a cache for jobs that need demos)."""
+    from common.demos.dataset import Dataset
+    from common.recording.mcap_file import RecordingError
+
+    root = Path(root)
+    want = {"driver": cfg.driver, "seed": cfg.seed, "episodes": cfg.episodes, "keep": cfg.keep}
+    try:
+        ds = Dataset(root)
+        if ds.index.get("protocol") == want and {v.label for v in variants} <= set(ds.labels):
+            ds.verify()
+            return ds
+    except RecordingError:
+        pass  # missing, other layout, modified: rebuild
+    collect(variants, root, cfg, progress=progress)
+    return Dataset(root)

@@ -1,0 +1,1 @@
+"""Networks and normalisers shared by actors and the learner (torch, CPU)."""

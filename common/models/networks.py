@@ -1,0 +1,133 @@
+"""The learned parts: a decision policy with three masked categorical heads, a value network, a
+Gaussian control policy (the end-to-end baseline) and a discriminator on (state, control).
+
+Defaults follow the paper's appendix: two hidden layers of 32 ReLU units.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import nn
+from torch.distributions import Categorical, Normal
+
+MASKED_LOGIT = -1e9  # a masked decision gets this logit: probability 0, never sampled
+
+
+@dataclass(frozen=True)
+class NetConfig:
+    hidden: tuple[int, ...] = (32, 32)
+    activation: str = "relu"
+
+    def make_activation(self) -> nn.Module:
+        return {"relu": nn.ReLU, "tanh": nn.Tanh}[self.activation]()
+
+
+def mlp(inputs: int, outputs: int, cfg: NetConfig, out_gain: float = 1.0) -> nn.Sequential:
+    layers: list[nn.Module] = []
+    width = inputs
+    for h in cfg.hidden:
+        lin = nn.Linear(width, h)
+        nn.init.orthogonal_(lin.weight, gain=2 ** 0.5)
+        nn.init.zeros_(lin.bias)
+        layers += [lin, cfg.make_activation()]
+        width = h
+    out = nn.Linear(width, outputs)
+    nn.init.orthogonal_(out.weight, gain=out_gain)
+    nn.init.zeros_(out.bias)
+    return nn.Sequential(*layers, out)
+
+
+@dataclass
+class HeadOutput:
+    actions: torch.Tensor     # (B, heads) long
+    log_prob: torch.Tensor    # (B, heads)
+    entropy: torch.Tensor     # (B, heads)
+
+
+class DecisionPolicy(nn.Module):
+    """π_θ(d | s): one trunk, one categorical head per decision component (lateral, goal
+    distance, target speed). Masks are applied as logits of -1e9, so a masked class is never
+    sampled and carries no probability mass in the log-probability or entropy."""
+
+    def __init__(self, obs_size: int, head_sizes: tuple[int, ...], cfg: NetConfig = NetConfig()) -> None:
+        super().__init__()
+        self.obs_size, self.head_sizes = obs_size, tuple(head_sizes)
+        self.net = mlp(obs_size, sum(head_sizes), cfg, out_gain=0.01)
+
+    def distributions(self, obs: torch.Tensor, masks: list[torch.Tensor] | None = None) -> list[Categorical]:
+        logits = torch.split(self.net(obs), self.head_sizes, dim=-1)
+        out = []
+        for k, lg in enumerate(logits):
+            if masks is not None:
+                lg = torch.where(masks[k], lg, torch.full_like(lg, MASKED_LOGIT))
+            out.append(Categorical(logits=lg))
+        return out
+
+    def evaluate(self, obs: torch.Tensor, actions: torch.Tensor, masks: list[torch.Tensor] | None = None) -> HeadOutput:
+        dists = self.distributions(obs, masks)
+        lp = torch.stack([d.log_prob(actions[:, k]) for k, d in enumerate(dists)], dim=-1)
+        ent = torch.stack([d.entropy() for d in dists], dim=-1)
+        return HeadOutput(actions, lp, ent)
+
+    @torch.no_grad()
+    def act(self, obs: torch.Tensor, masks: list[torch.Tensor] | None = None, deterministic: bool = False,
+            generator: torch.Generator | None = None) -> HeadOutput:
+        dists = self.distributions(obs, masks)
+        if deterministic:
+            acts = [d.probs.argmax(dim=-1) for d in dists]
+        else:
+            acts = [torch.multinomial(d.probs, 1, generator=generator).squeeze(-1) for d in dists]
+        actions = torch.stack(acts, dim=-1)
+        return self.evaluate(obs, actions, masks)
+
+
+class GaussianControlPolicy(nn.Module):
+    """The end-to-end baseline: a Gaussian over absolute controls (steer, throttle_brake) with a
+    state-independent log-std; the environment clips samples to [-1, 1]."""
+
+    def __init__(self, obs_size: int, action_size: int = 2, cfg: NetConfig = NetConfig(), init_log_std: float = -0.7) -> None:
+        super().__init__()
+        self.obs_size = obs_size
+        self.net = mlp(obs_size, action_size, cfg, out_gain=0.01)
+        self.log_std = nn.Parameter(torch.full((action_size,), init_log_std))
+
+    def distribution(self, obs: torch.Tensor) -> Normal:
+        return Normal(self.net(obs), self.log_std.exp().expand(obs.shape[0], -1))
+
+    def evaluate(self, obs: torch.Tensor, actions: torch.Tensor) -> HeadOutput:
+        d = self.distribution(obs)
+        return HeadOutput(actions, d.log_prob(actions), d.entropy())
+
+    @torch.no_grad()
+    def act(self, obs: torch.Tensor, deterministic: bool = False, generator: torch.Generator | None = None) -> HeadOutput:
+        d = self.distribution(obs)
+        if deterministic:
+            a = d.mean
+        else:
+            a = d.mean + d.stddev * torch.randn(d.mean.shape, generator=generator)
+        return self.evaluate(obs, a)
+
+
+class ValueNet(nn.Module):
+    def __init__(self, obs_size: int, cfg: NetConfig = NetConfig()) -> None:
+        super().__init__()
+        self.net = mlp(obs_size, 1, cfg)
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        return self.net(obs).squeeze(-1)
+
+
+class Discriminator(nn.Module):
+    """D_φ(s, u): the probability that (state, control) came from the policy rather than from a
+    driver. It sees the state and the last ``window`` controls — never the decision."""
+
+    def __init__(self, obs_size: int, control_size: int = 2, window: int = 1, cfg: NetConfig = NetConfig()) -> None:
+        super().__init__()
+        self.obs_size, self.control_size, self.window = obs_size, control_size, window
+        self.net = mlp(obs_size + control_size * window, 1, cfg)
+
+    def forward(self, obs: torch.Tensor, controls: torch.Tensor) -> torch.Tensor:
+        """Logit of "policy"; ``controls`` is (B, window * control_size), newest last."""
+        return self.net(torch.cat([obs, controls], dim=-1)).squeeze(-1)

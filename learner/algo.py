@@ -1,0 +1,130 @@
+"""One learner update (the paper's Algorithm 1, lines 4-7) for LBM and for end-to-end GAIL.
+
+LBM: the policy emits decisions; the planner and controller turned them into the controls in the
+batch; the discriminator judges (s, u) only. E2E: the policy emits the controls itself. Both share
+the discriminator, the reward, GAE and PPO; only the policy and how its actions are re-evaluated
+differ. The single-process trainer and the distributed learner call ``update`` alike.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+
+from common.models.networks import DecisionPolicy, Discriminator, GaussianControlPolicy, NetConfig, ValueNet
+from common.models.normalizer import RunningNorm
+from learner.gail import GAILConfig, control_windows, discriminator_rewards, discriminator_update
+from learner.ppo import PPOBatch, PPOConfig, compute_gae, ppo_update
+
+
+@dataclass
+class Batch:
+    """Steps from one or more episode segments, in order."""
+
+    obs: np.ndarray            # (T, obs)
+    actions: np.ndarray        # (T, heads) int for LBM, (T, 2) float for E2E
+    log_prob: np.ndarray       # (T, heads) for LBM, (T, 2) for E2E: per component, at collection
+    controls: np.ndarray       # (T, 2) what the car received
+    segment_start: np.ndarray  # indices where a segment (an episode or a piece of one) begins
+    dones: np.ndarray          # (T,) the step ended its segment
+    terminated: np.ndarray     # (T,) ... and the episode ended for real (no bootstrap)
+    reasons: list[str]         # (T,) termination reason at terminated steps, "" elsewhere
+    final_obs: np.ndarray      # (T, obs) the observation after the step, used where done & ~terminated
+    masks: list[np.ndarray] | None = None  # per head (T, size) bool, LBM only
+
+    def __post_init__(self) -> None:
+        t = len(self.obs)
+        for name in ("actions", "log_prob", "controls", "dones", "terminated", "final_obs"):
+            if len(getattr(self, name)) != t:
+                raise ValueError(f"batch field {name} has {len(getattr(self, name))} rows, obs has {t}")
+        for name in ("obs", "log_prob", "controls", "final_obs"):
+            if not np.all(np.isfinite(getattr(self, name))):
+                raise ValueError(f"batch field {name} contains NaN or infinity")
+
+
+@dataclass(frozen=True)
+class LearnerConfig:
+    algo: str = "lbm"              # lbm | e2e
+    net: NetConfig = field(default_factory=NetConfig)
+    ppo: PPOConfig = field(default_factory=PPOConfig)
+    gail: GAILConfig = field(default_factory=GAILConfig)
+
+
+class Learner:
+    """Policy, value, discriminator, shared normaliser and their optimisers."""
+
+    def __init__(self, obs_size: int, head_sizes: tuple[int, ...], cfg: LearnerConfig, seed: int = 0) -> None:
+        if cfg.algo not in ("lbm", "e2e"):
+            raise ValueError(f"unknown algorithm {cfg.algo!r}; valid: lbm, e2e")
+        torch.manual_seed(seed)
+        self.cfg, self.obs_size, self.head_sizes = cfg, obs_size, tuple(head_sizes)
+        self.policy = DecisionPolicy(obs_size, head_sizes, cfg.net) if cfg.algo == "lbm" \
+            else GaussianControlPolicy(obs_size, 2, cfg.net)
+        self.value = ValueNet(obs_size, cfg.net)
+        self.disc = Discriminator(obs_size, 2, cfg.gail.window, cfg.net)
+        self.norm = RunningNorm(obs_size)
+        self.pv_params = list(self.policy.parameters()) + list(self.value.parameters())
+        self.pv_opt = torch.optim.Adam(self.pv_params, lr=cfg.ppo.lr)
+        self.d_opt = torch.optim.Adam(self.disc.parameters(), lr=cfg.gail.lr)
+        self.generator = torch.Generator().manual_seed(seed)
+        self.updates = 0
+
+    # ---- helpers ------------------------------------------------------------------------------
+    def _t(self, x, dtype=torch.float32) -> torch.Tensor:
+        return torch.as_tensor(np.asarray(x), dtype=dtype)
+
+    def rewards(self, batch: Batch) -> np.ndarray:
+        """The policy reward of every step from the current discriminator, plus terminal penalties."""
+        obs = self._t(self.norm(batch.obs))
+        u = self._t(control_windows(batch.controls, batch.segment_start, self.cfg.gail.window))
+        r = discriminator_rewards(self.disc, obs, u, self.cfg.gail.reward_clip).numpy().astype(np.float64)
+        for t in np.flatnonzero(batch.terminated):
+            r[t] += self.cfg.gail.terminal_penalty.get(batch.reasons[t], 0.0)
+        return r
+
+    def update(self, batch: Batch, expert_obs: np.ndarray, expert_controls: np.ndarray, expert_starts: np.ndarray) -> dict:
+        """Discriminator step, then PPO on rewards from the updated discriminator."""
+        self.norm.update(batch.obs)
+        g = self.cfg.gail
+        p_obs = self._t(self.norm(batch.obs))
+        p_u = self._t(control_windows(batch.controls, batch.segment_start, g.window))
+        e_obs = self._t(self.norm(expert_obs))
+        e_u = self._t(control_windows(expert_controls, expert_starts, g.window))
+        stats = discriminator_update(self.disc, self.d_opt, p_obs, p_u, e_obs, e_u, g, self.generator)
+
+        rewards = self.rewards(batch)
+        with torch.no_grad():
+            values = self.value(p_obs).numpy()
+            next_v = self.value(self._t(self.norm(batch.final_obs))).numpy()
+        next_values = np.where(batch.terminated, 0.0, next_v)
+        # within a segment, the next state's value is the next row's value
+        inner = ~batch.dones
+        next_values[:-1][inner[:-1]] = values[1:][inner[:-1]]
+        adv, ret = compute_gae(rewards, values, next_values, batch.dones, self.cfg.ppo.gamma, self.cfg.ppo.gae_lambda)
+        ppo_batch = PPOBatch(self._t(batch.log_prob), self._t(adv), self._t(ret), p_obs)
+        if self.cfg.algo == "lbm":
+            actions = self._t(batch.actions, torch.long)
+            masks = [self._t(m, torch.bool) for m in batch.masks] if batch.masks is not None else None
+            evaluate = lambda idx: self.policy.evaluate(p_obs[idx], actions[idx],  # noqa: E731
+                                                        [m[idx] for m in masks] if masks else None)
+        else:
+            actions = self._t(batch.actions)
+            evaluate = lambda idx: self.policy.evaluate(p_obs[idx], actions[idx])  # noqa: E731
+        stats.update(ppo_update(evaluate, self.value, self.pv_opt, self.pv_params, ppo_batch, self.cfg.ppo, self.generator))
+        stats["reward_mean"] = float(rewards.mean())
+        stats["reward_std"] = float(rewards.std())
+        self.updates += 1
+        return stats
+
+    # ---- acting -------------------------------------------------------------------------------
+    def act(self, obs: np.ndarray, masks: list[np.ndarray] | None = None, deterministic: bool = False):
+        """Actions and per-component log-probabilities for a batch of raw observations."""
+        o = self._t(self.norm(np.atleast_2d(obs)))
+        if self.cfg.algo == "lbm":
+            m = [self._t(np.atleast_2d(x), torch.bool) for x in masks] if masks is not None else None
+            out = self.policy.act(o, m, deterministic, self.generator)
+        else:
+            out = self.policy.act(o, deterministic, self.generator)
+        return out.actions.numpy(), out.log_prob.numpy()

@@ -1,0 +1,156 @@
+"""Learning components on tasks small enough to have a known answer: PPO on a multi-head identity
+task, a discriminator on a fixed batch, GAIL through a stand-in planner recovering planted
+decisions, GAE with termination versus truncation, and reproducibility."""
+
+import numpy as np
+import pytest
+import torch
+
+from common.models.networks import DecisionPolicy, Discriminator, ValueNet
+from common.models.normalizer import RunningNorm
+from learner.algo import Batch, Learner, LearnerConfig
+from learner.gail import GAILConfig, control_windows, discriminator_update
+from learner.ppo import PPOBatch, PPOConfig, compute_gae, ppo_update
+
+HEADS = (3, 4)
+STEER = np.array([0.6, 0.0, -0.6])          # lateral class -> steer
+PEDAL = np.array([-0.6, -0.2, 0.2, 0.6])     # speed class -> throttle_brake
+
+
+def planted(obs):
+    """The hidden decision rule: lateral from the largest of the first three features, speed from
+    the fourth feature's quartile."""
+    return np.stack([obs[:, :3].argmax(1), np.digitize(obs[:, 3], [-0.67, 0.0, 0.67])], axis=1)
+
+
+def stand_in_planner(decisions):
+    """Decisions to controls without any knowledge of the state: a lookup, like g_s with a trivial planner."""
+    return np.stack([STEER[decisions[:, 0]], PEDAL[decisions[:, 1]]], axis=1).astype(np.float32)
+
+
+def one_step_batch(obs, actions, log_prob, controls):
+    n = len(obs)
+    return Batch(obs, actions, log_prob, controls, np.arange(n), np.ones(n, bool), np.ones(n, bool),
+                 ["success"] * n, obs.copy(), masks=[np.ones((n, k), bool) for k in HEADS])
+
+
+def test_gae_bootstraps_truncation_but_not_termination():
+    r = np.array([1.0, 1.0, 1.0, 1.0])
+    v = np.array([0.5, 0.5, 0.5, 0.5])
+    dones = np.array([False, True, False, True])
+    # step 1 terminated (next value 0); step 3 truncated (next value V(final) = 2)
+    next_v = np.array([0.5, 0.0, 0.5, 2.0])
+    adv, ret = compute_gae(r, v, next_v, dones, gamma=0.9, lam=1.0)
+    assert ret[1] == pytest.approx(1.0) and ret[0] == pytest.approx(1 + 0.9 * 1.0)
+    assert ret[3] == pytest.approx(1 + 0.9 * 2.0) and ret[2] == pytest.approx(1 + 0.9 * (1 + 0.9 * 2.0))
+    assert np.allclose(adv, ret - v)
+
+
+def test_ppo_learns_a_multi_head_identity_task():
+    torch.manual_seed(0)
+    rng = np.random.default_rng(0)
+    policy, value = DecisionPolicy(6, HEADS), ValueNet(6)
+    params = list(policy.parameters()) + list(value.parameters())
+    opt = torch.optim.Adam(params, lr=3e-3)
+    gen = torch.Generator().manual_seed(0)
+    cfg = PPOConfig(entropy_coef=0.001, minibatch=128, epochs=4)
+    for _ in range(40):
+        obs = rng.standard_normal((512, 6)).astype(np.float32)
+        o = torch.as_tensor(obs)
+        out = policy.act(o, generator=gen)
+        reward = (out.actions.numpy() == planted(obs)).mean(axis=1)
+        adv, ret = compute_gae(reward, value(o).detach().numpy(), np.zeros(512), np.ones(512, bool), 0.99, 0.95)
+        batch = PPOBatch(out.log_prob, torch.as_tensor(adv), torch.as_tensor(ret), o)
+        acts = out.actions
+        ppo_update(lambda idx: policy.evaluate(o[idx], acts[idx]), value, opt, params, batch, cfg, gen)
+    test = rng.standard_normal((2000, 6)).astype(np.float32)
+    greedy = policy.act(torch.as_tensor(test), deterministic=True).actions.numpy()
+    accuracy = (greedy == planted(test)).mean(axis=0)
+    assert accuracy[0] > 0.9 and accuracy[1] > 0.85, accuracy
+
+
+def test_masked_decisions_are_never_sampled_and_carry_no_probability():
+    policy = DecisionPolicy(6, HEADS)
+    obs = torch.randn(500, 6)
+    masks = [torch.tensor([[True, False, True]] * 500), torch.tensor([[False, False, False, True]] * 500)]
+    out = policy.act(obs, masks, generator=torch.Generator().manual_seed(1))
+    assert set(out.actions[:, 0].tolist()) <= {0, 2} and set(out.actions[:, 1].tolist()) == {3}
+    assert torch.allclose(out.log_prob[:, 1], torch.zeros(500))
+
+
+def test_discriminator_loss_falls_on_a_fixed_batch():
+    torch.manual_seed(0)
+    disc = Discriminator(6, 2)
+    opt = torch.optim.Adam(disc.parameters(), lr=3e-3)
+    gen = torch.Generator().manual_seed(0)
+    obs = torch.randn(512, 6)
+    expert_u = torch.as_tensor(stand_in_planner(planted(obs.numpy())))
+    policy_u = torch.rand(512, 2) * 2 - 1
+    cfg = GAILConfig(epochs=1, minibatch=512)
+    first = discriminator_update(disc, opt, obs, policy_u, obs, expert_u, cfg, gen)
+    losses = [discriminator_update(disc, opt, obs, policy_u, obs, expert_u, cfg, gen)["disc_loss"] for _ in range(300)]
+    last = discriminator_update(disc, opt, obs, policy_u, obs, expert_u, cfg, gen)
+    assert last["disc_loss"] < 0.7 * first["disc_loss"]
+    assert np.mean(losses[-50:]) < np.mean(losses[:50])
+    assert last["disc_acc_policy"] > 0.7 and last["disc_acc_expert"] > 0.7
+
+
+def _train_tiny_gail(seed, iterations):
+    rng = np.random.default_rng(seed)
+    expert_obs = rng.standard_normal((4000, 6)).astype(np.float32)
+    expert_u = stand_in_planner(planted(expert_obs))
+    cfg = LearnerConfig(ppo=PPOConfig(entropy_coef=0.003, lr=3e-3, epochs=4), gail=GAILConfig(lr=3e-3))
+    learner = Learner(6, HEADS, cfg, seed=seed)
+    learner.norm.update(expert_obs)
+    curve = []
+    for _ in range(iterations):
+        obs = rng.standard_normal((512, 6)).astype(np.float32)
+        actions, log_prob = learner.act(obs, [np.ones((512, k), bool) for k in HEADS])
+        stats = learner.update(one_step_batch(obs, actions, log_prob, stand_in_planner(actions)),
+                               expert_obs, expert_u, np.arange(len(expert_obs)))
+        curve.append(stats["reward_mean"])
+    return learner, curve, rng
+
+
+def test_gail_through_a_stand_in_planner_recovers_the_planted_decisions():
+    learner, curve, rng = _train_tiny_gail(0, 100)
+    held_out = rng.standard_normal((2000, 6)).astype(np.float32)
+    greedy, _ = learner.act(held_out, [np.ones((2000, k), bool) for k in HEADS], deterministic=True)
+    accuracy = (greedy == planted(held_out)).mean(axis=0)
+    # chance is 1/3 and 1/4; the discriminator only ever saw controls
+    assert accuracy[0] > 0.8 and accuracy[1] > 0.75, accuracy
+
+
+def test_the_same_seed_gives_the_same_training_curve():
+    _, a, _ = _train_tiny_gail(3, 4)
+    _, b, _ = _train_tiny_gail(3, 4)
+    _, c, _ = _train_tiny_gail(4, 4)
+    assert a == b and a != c
+
+
+def test_control_windows_stop_at_episode_starts():
+    u = np.arange(10, dtype=np.float32).reshape(5, 2)
+    w = control_windows(u, np.array([0, 3]), 2)
+    assert w.shape == (5, 4)
+    assert w[0].tolist() == [0, 0, 0, 1] and w[2].tolist() == [2, 3, 4, 5]
+    assert w[3].tolist() == [0, 0, 6, 7]  # a new episode: nothing from the one before
+
+
+def test_normaliser_matches_numpy_and_refuses_nan():
+    rng = np.random.default_rng(0)
+    data = rng.normal(3.0, 2.0, (1000, 4))
+    norm = RunningNorm(4)
+    for chunk in np.array_split(data, 7):
+        norm.update(chunk)
+    assert np.allclose(norm.mean, data.mean(0)) and np.allclose(norm.std, data.std(0, ddof=1), atol=1e-6)
+    again = RunningNorm.from_state(norm.state_dict())
+    assert np.array_equal(again(data[:5]), norm(data[:5]))
+    with pytest.raises(ValueError, match="NaN"):
+        norm.update(np.full((2, 4), np.nan))
+
+
+def test_a_batch_with_nan_is_refused_with_the_field_named():
+    obs = np.zeros((4, 6), np.float32)
+    obs[2, 1] = np.nan
+    with pytest.raises(ValueError, match="obs contains NaN"):
+        one_step_batch(obs, np.zeros((4, 2), int), np.zeros((4, 2)), np.zeros((4, 2)))

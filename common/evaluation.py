@@ -26,7 +26,7 @@ EpisodeRunner = Callable[..., tuple[EpisodeMetrics, np.ndarray]]
 """run(scene, seed, on_tick=None, progress=None) -> (episode record, ego path)."""
 
 
-def _rule_based() -> EpisodeRunner:
+def _rule_based(checkpoint: str | None = None) -> EpisodeRunner:
     from common.stack.modular import ModularDriver
     from common.stack.rollout import generate_traj
     from common.stack.rule_based import RuleBasedAgent
@@ -40,7 +40,7 @@ def _rule_based() -> EpisodeRunner:
     return run
 
 
-def _autopilot() -> EpisodeRunner:
+def _autopilot(checkpoint: str | None = None) -> EpisodeRunner:
     from common.sim.autopilot import Autopilot
     from common.sim.episode import drive_episode
 
@@ -52,7 +52,7 @@ def _autopilot() -> EpisodeRunner:
     return run
 
 
-def _expert() -> EpisodeRunner:
+def _expert(checkpoint: str | None = None) -> EpisodeRunner:
     from common.experts.scripted import ScriptedExpert
     from common.sim.episode import drive_episode
 
@@ -64,14 +64,52 @@ def _expert() -> EpisodeRunner:
     return run
 
 
-AGENTS: dict[str, Callable[[], EpisodeRunner]] = {"rule-based": _rule_based, "expert": _expert, "autopilot": _autopilot}
+def _learned(algo: str):
+    """A trained policy from a checkpoint, acting greedily: LBM through the modular stack, E2E and
+    BC on the controls directly."""
+    def factory(checkpoint: str | None = None) -> EpisodeRunner:
+        from learner.checkpoint import load_checkpoint
+
+        if checkpoint is None:
+            raise ValueError(f"agent {algo} needs --checkpoint")
+        learner, _ = load_checkpoint(checkpoint)
+        if learner.cfg.algo != algo:
+            raise ValueError(f"{checkpoint} holds a {learner.cfg.algo} policy, not {algo}")
+        if algo == "lbm":
+            from common.stack.modular import ModularDriver
+            from common.stack.rollout import generate_traj
+            from learner.collector import PolicyAgent
+
+            agent, driver = PolicyAgent(learner, deterministic=True), ModularDriver()
+
+            def run(scene: Scene, seed: int, on_tick=None, progress=None):
+                r = generate_traj(scene, agent, seed, driver=driver, on_tick=on_tick, progress=progress)
+                return r.metrics, r.path
+            return run
+        from common.sim.episode import drive_episode
+        from common.stack.observation import LocalMapObserver
+
+        observer = LocalMapObserver()
+
+        def act(scene: Scene):
+            a, _ = learner.act(observer.observe(scene), deterministic=True)
+            return float(np.clip(a[0, 0], -1, 1)), float(np.clip(a[0, 1], -1, 1))
+
+        def run_direct(scene: Scene, seed: int, on_tick=None, progress=None):
+            return drive_episode(scene, act, seed, on_tick=on_tick, progress=progress)
+        return run_direct
+    return factory
 
 
-def make_runner(agent: str) -> EpisodeRunner:
-    try:
-        return AGENTS[agent]()
-    except KeyError:
-        raise KeyError(f"unknown agent {agent!r}; valid: {', '.join(AGENTS)}") from None
+AGENTS: dict[str, Callable[..., EpisodeRunner]] = {
+    "rule-based": _rule_based, "expert": _expert, "autopilot": _autopilot,
+    "lbm": _learned("lbm"), "e2e": _learned("e2e"), "bc": _learned("bc")}
+
+
+def make_runner(agent: str, checkpoint: str | None = None) -> EpisodeRunner:
+    if agent not in AGENTS:
+        raise KeyError(f"unknown agent {agent!r}; valid: {', '.join(AGENTS)}")
+    return AGENTS[agent](checkpoint)
 
 
 @dataclass(frozen=True)
@@ -79,11 +117,12 @@ class Job:
     agent: str
     scenario: ScenarioConfig
     seeds: tuple[int, ...]
+    checkpoint: str | None = None
 
 
 def run_job(job: Job) -> list[tuple[dict, list]]:
     """One worker's share: episodes of one scenario (one Scene reused), as (row, path) pairs."""
-    runner = make_runner(job.agent)
+    runner = make_runner(job.agent, job.checkpoint)
     scene = Scene(job.scenario, visuals=False)
     out = []
     try:
@@ -98,13 +137,13 @@ def run_job(job: Job) -> list[tuple[dict, list]]:
 
 
 def plan_jobs(agent: str, scenarios: Iterable[ScenarioConfig], episodes: int, seed: int,
-              chunk: int = 10) -> list[Job]:
+              chunk: int = 10, checkpoint: str | None = None) -> list[Job]:
     """Episode i of every scenario uses seed + i, so scenarios are comparable seed by seed."""
     jobs = []
     for cfg in scenarios:
         seeds = [seed + i for i in range(episodes)]
         for k in range(0, len(seeds), chunk):
-            jobs.append(Job(agent, cfg, tuple(seeds[k:k + chunk])))
+            jobs.append(Job(agent, cfg, tuple(seeds[k:k + chunk]), checkpoint))
     return jobs
 
 

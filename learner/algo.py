@@ -44,9 +44,12 @@ class Batch:
                 raise ValueError(f"batch field {name} contains NaN or infinity")
 
 
+ALGOS = ("lbm", "e2e", "bc")
+
+
 @dataclass(frozen=True)
 class LearnerConfig:
-    algo: str = "lbm"              # lbm | e2e
+    algo: str = "lbm"              # lbm | e2e | bc (behaviour cloning: the e2e policy fitted to the drivers' controls)
     net: NetConfig = field(default_factory=NetConfig)
     ppo: PPOConfig = field(default_factory=PPOConfig)
     gail: GAILConfig = field(default_factory=GAILConfig)
@@ -56,8 +59,8 @@ class Learner:
     """Policy, value, discriminator, shared normaliser and their optimisers."""
 
     def __init__(self, obs_size: int, head_sizes: tuple[int, ...], cfg: LearnerConfig, seed: int = 0) -> None:
-        if cfg.algo not in ("lbm", "e2e"):
-            raise ValueError(f"unknown algorithm {cfg.algo!r}; valid: lbm, e2e")
+        if cfg.algo not in ALGOS:
+            raise ValueError(f"unknown algorithm {cfg.algo!r}; valid: {', '.join(ALGOS)}")
         torch.manual_seed(seed)
         self.cfg, self.obs_size, self.head_sizes = cfg, obs_size, tuple(head_sizes)
         self.policy = DecisionPolicy(obs_size, head_sizes, cfg.net) if cfg.algo == "lbm" \
@@ -117,6 +120,28 @@ class Learner:
         stats["reward_std"] = float(rewards.std())
         self.updates += 1
         return stats
+
+    def bc_update(self, expert_obs: np.ndarray, expert_controls: np.ndarray, epochs: int = 1, minibatch: int = 256) -> dict:
+        """Behaviour cloning: maximum likelihood of the drivers' controls under the Gaussian policy."""
+        if self.cfg.algo != "bc":
+            raise ValueError("bc_update is for the bc algorithm")
+        obs, u = self._t(self.norm(expert_obs)), self._t(expert_controls)
+        losses = []
+        for _ in range(epochs):
+            perm = torch.randperm(len(obs), generator=self.generator)
+            for start in range(0, len(obs), minibatch):
+                idx = perm[start:start + minibatch]
+                loss = -self.policy.evaluate(obs[idx], u[idx]).log_prob.sum(dim=-1).mean()
+                if not torch.isfinite(loss):
+                    raise FloatingPointError(f"behaviour-cloning loss is {loss.item()}")
+                self.pv_opt.zero_grad()
+                loss.backward()
+                self.pv_opt.step()
+                losses.append(loss.item())
+        with torch.no_grad():
+            mse = ((self.policy.distribution(obs).mean - u) ** 2).mean().item()
+        self.updates += 1
+        return {"bc_nll": float(np.mean(losses)), "bc_mse": mse}
 
     # ---- acting -------------------------------------------------------------------------------
     def act(self, obs: np.ndarray, masks: list[np.ndarray] | None = None, deterministic: bool = False):

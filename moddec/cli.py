@@ -144,7 +144,9 @@ def sim(name, speed, seed, episodes, out, video, camera, fps, time_limit, agent,
 
 
 @main.command()
-@click.option("--agent", "-a", default="rule-based", show_default=True, help="rule-based, expert or autopilot.")
+@click.option("--agent", "-a", default="rule-based", show_default=True,
+              help="rule-based, expert, autopilot, or a trained lbm, e2e or bc policy (with --checkpoint).")
+@click.option("--checkpoint", type=click.Path(dir_okay=False), default=None, help="Checkpoint of a trained policy.")
 @click.option("--scenario", "-s", "name", default="all", show_default=True,
               help="Scenario name, NAME@SPEED, or 'all' (every scenario and speed sub-environment).")
 @click.option("--all", "all_", is_flag=True, help="Same as --scenario all.")
@@ -153,7 +155,7 @@ def sim(name, speed, seed, episodes, out, video, camera, fps, time_limit, agent,
 @click.option("--workers", "-j", type=int, default=2, show_default=True, help="Worker processes.")
 @click.option("--out", type=click.Path(file_okay=False, path_type=Path), default=None,
               help="Output folder (default outputs/eval/AGENT).")
-def evaluate(agent, name, all_, episodes, seed, workers, out) -> None:
+def evaluate(agent, checkpoint, name, all_, episodes, seed, workers, out) -> None:
     """Evaluate an agent: one JSON row per episode, the paper's summary table, plots."""
     from tqdm import tqdm
 
@@ -165,9 +167,16 @@ def evaluate(agent, name, all_, episodes, seed, workers, out) -> None:
         raise ModdecError(f"unknown agent {agent!r}; valid: {', '.join(AGENTS)}")
     if episodes < 1 or workers < 1:
         raise ModdecError("--episodes and --workers must be at least 1")
+    if agent in ("lbm", "e2e", "bc"):
+        from learner.checkpoint import CheckpointError
+
+        try:
+            AGENTS[agent](checkpoint)  # fail here, once, rather than in every worker
+        except (CheckpointError, ValueError) as e:
+            raise ModdecError(str(e)) from None
     configs = _scenario_list("all" if all_ else name, None)
     out = out or Path("outputs/eval") / agent
-    jobs = plan_jobs(agent, configs, episodes, seed)
+    jobs = plan_jobs(agent, configs, episodes, seed, checkpoint=checkpoint)
     with tqdm(total=len(configs) * episodes, desc=f"evaluate {agent}", unit="episode", disable=None) as bar:
         results = run_eval(jobs, workers, progress=bar)
     rows = [r for r, _ in results]
@@ -242,7 +251,7 @@ def bench_loop_cmd(ticks: int, name: str) -> None:
         click.echo(f"{cfg.label:28} {rate:9.0f} {episodes:8d}")
 
 
-from moddec import demos_cli  # noqa: E402,F401  (registers `demos`, `drive` and `bench collect`)
+from moddec import demos_cli, train_cli  # noqa: E402,F401  (register their commands)
 
 if __name__ == "__main__":
     sys.exit(main())

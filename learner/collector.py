@@ -1,0 +1,122 @@
+"""Collecting policy experience in fixed-length segments from one environment copy.
+
+A collector keeps its episode running across calls (a segment may end mid-episode: it is then a
+truncation and the value of the next observation bootstraps it). LBM acts through the modular
+stack (GENERATE-TRAJ's per-tick StackDriver with the policy as decision agent); E2E emits controls
+directly. Episode i of a collector uses seed ``seed + i * stride``, so copies never share a seed.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from common.scenarios import ScenarioConfig
+from common.sim.outcome import Termination
+from common.sim.scene import Scene
+from common.stack.decision import DecisionMasks
+from common.stack.observation import LocalMapObserver
+from common.stack.rollout import AgentOutput, StackDriver
+from learner.algo import Batch, Learner
+
+
+class PolicyAgent:
+    """The learned decision policy as a DecisionAgent for the modular stack."""
+
+    def __init__(self, learner: Learner, deterministic: bool = False) -> None:
+        self.learner, self.deterministic = learner, deterministic
+
+    def reset(self, scene: Scene) -> None:
+        pass
+
+    def act(self, obs: np.ndarray, masks: DecisionMasks, scene: Scene) -> AgentOutput:
+        actions, log_prob = self.learner.act(obs, list(masks.heads()), self.deterministic)
+        return AgentOutput(tuple(int(a) for a in actions[0]), tuple(float(x) for x in log_prob[0]))
+
+
+@dataclass
+class Segment:
+    batch: Batch
+    episodes: list[dict]   # metrics of the episodes that ended in this segment
+
+
+class Collector:
+    def __init__(self, scenario: ScenarioConfig, learner: Learner, seed: int, stride: int = 1_000_003) -> None:
+        self.scene = Scene(scenario, visuals=False)
+        self.learner = learner
+        self.observer = LocalMapObserver()
+        self.stack = StackDriver(PolicyAgent(learner), observer=self.observer) if learner.cfg.algo == "lbm" else None
+        self.seed, self.stride = seed, stride
+        self.episode = 0
+        self.steps = 0
+        self._start_episode()
+
+    def _start_episode(self) -> None:
+        self.scene.reset(self.seed + self.episode * self.stride)
+        if self.stack is not None:
+            self.stack.reset(self.scene)
+        self.obs = self.observer.observe(self.scene)
+        self.episode += 1
+
+    def _act(self, obs: np.ndarray):
+        if self.stack is not None:
+            r = self.stack.tick(self.scene, obs)
+            return np.array(r.decision.as_tuple()), np.array(r.output.log_prob), [m.copy() for m in r.masks.heads()], r.control
+        actions, log_prob = self.learner.act(obs)
+        a = actions[0]
+        return a, log_prob[0], None, (float(np.clip(a[0], -1, 1)), float(np.clip(a[1], -1, 1)))
+
+    def collect(self, steps: int) -> Segment:
+        rec = {k: [] for k in ("obs", "act", "lp", "u", "done", "term", "reason", "final")}
+        masks: list[list[np.ndarray]] = []
+        starts, episodes = [0], []
+        for t in range(steps):
+            obs = self.obs
+            action, log_prob, mask, u = self._act(obs)
+            report = self.scene.step(u)
+            self.steps += 1
+            nxt = self.observer.observe(self.scene)
+            end = report.termination
+            rec["obs"].append(obs)
+            rec["act"].append(action)
+            rec["lp"].append(log_prob)
+            rec["u"].append(u)
+            rec["final"].append(nxt)
+            if mask is not None:
+                masks.append(mask)
+            last = t == steps - 1
+            rec["done"].append(end is not None or last)
+            rec["term"].append(end is not None and end is not Termination.TIMEOUT)
+            rec["reason"].append(end.value if end is not None else "")
+            if end is not None:
+                episodes.append(self.scene.metrics().as_dict())
+                self._start_episode()
+                if not last:
+                    starts.append(t + 1)
+            else:
+                self.obs = nxt
+        heads = [np.array([m[k] for m in masks]) for k in range(len(masks[0]))] if masks else None
+        batch = Batch(np.array(rec["obs"], np.float32), np.array(rec["act"]), np.array(rec["lp"], np.float32),
+                      np.array(rec["u"], np.float32), np.array(starts), np.array(rec["done"]), np.array(rec["term"]),
+                      rec["reason"], np.array(rec["final"], np.float32), heads)
+        return Segment(batch, episodes)
+
+    def close(self) -> None:
+        self.scene.close()
+
+
+def concat_batches(batches: list[Batch]) -> Batch:
+    """One batch from several collectors' segments (each keeps its own segment boundaries)."""
+    offset, starts = 0, []
+    for b in batches:
+        starts.append(b.segment_start + offset)
+        offset += len(b.obs)
+    masks = None
+    if batches[0].masks is not None:
+        masks = [np.concatenate([b.masks[k] for b in batches]) for k in range(len(batches[0].masks))]
+    return Batch(np.concatenate([b.obs for b in batches]), np.concatenate([b.actions for b in batches]),
+                 np.concatenate([b.log_prob for b in batches]), np.concatenate([b.controls for b in batches]),
+                 np.concatenate(starts), np.concatenate([b.dones for b in batches]),
+                 np.concatenate([b.terminated for b in batches]), [r for b in batches for r in b.reasons],
+                 np.concatenate([b.final_obs for b in batches]), masks)

@@ -1,0 +1,214 @@
+"""The single-process trainer (the paper's Algorithm 1), one readable loop.
+
+Per iteration: every environment copy collects ``batch / envs`` steps with the current policy;
+the learner updates the discriminator and then the policy on rewards from it; statistics go to
+CSV and TensorBoard; a checkpoint is written every ``checkpoint_every`` iterations and at the end.
+Several scenarios (and speed sub-environments) can be mixed into one policy (distillation):
+environment copy i drives scenario i mod len(scenarios), and the expert data mixes them all.
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import json
+import math
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from common.demos.collect import CollectConfig, ensure_dataset
+from common.demos.dataset import Dataset
+from common.scenarios import get_scenario
+from common.stack.decision import DecisionSpace
+from common.stack.observation import LAYOUT
+from learner.algo import Learner, LearnerConfig
+from learner.checkpoint import load_checkpoint, save_checkpoint
+from learner.collector import Collector, concat_batches
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    scenarios: tuple[str, ...] = ("single_lane_following",)
+    algo: str = "lbm"
+    steps: int = 50_000            # environment steps in total
+    batch: int = 512               # steps per update (the paper's batch)
+    envs: int = 2                  # environment copies in this process
+    seed: int = 0
+    dataset: str | None = None     # default outputs/demos/expert, built on first use
+    demo_keep: int = 100           # demonstrations per sub-environment when building the dataset
+    demo_attempts: int = 1000
+    bc_epochs: int = 50
+    checkpoint_every: int = 10
+    out: str = "outputs/train/run"
+    learner: LearnerConfig = field(default_factory=LearnerConfig)
+
+    def __post_init__(self) -> None:
+        if self.batch % self.envs:
+            raise ValueError(f"batch ({self.batch}) must be a multiple of envs ({self.envs})")
+        if self.steps < self.batch:
+            raise ValueError(f"steps ({self.steps}) must be at least one batch ({self.batch})")
+        for name in self.scenarios:
+            get_scenario(name)  # unknown names fail here, listing the valid ones
+
+
+def _labels(cfg: TrainConfig) -> list:
+    out = []
+    for name in cfg.scenarios:
+        sc = get_scenario(name)
+        out += [sc] if "@" in name or not sc.speed_envs else [sc.variant(v) for v in sc.speed_envs]
+    return out
+
+
+def load_expert(cfg: TrainConfig, progress=None) -> Dataset:
+    variants = _labels(cfg)
+    root = Path(cfg.dataset) if cfg.dataset else Path("outputs/demos/expert")
+    if cfg.dataset and (root / "index.json").exists():
+        ds = Dataset(root)
+        missing = [v.label for v in variants if v.label not in ds.labels]
+        if missing:
+            raise ValueError(f"dataset {root} has no demonstrations for {', '.join(missing)} (it has {', '.join(ds.labels)})")
+        return ds
+    return ensure_dataset(variants, root, CollectConfig(episodes=cfg.demo_attempts, keep=cfg.demo_keep, workers=2),
+                          progress=progress)
+
+
+class Trainer:
+    def __init__(self, cfg: TrainConfig, resume: Path | None = None, dataset: Dataset | None = None) -> None:
+        self.cfg = cfg
+        self.out = Path(cfg.out)
+        self.out.mkdir(parents=True, exist_ok=True)
+        self.dataset = dataset or load_expert(cfg)
+        labels = [v.label for v in _labels(cfg)]
+        expert = self.dataset.arrays(labels)
+        self.expert_obs, self.expert_u, self.expert_starts = expert.obs, expert.control, expert.episode_start
+        self.iteration, self.env_steps, self.history = 0, 0, []
+        if resume is not None:
+            self.learner, extra = load_checkpoint(resume)
+            if extra.get("dataset_hash") != self.dataset.content_hash:
+                raise ValueError(f"{resume} was trained on dataset {extra.get('dataset_hash', '?')[:12]}, "
+                                 f"this run has {self.dataset.content_hash[:12]}")
+            self.iteration, self.env_steps = extra["iteration"], extra["env_steps"]
+            self.history = extra.get("history", [])
+            episode_counts = extra.get("collector_episodes", [])
+        else:
+            self.learner = Learner(LAYOUT.size, DecisionSpace().sizes, dataclasses.replace(cfg.learner, algo=cfg.algo),
+                                   seed=cfg.seed)
+            self.learner.norm.update(self.expert_obs)
+            episode_counts = []
+        scenarios = _labels(cfg)
+        self.collectors = []
+        if cfg.algo != "bc":
+            for i in range(cfg.envs):
+                c = Collector(scenarios[i % len(scenarios)], self.learner, seed=cfg.seed * 7919 + i)
+                if i < len(episode_counts):  # resume: continue with the next unused seeds
+                    c.episode = episode_counts[i]
+                    c._start_episode()
+                self.collectors.append(c)
+
+    @property
+    def iterations(self) -> int:
+        return self.cfg.steps // self.cfg.batch if self.cfg.algo != "bc" else self.cfg.bc_epochs
+
+    def checkpoint(self, name: str = "checkpoint.pt") -> Path:
+        extra = {"iteration": self.iteration, "env_steps": self.env_steps, "dataset_hash": self.dataset.content_hash,
+                 "scenarios": list(self.cfg.scenarios), "algo": self.cfg.algo, "history": self.history,
+                 "collector_episodes": [c.episode for c in self.collectors]}
+        return save_checkpoint(self.out / name, self.learner, extra)
+
+    def step(self) -> dict:
+        """One iteration: collect a batch, update, log."""
+        t0 = time.perf_counter()
+        if self.cfg.algo == "bc":
+            stats = self.learner.bc_update(self.expert_obs, self.expert_u)
+            episodes: list[dict] = []
+        else:
+            per_env = self.cfg.batch // self.cfg.envs
+            segments = [c.collect(per_env) for c in self.collectors]
+            batch = concat_batches([s.batch for s in segments])
+            episodes = [e for s in segments for e in s.episodes]
+            self.env_steps += len(batch.obs)
+            t1 = time.perf_counter()
+            stats = self.learner.update(batch, self.expert_obs, self.expert_u, self.expert_starts)
+            stats["update_s"] = time.perf_counter() - t1
+        for k, v in list(stats.items()):
+            if isinstance(v, float) and not math.isfinite(v):
+                raise FloatingPointError(f"iteration {self.iteration}: {k} is {v}; stopping without writing a checkpoint")
+        self.iteration += 1
+        row = {"iteration": self.iteration, "env_steps": self.env_steps, "wall_s": time.perf_counter() - t0,
+               "episodes": len(episodes),
+               "success_rate": float(np.mean([e["success"] for e in episodes])) if episodes else float("nan"),
+               "collision_rate": float(np.mean([e["collision"] for e in episodes])) if episodes else float("nan"),
+               **{k: v for k, v in stats.items() if not isinstance(v, list)}}
+        for k, v in stats.items():
+            if isinstance(v, list):
+                for j, x in enumerate(v):
+                    row[f"{k}_{j}"] = x
+        self.history.append(row)
+        return row
+
+    def train(self, progress=None, tensorboard: bool = True) -> list[dict]:
+        writer = None
+        if tensorboard:
+            from torch.utils.tensorboard import SummaryWriter
+            writer = SummaryWriter(str(self.out / "tb"))
+        try:
+            while self.iteration < self.iterations:
+                row = self.step()
+                self._log_csv(row)
+                if writer is not None:
+                    for k, v in row.items():
+                        if isinstance(v, (int, float)) and k != "iteration" and math.isfinite(v):
+                            writer.add_scalar(k, v, row["env_steps"] or row["iteration"])
+                if progress is not None:
+                    progress.update(1)
+                    progress.set_postfix_str(f"steps {row['env_steps']} success {row['success_rate']:.2f}")
+                if self.iteration % self.cfg.checkpoint_every == 0:
+                    self.checkpoint()
+            self.checkpoint()
+        finally:
+            if writer is not None:
+                writer.close()
+        plot_learning_curve(self.history, self.out / "learning_curve.png", self.cfg)
+        (self.out / "config.json").write_text(json.dumps({"scenarios": self.cfg.scenarios, "algo": self.cfg.algo,
+                                                           "steps": self.cfg.steps, "batch": self.cfg.batch,
+                                                           "envs": self.cfg.envs, "seed": self.cfg.seed}, indent=1))
+        return self.history
+
+    def _log_csv(self, row: dict) -> None:
+        path = self.out / "metrics.csv"
+        new = not path.exists()
+        with open(path, "a", newline="") as fh:
+            w = csv.DictWriter(fh, fieldnames=list(row), extrasaction="ignore")
+            if new:
+                w.writeheader()
+            w.writerow(row)
+
+    def close(self) -> None:
+        for c in self.collectors:
+            c.close()
+
+
+def plot_learning_curve(history: list[dict], out: Path, cfg: TrainConfig) -> Path:
+    from common.sim.plots import plt
+
+    x = [h["env_steps"] or h["iteration"] for h in history]
+    keys = [k for k in ("success_rate", "collision_rate", "reward_mean", "disc_acc_expert", "disc_acc_policy", "bc_mse")
+            if any(k in h for h in history)]
+    fig, axes = plt.subplots(1, len(keys), figsize=(3.6 * len(keys), 3.2), squeeze=False)
+    for ax, k in zip(axes[0], keys):
+        y = np.array([h.get(k, np.nan) for h in history], dtype=float)
+        ax.plot(x, y, lw=0.8, alpha=0.5)
+        if len(y) >= 5:
+            kernel = np.ones(5) / 5
+            ok = np.isfinite(y)
+            ax.plot(np.array(x)[ok][2:-2] if ok.sum() >= 5 else [], np.convolve(y[ok], kernel, "valid") if ok.sum() >= 5 else [], lw=1.6)
+        ax.set_title(k, fontsize=9)
+        ax.set_xlabel("environment steps" if cfg.algo != "bc" else "epoch", fontsize=8)
+    fig.suptitle(f"{cfg.algo} on {', '.join(cfg.scenarios)}", fontsize=10)
+    fig.tight_layout()
+    fig.savefig(out, dpi=100)
+    plt.close(fig)
+    return out

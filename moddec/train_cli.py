@@ -1,0 +1,96 @@
+"""``moddec train``: the single-process trainer."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import click
+
+from moddec.cli import ModdecError, bench, main
+
+
+@main.command()
+@click.option("--scenario", "-s", "scenarios", multiple=True, default=("single_lane_following",), show_default=True,
+              help="Scenario name or NAME@SPEED; repeat to mix several into one policy (distillation).")
+@click.option("--algo", type=click.Choice(["lbm", "e2e", "bc"]), default="lbm", show_default=True,
+              help="lbm: GAIL through the planner and controller; e2e: GAIL on controls; bc: behaviour cloning.")
+@click.option("--steps", type=int, default=50_000, show_default=True, help="Environment steps (bc: ignored).")
+@click.option("--batch", type=int, default=512, show_default=True, help="Steps per update.")
+@click.option("--envs", type=int, default=2, show_default=True, help="Environment copies in this process.")
+@click.option("--epochs", type=int, default=50, show_default=True, help="bc: passes over the demonstrations.")
+@click.option("--seed", type=int, default=0, show_default=True)
+@click.option("--dataset", type=click.Path(file_okay=False), default=None,
+              help="Demonstration dataset (default outputs/demos/expert, collected on first use).")
+@click.option("--out", type=click.Path(file_okay=False, path_type=Path), default=None,
+              help="Run folder (default outputs/train/ALGO_SCENARIOS).")
+@click.option("--resume", type=click.Path(dir_okay=False, path_type=Path), default=None, help="Checkpoint to continue from.")
+@click.option("--checkpoint-every", type=int, default=10, show_default=True, help="Iterations between checkpoints.")
+def train(scenarios, algo, steps, batch, envs, epochs, seed, dataset, out, resume, checkpoint_every) -> None:
+    """Train a policy from demonstrations; checkpoints, metrics.csv, TensorBoard and a learning curve."""
+    import torch
+    from tqdm import tqdm
+
+    from common.recording.mcap_file import RecordingError
+    from learner.checkpoint import CheckpointError
+    from learner.trainer import Trainer, TrainConfig
+
+    torch.set_num_threads(1)  # small networks: the simulation, not torch, is the cost
+    out = out or Path("outputs/train") / f"{algo}_{'+'.join(s.replace('@', '_') for s in scenarios)}"
+    try:
+        cfg = TrainConfig(scenarios=tuple(scenarios), algo=algo, steps=steps, batch=batch, envs=envs, seed=seed,
+                          dataset=dataset, bc_epochs=epochs, checkpoint_every=checkpoint_every, out=str(out))
+        trainer = Trainer(cfg, resume=resume)
+    except (KeyError, ValueError, RecordingError, CheckpointError) as e:
+        raise ModdecError(str(e).strip('"')) from None
+    try:
+        with tqdm(total=trainer.iterations, initial=trainer.iteration, desc=f"train {algo}", unit="update",
+                  disable=None) as bar:
+            history = trainer.train(progress=bar)
+    except FloatingPointError as e:
+        raise ModdecError(f"training stopped: {e}") from None
+    finally:
+        trainer.close()
+    last = history[-1] if history else {}
+    click.echo(f"{trainer.iteration} updates, {trainer.env_steps} environment steps; last: "
+               + ", ".join(f"{k} {v:.3g}" for k, v in last.items() if isinstance(v, float)))
+    click.echo(f"wrote {out / 'checkpoint.pt'}, metrics.csv, tb/ and learning_curve.png in {out}/")
+
+
+@bench.command("update")
+@click.option("--batch", type=int, default=512, show_default=True)
+@click.option("--repeats", type=int, default=5, show_default=True)
+def bench_update(batch: int, repeats: int) -> None:
+    """Time of one learner update (discriminator + PPO) on a batch of synthetic steps, one core."""
+    import time
+
+    import numpy as np
+
+    from common.sim.bench import pin_to_one_core
+    from common.stack.decision import DecisionSpace
+    from common.stack.observation import LAYOUT
+    from learner.algo import Batch, Learner, LearnerConfig
+
+    import torch
+
+    torch.set_num_threads(1)  # one core: more threads than cores only thrash
+    click.echo(f"pinned to core {pin_to_one_core()}, 1 torch thread; batch {batch}, {repeats} updates after one warm-up")
+    rng = np.random.default_rng(0)
+    sizes = DecisionSpace().sizes
+    for algo in ("lbm", "e2e"):
+        learner = Learner(LAYOUT.size, sizes, LearnerConfig(algo=algo))
+        obs = rng.standard_normal((batch, LAYOUT.size)).astype(np.float32)
+        expert = rng.standard_normal((4 * batch, LAYOUT.size)).astype(np.float32)
+        expert_u = rng.uniform(-1, 1, (4 * batch, 2)).astype(np.float32)
+        actions = np.stack([rng.integers(0, k, batch) for k in sizes], 1) if algo == "lbm" else rng.standard_normal((batch, 2))
+        lp = np.full((batch, 3 if algo == "lbm" else 2), -1.0, np.float32)
+        dones = np.zeros(batch, bool)
+        dones[-1] = True
+        b = Batch(obs, actions, lp, rng.uniform(-1, 1, (batch, 2)).astype(np.float32), np.array([0]), dones,
+                  np.zeros(batch, bool), [""] * batch, obs, [np.ones((batch, k), bool) for k in sizes] if algo == "lbm" else None)
+        learner.update(b, expert, expert_u, np.array([0]))
+        times = []
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            learner.update(b, expert, expert_u, np.array([0]))
+            times.append(time.perf_counter() - t0)
+        click.echo(f"{algo}: median {1000 * np.median(times):.0f} ms per update (min {1000 * min(times):.0f})")

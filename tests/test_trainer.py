@@ -1,0 +1,117 @@
+"""The trainer end to end on real demonstrations: checkpoints that reproduce actions, resume,
+clear refusals of corrupt checkpoints and poisoned training, and the CLI."""
+
+import numpy as np
+import pytest
+import torch
+from click.testing import CliRunner
+
+from common.demos.collect import CollectConfig, collect
+from common.scenarios import get_scenario
+from learner.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
+from learner.trainer import Trainer, TrainConfig
+from moddec.cli import main
+
+LABEL = "crossroad_merge@25"
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory):
+    root = tmp_path_factory.mktemp("demos")
+    collect([get_scenario(LABEL)], root, CollectConfig(episodes=3, keep=2))
+    return root
+
+
+def _trainer(dataset, tmp_path, algo="lbm", steps=512, **kw):
+    cfg = TrainConfig(scenarios=(LABEL,), algo=algo, steps=steps, batch=256, envs=2, dataset=str(dataset),
+                      out=str(tmp_path / algo), bc_epochs=2, **kw)
+    return Trainer(cfg)
+
+
+@pytest.mark.parametrize("algo", ["lbm", "e2e", "bc"])
+def test_save_load_gives_identical_actions(dataset, tmp_path, algo):
+    t = _trainer(dataset, tmp_path, algo)
+    try:
+        t.train(tensorboard=False)
+    finally:
+        t.close()
+    learner, extra = load_checkpoint(tmp_path / algo / "checkpoint.pt")
+    assert extra["iteration"] == t.iteration and extra["dataset_hash"] == t.dataset.content_hash
+    obs = t.expert_obs[:50]
+    masks = [np.ones((50, k), bool) for k in learner.head_sizes] if algo == "lbm" else None
+    a, lp = t.learner.act(obs, masks, deterministic=True)
+    b, lq = learner.act(obs, masks, deterministic=True)
+    assert np.array_equal(a, b) and np.allclose(lp, lq)
+    assert (tmp_path / algo / "learning_curve.png").exists() and (tmp_path / algo / "metrics.csv").exists()
+
+
+def test_resume_continues_counts_and_state(dataset, tmp_path):
+    t = _trainer(dataset, tmp_path, steps=512)
+    try:
+        t.train(tensorboard=False)
+    finally:
+        t.close()
+    cfg = TrainConfig(scenarios=(LABEL,), steps=1024, batch=256, envs=2, dataset=str(dataset), out=str(tmp_path / "lbm"))
+    r = Trainer(cfg, resume=tmp_path / "lbm" / "checkpoint.pt")
+    try:
+        assert r.iteration == 2 and r.env_steps == 512 and len(r.history) == 2
+        assert [c.episode for c in r.collectors] == [c.episode + 1 for c in t.collectors]  # next unused seeds
+        for p, q in zip(r.learner.policy.parameters(), t.learner.policy.parameters()):
+            assert torch.equal(p, q)
+        r.train(tensorboard=False)
+        assert r.iteration == 4 and r.env_steps == 1024
+    finally:
+        r.close()
+
+
+def test_corrupt_and_foreign_checkpoints_are_refused(dataset, tmp_path):
+    t = _trainer(dataset, tmp_path, "bc")
+    try:
+        path = t.checkpoint()
+    finally:
+        t.close()
+    data = bytearray(path.read_bytes())
+    data[len(data) // 2] ^= 0xFF
+    path.write_bytes(bytes(data))
+    with pytest.raises(CheckpointError, match="checksum mismatch"):
+        load_checkpoint(path)
+    path.write_bytes(bytes(data[: len(data) // 3]))
+    with pytest.raises(CheckpointError, match="checksum mismatch"):
+        load_checkpoint(path)
+    other = tmp_path / "other.pt"
+    torch.save({"weights": torch.zeros(3)}, other)
+    with pytest.raises(CheckpointError, match="not a moddec checkpoint"):
+        load_checkpoint(other)
+
+
+def test_nan_in_training_stops_without_a_poisoned_checkpoint(dataset, tmp_path):
+    t = _trainer(dataset, tmp_path, "lbm")
+    try:
+        with torch.no_grad():
+            next(t.learner.policy.parameters()).fill_(float("nan"))
+        with pytest.raises((FloatingPointError, ValueError)):
+            t.train(tensorboard=False)
+        with pytest.raises(CheckpointError, match="NaN"):
+            save_checkpoint(tmp_path / "poisoned.pt", t.learner, {})
+        assert not (tmp_path / "lbm" / "checkpoint.pt").exists()
+        assert not (tmp_path / "poisoned.pt").exists()
+    finally:
+        t.close()
+
+
+def test_train_cli_and_its_errors(dataset, tmp_path):
+    runner = CliRunner()
+    r = runner.invoke(main, ["train", "-s", LABEL, "--algo", "bc", "--epochs", "2", "--dataset", str(dataset),
+                             "--out", str(tmp_path / "cli")])
+    assert r.exit_code == 0, r.output
+    assert (tmp_path / "cli" / "checkpoint.pt").exists()
+    r = runner.invoke(main, ["evaluate", "-a", "bc", "--checkpoint", str(tmp_path / "cli" / "checkpoint.pt"),
+                             "-s", LABEL, "-n", "1", "-j", "1", "--out", str(tmp_path / "ev")])
+    assert r.exit_code == 0, r.output
+    assert "crossroad_merge@25" in r.output
+    r = runner.invoke(main, ["evaluate", "-a", "lbm", "--checkpoint", str(tmp_path / "cli" / "checkpoint.pt"), "-s", LABEL])
+    assert r.exit_code == 2 and "holds a bc policy" in r.output
+    r = runner.invoke(main, ["train", "-s", "nowhere"])
+    assert r.exit_code == 2 and "unknown scenario" in r.output
+    r = runner.invoke(main, ["train", "-s", "overtake", "--dataset", str(dataset)])
+    assert r.exit_code == 2 and "no demonstrations for overtake" in r.output

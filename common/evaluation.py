@@ -213,10 +213,7 @@ def summary_markdown(agent: str, summaries: list[Summary]) -> str:
 
 
 def plot_summary(agent: str, summaries: list[Summary], out: Path) -> Path:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from common.sim.plots import plt, save_figure
 
     names = [s.scenario for s in summaries]
     fig, axes = plt.subplots(1, 4, figsize=(16, max(3.0, 0.45 * len(names) + 1.5)), sharey=True)
@@ -238,11 +235,7 @@ def plot_summary(agent: str, summaries: list[Summary], out: Path) -> Path:
     axes[0].set_yticks(y, names, fontsize=8)
     axes[0].invert_yaxis()
     fig.suptitle(f"{agent}: {summaries[0].episodes if summaries else 0} episodes per scenario")
-    fig.tight_layout()
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out, dpi=100)
-    plt.close(fig)
-    return out
+    return save_figure(fig, out)
 
 
 def write_rows(rows: list[dict], path: Path) -> Path:

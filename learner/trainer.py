@@ -192,7 +192,7 @@ class Trainer:
 
 
 def plot_learning_curve(history: list[dict], out: Path, cfg: TrainConfig) -> Path:
-    from common.sim.plots import plt
+    from common.sim.plots import plt, save_figure
 
     x = [h["env_steps"] or h["iteration"] for h in history]
     keys = [k for k in ("success_rate", "collision_rate", "reward_mean", "disc_acc_expert", "disc_acc_policy", "bc_mse")
@@ -208,7 +208,4 @@ def plot_learning_curve(history: list[dict], out: Path, cfg: TrainConfig) -> Pat
         ax.set_title(k, fontsize=9)
         ax.set_xlabel("environment steps" if cfg.algo != "bc" else "epoch", fontsize=8)
     fig.suptitle(f"{cfg.algo} on {', '.join(cfg.scenarios)}", fontsize=10)
-    fig.tight_layout()
-    fig.savefig(out, dpi=100)
-    plt.close(fig)
-    return out
+    return save_figure(fig, out)

@@ -94,3 +94,42 @@ def bench_update(batch: int, repeats: int) -> None:
             learner.update(b, expert, expert_u, np.array([0]))
             times.append(time.perf_counter() - t0)
         click.echo(f"{algo}: median {1000 * np.median(times):.0f} ms per update (min {1000 * min(times):.0f})")
+
+
+@main.command()
+@click.option("--scenario", "-s", "scenarios", multiple=True, required=True, help="Scenario name or NAME@SPEED (repeatable).")
+@click.option("--lbm", type=click.Path(dir_okay=False), default=None, help="LBM checkpoint.")
+@click.option("--e2e", type=click.Path(dir_okay=False), default=None, help="End-to-end GAIL checkpoint.")
+@click.option("--bc", type=click.Path(dir_okay=False), default=None, help="Behaviour-cloning checkpoint.")
+@click.option("--episodes", "-n", type=int, default=50, show_default=True)
+@click.option("--seed", type=int, default=1000, show_default=True, help="Episode i uses seed + i (held out from training).")
+@click.option("--workers", "-j", type=int, default=2, show_default=True)
+@click.option("--out", type=click.Path(file_okay=False, path_type=Path), default=Path("outputs/report"), show_default=True)
+def report(scenarios, lbm, e2e, bc, episodes, seed, workers, out) -> None:
+    """The paper's comparison table (LBM, E2E, BC, rule-based, expert) as Markdown and PNG, with
+    trajectory figures per scenario."""
+    from tqdm import tqdm
+
+    from common.evaluation import AGENTS
+    from common.report import comparison_markdown, plot_comparison, plot_trajectories, run_agents
+    from learner.checkpoint import CheckpointError
+    from moddec.cli import _scenario_list
+
+    configs = [c for name in scenarios for c in _scenario_list(name, None)]
+    agents: dict[str, str | None] = {k: v for k, v in (("lbm", lbm), ("e2e", e2e), ("bc", bc)) if v}
+    for a, ckpt in agents.items():
+        try:
+            AGENTS[a](ckpt)
+        except (CheckpointError, ValueError) as e:
+            raise ModdecError(str(e)) from None
+    agents.update({"rule-based": None, "expert": None})
+    with tqdm(total=len(agents) * len(configs) * episodes, desc="report", unit="episode", disable=None) as bar:
+        runs = run_agents(agents, configs, episodes, seed, workers, progress=bar)
+    table = comparison_markdown(runs)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "comparison.md").write_text(table)
+    plot_comparison(runs, out / "comparison.png")
+    for cfg in configs:
+        plot_trajectories(runs, cfg, out / f"trajectories_{cfg.label.replace('@', '_')}.png", seed)
+    click.echo(table)
+    click.echo(f"wrote comparison.md, comparison.png and trajectory figures to {out}/")

@@ -12,7 +12,7 @@ import numpy as np
 from common.demos.dataset import Dataset
 from common.road.maps import build_map
 from common.scenarios import get_scenario
-from common.sim.plots import draw_map, plt
+from common.sim.plots import draw_map, plt, save_figure
 
 
 @dataclass(frozen=True)
@@ -97,11 +97,7 @@ def plot_dataset(ds: Dataset, paths: dict[str, list[np.ndarray]], out: Path, per
         ax.set_title(f"{label} ({len(paths[label])} episodes)", fontsize=9)
         ax.tick_params(labelsize=7)
     fig.suptitle(f"Demonstrations in {ds.root.name}", fontsize=11)
-    fig.tight_layout()
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out, dpi=100)
-    plt.close(fig)
-    return out
+    return save_figure(fig, out)
 
 
 def plot_comfort(rows: list[VariantStats], out: Path) -> Path:
@@ -117,8 +113,4 @@ def plot_comfort(rows: list[VariantStats], out: Path) -> Path:
         ax.set_xlabel(name)
         ax.invert_yaxis()
         ax.legend(fontsize=7, loc="lower right")
-    fig.tight_layout()
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out, dpi=100)
-    plt.close(fig)
-    return out
+    return save_figure(fig, out)

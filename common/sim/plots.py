@@ -17,6 +17,16 @@ ROAD_COLOUR = "#b8b8b8"
 JUNCTION_COLOUR = "#d8d8d8"
 
 
+def save_figure(fig, out: Path, dpi: int = 100) -> Path:
+    """Lay out, write (creating the folder) and close a figure."""
+    fig.tight_layout()
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=dpi)
+    plt.close(fig)
+    return out
+
+
 def draw_map(ax, network: RoadNetwork) -> None:
     """Lanes as grey strips (junction lanes lighter), drawn under everything else."""
     for lane in network.lanes:
@@ -52,8 +62,4 @@ def plot_paths(network: RoadNetwork, paths: Sequence[np.ndarray], labels: Sequen
         ax.set_title(title)
     if len(paths) <= 12:
         ax.legend(loc="best", fontsize=8)
-    fig.tight_layout()
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out, dpi=110)
-    plt.close(fig)
-    return out
+    return save_figure(fig, out, dpi=110)

@@ -133,3 +133,29 @@ def report(scenarios, lbm, e2e, bc, episodes, seed, workers, out) -> None:
         plot_trajectories(runs, cfg, out / f"trajectories_{cfg.label.replace('@', '_')}.png", seed)
     click.echo(table)
     click.echo(f"wrote comparison.md, comparison.png and trajectory figures to {out}/")
+
+
+@main.command()
+@click.option("--checkpoint", type=click.Path(dir_okay=False), required=True, help="An LBM checkpoint.")
+@click.option("--dataset", type=click.Path(file_okay=False), required=True,
+              help="Held-out oracle demonstrations (`moddec demos collect --driver oracle --seed ...`).")
+@click.option("--scenario", "-s", "labels", multiple=True, help="Only these sub-environments (default all).")
+def recovery(checkpoint, dataset, labels) -> None:
+    """Planted-decision recovery: agreement of LBM's greedy decisions with the oracle's, per head."""
+    import json
+
+    from common.demos.dataset import Dataset
+    from common.recording.mcap_file import RecordingError
+    from learner.checkpoint import CheckpointError, load_checkpoint
+    from learner.recovery import decision_agreement
+
+    try:
+        learner, _ = load_checkpoint(checkpoint)
+        result = decision_agreement(learner, Dataset(dataset), list(labels) or None)
+    except (CheckpointError, RecordingError, ValueError, KeyError) as e:
+        raise ModdecError(str(e).strip('"')) from None
+    click.echo(f"{result['states']} held-out states")
+    for head in ("lateral", "distance", "speed"):
+        r = result[head]
+        click.echo(f"{head:9s} agreement {100 * r['agreement']:5.1f} %  (always-the-most-frequent: {100 * r['majority_baseline']:5.1f} %)")
+    (Path(checkpoint).parent / "recovery.json").write_text(json.dumps(result, indent=1))

@@ -233,6 +233,9 @@ def test_oracle_records_its_planted_decisions_in_a_separate_channel(tmp_path):
     assert plain.oracle is None  # what the learner reads has no decisions in it
     ep = read_episode(path, oracle=True)
     assert ep.oracle.shape == (len(ep), 3) and (ep.oracle >= 0).all()
+    assert [m.shape for m in ep.oracle_masks] == [(len(ep), 3), (len(ep), 4), (len(ep), 5)]
+    rows = np.arange(len(ep))
+    assert all(ep.oracle_masks[k][rows, ep.oracle[:, k]].all() for k in range(3))  # planted decisions were allowed
     assert json.loads(ep.meta["decision_space"])["goal_distances"] == [10.0, 20.0, 30.0, 40.0]
     with open(path, "rb") as fh:
         assert "/oracle/decision" in {c.topic for c in make_reader(fh).get_summary().channels.values()}

@@ -115,3 +115,33 @@ def test_train_cli_and_its_errors(dataset, tmp_path):
     assert r.exit_code == 2 and "unknown scenario" in r.output
     r = runner.invoke(main, ["train", "-s", "overtake", "--dataset", str(dataset)])
     assert r.exit_code == 2 and "no demonstrations for overtake" in r.output
+
+
+def test_recovery_reports_agreement_per_head_against_the_planted_decisions(dataset, tmp_path):
+    oracle = tmp_path / "oracle"
+    cfg = get_scenario(LABEL).model_copy(update={"time_limit": 8.0})
+    # an 8 s episode cannot succeed, so it is recorded directly rather than through the protocol
+    from common.demos.collect import record_episode
+    from common.demos.dataset import write_index
+    from common.demos.drivers import make_driver
+    from common.sim.scene import Scene
+
+    scene = Scene(cfg, visuals=False)
+    try:
+        metrics, path = record_episode(scene, make_driver("oracle"), 0, oracle / LABEL / "ep_000000.mcap", keep_only_success=False)
+    finally:
+        scene.close()
+    write_index(oracle, [cfg], [{"label": LABEL, "attempted": 1, "rejected": [], "rejected_by_reason": {},
+                                 "kept": [{"file": path.name, "seed": 0, "ticks": metrics.ticks}]}], {"driver": "oracle"})
+    t = _trainer(dataset, tmp_path, "lbm")
+    try:
+        ckpt = t.checkpoint()
+    finally:
+        t.close()
+    r = CliRunner().invoke(main, ["recovery", "--checkpoint", str(ckpt), "--dataset", str(oracle)])
+    assert r.exit_code == 0, r.output
+    assert f"{metrics.ticks} held-out states" in r.output
+    for head in ("lateral", "distance", "speed"):
+        assert head in r.output
+    r = CliRunner().invoke(main, ["recovery", "--checkpoint", str(ckpt), "--dataset", str(dataset)])
+    assert r.exit_code == 2 and "not an oracle episode" in r.output

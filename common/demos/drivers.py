@@ -48,7 +48,7 @@ class ExpertDriver:
 
 class OracleDriver:
     """The rule-based decision module through the planner and controller; ``decision`` holds the
-    (decision, newly decided) of the last tick."""
+    (decision, newly decided, masks per head) of the last tick."""
 
     kind = "oracle"
 
@@ -57,7 +57,7 @@ class OracleDriver:
         from common.stack.rule_based import RuleBasedAgent
 
         self.stack = StackDriver(RuleBasedAgent(), hold=hold)
-        self.decision: tuple[tuple[int, int, int], bool] | None = None
+        self.decision: tuple[tuple[int, int, int], bool, list[list[bool]]] | None = None
 
     def reset(self, scene: Scene, seed: int | None) -> None:
         self.stack.reset(scene)
@@ -65,7 +65,7 @@ class OracleDriver:
 
     def act(self, scene: Scene, obs=None) -> tuple[float, float]:
         r = self.stack.tick(scene, obs)
-        self.decision = (r.decision.as_tuple(), r.decided)
+        self.decision = (r.decision.as_tuple(), r.decided, [m.tolist() for m in r.masks.heads()])
         return r.control
 
     def describe(self) -> dict[str, str]:

@@ -78,7 +78,7 @@ class EpisodeRecorder:
         self._trail: list[tuple[float, float, float]] = []
         self._prev_speed: float | None = None
 
-    def step(self, tick: int, obs: np.ndarray, u, decision: tuple[tuple[int, int, int], bool] | None = None) -> None:
+    def step(self, tick: int, obs: np.ndarray, u, decision: tuple | None = None) -> None:
         """Record tick ``tick``: the observation ``obs`` the control ``u`` is about to be applied in."""
         sc, st = self.scene, self.scene.state
         t = sc.time
@@ -95,9 +95,9 @@ class EpisodeRecorder:
             self._trail.append((st.x, st.y, st.yaw))
             self.file.write(foxglove.TRAIL.topic, ns, foxglove.trail_message(t, self._trail))
         if decision is not None:
-            d, decided = decision
-            self.file.write(ORACLE.topic, ns, msgpack.packb({"v": ORACLE_VERSION, "tick": int(tick),
-                                                             "decision": [int(x) for x in d], "decided": bool(decided)}))
+            d, decided, masks = decision
+            self.file.write(ORACLE.topic, ns, msgpack.packb({"v": ORACLE_VERSION, "tick": int(tick), "decision": [int(x) for x in d],
+                                                             "decided": bool(decided), "masks": masks}))
 
     def finish(self, metrics, keep: bool = True) -> Path | None:
         """Write the outcome and close: kept under its final name, or deleted."""
@@ -120,6 +120,7 @@ class Episode:
     pose: np.ndarray          # (T, 3) x, y, yaw
     speed: np.ndarray         # (T,)
     oracle: np.ndarray | None = field(default=None)  # (T, 3) planted decisions, oracle episodes when asked
+    oracle_masks: list[np.ndarray] | None = field(default=None)  # per head (T, size) bool
 
     def __len__(self) -> int:
         return len(self.control)
@@ -172,8 +173,9 @@ def read_episode(path: Path, oracle: bool = False, expected_layout: str = LAYOUT
     if oracle:
         if meta.get("driver") != "oracle":
             raise RecordingError(f"{path}: not an oracle episode (driver {meta.get('driver')!r}), it has no planted decisions")
-        by_tick = {d["tick"]: d["decision"] for d in decisions}
+        by_tick = {d["tick"]: d for d in decisions}
         if sorted(by_tick) != list(range(n)):
             raise RecordingError(f"{path}: oracle decisions do not cover every step")
-        ep.oracle = np.array([by_tick[i] for i in range(n)], dtype=np.int64).reshape(n, 3)
+        ep.oracle = np.array([by_tick[i]["decision"] for i in range(n)], dtype=np.int64).reshape(n, 3)
+        ep.oracle_masks = [np.array([by_tick[i]["masks"][k] for i in range(n)], dtype=bool) for k in range(3)]
     return ep

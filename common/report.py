@@ -16,11 +16,25 @@ COLUMNS = (("collision_rate", "collision %"), ("success_rate", "success %"), ("t
            ("accel_mean", "|acc| m/s²"), ("jerk_mean", "|jerk| m/s³"))
 
 
-def run_agents(agents: dict[str, str | None], scenarios, episodes: int, seed: int, workers: int, progress=None):
-    """{agent: (summaries, results)} with results as (row, path) pairs; agents map to a checkpoint or None."""
+def checkpoint_for(checkpoints: dict[str, str] | None, scenario) -> str | None:
+    """A checkpoint given for this sub-environment, for its scenario, or for every scenario ("*")."""
+    if not checkpoints:
+        return None
+    for key in (scenario.label, scenario.name, "*"):
+        if key in checkpoints:
+            return checkpoints[key]
+    raise KeyError(f"no checkpoint given for {scenario.label} (have {', '.join(checkpoints)})")
+
+
+def run_agents(agents: dict[str, dict[str, str] | None], scenarios, episodes: int, seed: int, workers: int, progress=None):
+    """{agent: (summaries, results)} with results as (row, path) pairs. Each agent maps to its
+    checkpoints by scenario (see ``checkpoint_for``) or to None for agents that need none. Every
+    agent drives the same seeds."""
     out = {}
-    for agent, checkpoint in agents.items():
-        results = evaluate(plan_jobs(agent, scenarios, episodes, seed, checkpoint=checkpoint), workers, progress)
+    for agent, checkpoints in agents.items():
+        jobs = [j for sc in scenarios
+                for j in plan_jobs(agent, [sc], episodes, seed, checkpoint=checkpoint_for(checkpoints, sc))]
+        results = evaluate(jobs, workers, progress)
         out[agent] = (summarise([r for r, _ in results]), results)
     return out
 

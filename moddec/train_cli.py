@@ -98,9 +98,9 @@ def bench_update(batch: int, repeats: int) -> None:
 
 @main.command()
 @click.option("--scenario", "-s", "scenarios", multiple=True, required=True, help="Scenario name or NAME@SPEED (repeatable).")
-@click.option("--lbm", type=click.Path(dir_okay=False), default=None, help="LBM checkpoint.")
-@click.option("--e2e", type=click.Path(dir_okay=False), default=None, help="End-to-end GAIL checkpoint.")
-@click.option("--bc", type=click.Path(dir_okay=False), default=None, help="Behaviour-cloning checkpoint.")
+@click.option("--lbm", multiple=True, help="LBM checkpoint: PATH for every scenario, or SCENARIO=PATH (repeatable).")
+@click.option("--e2e", multiple=True, help="End-to-end GAIL checkpoint(s), as --lbm.")
+@click.option("--bc", multiple=True, help="Behaviour-cloning checkpoint(s), as --lbm.")
 @click.option("--episodes", "-n", type=int, default=50, show_default=True)
 @click.option("--seed", type=int, default=1000, show_default=True, help="Episode i uses seed + i (held out from training).")
 @click.option("--workers", "-j", type=int, default=2, show_default=True)
@@ -115,13 +115,19 @@ def report(scenarios, lbm, e2e, bc, episodes, seed, workers, out) -> None:
     from learner.checkpoint import CheckpointError
     from moddec.cli import _scenario_list
 
+    from common.report import checkpoint_for
+
     configs = [c for name in scenarios for c in _scenario_list(name, None)]
-    agents: dict[str, str | None] = {k: v for k, v in (("lbm", lbm), ("e2e", e2e), ("bc", bc)) if v}
-    for a, ckpt in agents.items():
+    agents: dict[str, dict[str, str] | None] = {}
+    for algo, given in (("lbm", lbm), ("e2e", e2e), ("bc", bc)):
+        if given:
+            agents[algo] = dict(g.split("=", 1) if "=" in g else ("*", g) for g in given)
+    for a, ckpts in agents.items():
         try:
-            AGENTS[a](ckpt)
-        except (CheckpointError, ValueError) as e:
-            raise ModdecError(str(e)) from None
+            for cfg in configs:
+                AGENTS[a](checkpoint_for(ckpts, cfg))  # fail here, once, rather than in every worker
+        except (CheckpointError, ValueError, KeyError) as e:
+            raise ModdecError(str(e).strip('"')) from None
     agents.update({"rule-based": None, "expert": None})
     with tqdm(total=len(agents) * len(configs) * episodes, desc="report", unit="episode", disable=None) as bar:
         runs = run_agents(agents, configs, episodes, seed, workers, progress=bar)

@@ -145,3 +145,19 @@ def test_recovery_reports_agreement_per_head_against_the_planted_decisions(datas
         assert head in r.output
     r = CliRunner().invoke(main, ["recovery", "--checkpoint", str(ckpt), "--dataset", str(dataset)])
     assert r.exit_code == 2 and "not an oracle episode" in r.output
+
+
+def test_report_compares_agents_on_the_same_seeds(dataset, tmp_path):
+    t = _trainer(dataset, tmp_path, "bc")
+    try:
+        ckpt = t.checkpoint()
+    finally:
+        t.close()
+    out = tmp_path / "report"
+    r = CliRunner().invoke(main, ["report", "-s", LABEL, "--bc", f"{LABEL}={ckpt}", "-n", "1", "-j", "1", "--out", str(out)])
+    assert r.exit_code == 0, r.output
+    table = (out / "comparison.md").read_text()
+    assert "| bc | rule-based | expert |" in table and "collision %" in table
+    assert (out / "comparison.png").exists() and (out / "trajectories_crossroad_merge_25.png").exists()
+    r = CliRunner().invoke(main, ["report", "-s", LABEL, "--bc", f"overtake={ckpt}", "-n", "1"])
+    assert r.exit_code == 2 and "no checkpoint given for crossroad_merge@25" in r.output

@@ -87,14 +87,21 @@ class Learner:
             r[t] += self.cfg.gail.terminal_penalty.get(batch.reasons[t], 0.0)
         return r
 
-    def update(self, batch: Batch, expert_obs: np.ndarray, expert_controls: np.ndarray, expert_starts: np.ndarray) -> dict:
-        """Discriminator step, then PPO on rewards from the updated discriminator."""
+    def update(self, batch: Batch, expert_obs: np.ndarray, expert_controls: np.ndarray, expert_starts: np.ndarray,
+               expert_windows: np.ndarray | None = None) -> dict:
+        """Discriminator step, then PPO on rewards from the updated discriminator.
+
+        The discriminator sees as many expert steps as policy steps, drawn afresh each update;
+        ``expert_windows`` (the control windows of every expert step, computed once by the caller)
+        saves recomputing them for a large dataset."""
         self.norm.update(batch.obs)
         g = self.cfg.gail
         p_obs = self._t(self.norm(batch.obs))
         p_u = self._t(control_windows(batch.controls, batch.segment_start, g.window))
-        e_obs = self._t(self.norm(expert_obs))
-        e_u = self._t(control_windows(expert_controls, expert_starts, g.window))
+        pick = torch.randint(len(expert_obs), (len(batch.obs),), generator=self.generator).numpy()
+        windows = expert_windows if expert_windows is not None else control_windows(expert_controls, expert_starts, g.window)
+        e_obs = self._t(self.norm(expert_obs[pick]))
+        e_u = self._t(windows[pick])
         stats = discriminator_update(self.disc, self.d_opt, p_obs, p_u, e_obs, e_u, g, self.generator)
 
         rewards = self.rewards(batch)

@@ -27,6 +27,7 @@ from common.stack.observation import LAYOUT
 from learner.algo import Learner, LearnerConfig
 from learner.checkpoint import load_checkpoint, save_checkpoint
 from learner.collector import Collector, concat_batches
+from learner.gail import control_windows
 
 
 @dataclass(frozen=True)
@@ -84,6 +85,7 @@ class Trainer:
         labels = [v.label for v in _labels(cfg)]
         expert = self.dataset.arrays(labels)
         self.expert_obs, self.expert_u, self.expert_starts = expert.obs, expert.control, expert.episode_start
+        self.expert_windows = control_windows(self.expert_u, self.expert_starts, cfg.learner.gail.window)
         self.iteration, self.env_steps, self.history = 0, 0, []
         if resume is not None:
             self.learner, extra = load_checkpoint(resume)
@@ -131,7 +133,7 @@ class Trainer:
             episodes = [e for s in segments for e in s.episodes]
             self.env_steps += len(batch.obs)
             t1 = time.perf_counter()
-            stats = self.learner.update(batch, self.expert_obs, self.expert_u, self.expert_starts)
+            stats = self.learner.update(batch, self.expert_obs, self.expert_u, self.expert_starts, self.expert_windows)
             stats["update_s"] = time.perf_counter() - t1
         for k, v in list(stats.items()):
             if isinstance(v, float) and not math.isfinite(v):

@@ -24,7 +24,8 @@ class PPOConfig:
     epochs: int = 10
     minibatch: int = 128
     lr: float = 3e-4
-    entropy_coef: float = 0.1       # the paper's entropy weight, per head
+    entropy_coef: float = 0.01      # per head; the paper's 0.1 kept LBM's heads near uniform after
+                                    # advantage normalisation (measured: speed-head entropy 1.50 of 1.61 after 72k steps)
     value_coef: float = 0.5
     max_grad_norm: float = 0.5
     target_kl: float | None = 0.05  # stop the epoch loop early past this approximate KL

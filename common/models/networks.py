@@ -83,9 +83,13 @@ class DecisionPolicy(nn.Module):
         return self.evaluate(obs, actions, masks)
 
 
+LOG_STD_RANGE = (-3.0, 0.0)
+
+
 class GaussianControlPolicy(nn.Module):
     """The end-to-end baseline: a Gaussian over absolute controls (steer, throttle_brake) with a
-    state-independent log-std; the environment clips samples to [-1, 1]."""
+    state-independent log-std kept within ``LOG_STD_RANGE`` (a std above 1 only explores beyond the
+    [-1, 1] the environment clips to: the entropy bonus would otherwise grow it without bound)."""
 
     def __init__(self, obs_size: int, action_size: int = 2, cfg: NetConfig = NetConfig(), init_log_std: float = -0.7) -> None:
         super().__init__()
@@ -94,7 +98,8 @@ class GaussianControlPolicy(nn.Module):
         self.log_std = nn.Parameter(torch.full((action_size,), init_log_std))
 
     def distribution(self, obs: torch.Tensor) -> Normal:
-        return Normal(self.net(obs), self.log_std.exp().expand(obs.shape[0], -1))
+        log_std = torch.clamp(self.log_std, *LOG_STD_RANGE)
+        return Normal(self.net(obs), log_std.exp().expand(obs.shape[0], -1))
 
     def evaluate(self, obs: torch.Tensor, actions: torch.Tensor) -> HeadOutput:
         d = self.distribution(obs)

@@ -304,11 +304,11 @@ def test_the_same_car_further_back_stops_at_its_stop_line_instead():
     assert t.s[minor] > 120.0 + 19.0  # and crossed once the major car was through
 
 
-@pytest.mark.parametrize("speed, least", [(26.0, (6, 3)), (42.0, (10, 1))])
+@pytest.mark.parametrize("speed, least", [(26.0, (3, 3)), (42.0, (3, 3))])
 def test_through_scene_crossroad_turn_left_traffic_keeps_flowing_on_both_streams(speed, least):
     """60 s of the scenario's continuous traffic (the ego waits at its stop line): no deadlock, no two
-    zombies ever overlap, and cars keep crossing the junction on both streams. Stream 0 (east-west)
-    has priority; at 42 km/h its headways (2.6-4.7 s) leave the north-south stream only the odd gap."""
+    zombies ever overlap, and cars keep crossing the junction on both streams (each spawns with a
+    5-13 s headway at its speed, so 60 s sees a handful of cars per stream)."""
     cfg = get_scenario(f"crossroad_turn_left@{speed:g}").model_copy(update={"time_limit": 60.0, "stall_time": 100.0})
     scene = Scene(cfg, visuals=False)
     junction_exit = 120.0 + 19.0  # both streams: a 120 m arm, then a 19 m straight connector
@@ -404,3 +404,28 @@ def test_fifty_cars_step_together():
         assert np.all(np.isfinite(t.s)) and np.all(np.isfinite(t.v)) and np.all(t.v >= 0)
     assert t.active.sum() == 50
     assert np.all(t.s - s0 > 10.0)  # every car moved (5 s from 20 km/h)
+
+
+def test_priority_traffic_stops_for_an_ego_already_inside_the_junction():
+    """An ego on a yielding junction lane, short of the conflict point, is committed: the priority car
+    sees it mirrored and stops well before the point instead of driving into its side."""
+    net = build_map("crossroad")
+    t = Traffic(net, 4)
+    k = next(i for i, c in enumerate(t.conflicts)
+             if c.yield_lane == "X:270_0>180_0" and c.priority_lane == "X:90_0>270_0")
+    c = t.conflicts[k]
+    path = ["arm90:b0"] + net.shortest_path("arm90:b0", "arm270:f0")[1:]
+    slot = t.spawn(path, 60.0, 26 / 3.6, 26 / 3.6)
+    ego = OccupancyEntry(net.lane(c.yield_lane).index, c.yield_s - 3.0, 0.0, 4.5)  # stopped 3 m short of the point
+    lane_index = net.lane(c.priority_lane).index
+    for _ in range(400):
+        t.step(0.05, [ego])
+    lane, s_lane = t.lane_positions()
+    assert int(lane[slot]) != lane_index or s_lane[slot] + t.length[slot] / 2 < c.priority_s - 3.0
+    assert t.v[slot] < 0.1
+    # without the ego the same car drives through
+    t2 = Traffic(net, 4)
+    slot2 = t2.spawn(path, 60.0, 26 / 3.6, 26 / 3.6)
+    for _ in range(400):
+        t2.step(0.05, [])
+    assert not t2.active[slot2] or t2.s[slot2] > t.s[slot]

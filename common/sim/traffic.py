@@ -257,6 +257,22 @@ class Traffic:
         inter = (s_star / np.maximum(gap, 0.1)) ** 2
         return p.max_accel * (free - np.where(np.isfinite(gap), inter, 0.0))
 
+    def _committed_occupant_images(self, others) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Images on priority lanes of the occupants driving a yielding junction lane, placed as far
+        before each conflict point as the occupant is (lane, s, v, length)."""
+        lanes, ss, vs, lens = [], [], [], []
+        for o in others:
+            ks = np.flatnonzero(self._yield_lane == o.lane)
+            for k in ks:
+                to_point = self._yield_s[k] - o.s
+                if to_point > -(0.5 * o.length + CLEAR_MARGIN):
+                    lanes.append(self._priority_lane[k])
+                    ss.append(self._priority_s[k] - to_point)
+                    vs.append(o.v)
+                    lens.append(o.length)
+        return (np.array(lanes, dtype=np.int64), np.array(ss, dtype=float), np.array(vs, dtype=float),
+                np.array(lens, dtype=float))
+
     def step(self, dt: float, others: list[OccupancyEntry] = ()) -> None:
         """Advance every active car by dt; ``others`` are non-zombie occupants such as the ego."""
         act = self.active
@@ -308,6 +324,13 @@ class Traffic:
             seen_gap = np.full((self.capacity, len(c_own)), np.inf)     # (cars, crossers)
             seen_gap[c_own, np.arange(len(c_own))] = g[np.arange(len(c_own)), jb]
             seen_v = e_v[jb]
+
+        # a non-zombie occupant (the ego) inside a junction lane that crosses or merges into a
+        # priority lane is committed: the priority traffic sees it mirrored too, until it has cleared
+        o_lane, o_s, o_v, o_len = self._committed_occupant_images(others)
+        img_lane, img_s = np.concatenate([img_lane, o_lane]), np.concatenate([img_s, o_s])
+        img_v, img_len = np.concatenate([img_v, o_v]), np.concatenate([img_len, o_len])
+        img_owner = np.concatenate([img_owner, np.full(len(o_lane), -1)])
 
         # leaders: where each entry (and each crosser's image) sits along each car's path
         l_lane = np.concatenate([e_lane, img_lane])

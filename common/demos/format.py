@@ -11,7 +11,9 @@ from __future__ import annotations
 
 import json
 import math
+import subprocess
 from dataclasses import dataclass, field
+from functools import lru_cache
 from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path
 
@@ -29,11 +31,23 @@ EPISODE_META, OUTCOME_META = "moddec.episode", "moddec.outcome"
 STEP_KEYS = {"v", "tick", "t", "obs", "u", "pose", "speed"}
 
 
+@lru_cache(maxsize=1)
 def moddec_version() -> str:
+    """The package version, plus the git commit when running from a checkout (``0.1.0+g1a2b3c4``,
+    ``.dirty`` with uncommitted changes), so an episode names the exact code that recorded it."""
     try:
-        return version("moddec")
+        base = version("moddec")
     except PackageNotFoundError:
-        return "unknown"
+        base = "unknown"
+    root = Path(__file__).resolve().parents[2]
+    try:
+        commit = subprocess.run(["git", "-C", str(root), "rev-parse", "--short", "HEAD"], capture_output=True,
+                                text=True, timeout=5, check=True).stdout.strip()
+        dirty = subprocess.run(["git", "-C", str(root), "status", "--porcelain", "--untracked-files=no"],
+                               capture_output=True, text=True, timeout=5).stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        return base
+    return f"{base}+g{commit}" + (".dirty" if dirty else "")
 
 
 def encode_step(tick: int, t: float, obs: np.ndarray, u, pose, speed: float) -> bytes:

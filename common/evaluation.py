@@ -26,7 +26,7 @@ EpisodeRunner = Callable[..., tuple[EpisodeMetrics, np.ndarray]]
 """run(scene, seed, on_tick=None, progress=None) -> (episode record, ego path)."""
 
 
-def _rule_based(checkpoint: str | None = None) -> EpisodeRunner:
+def _rule_based(checkpoint: str | None = None, greedy: bool = False) -> EpisodeRunner:
     from common.stack.modular import ModularDriver
     from common.stack.rollout import generate_traj
     from common.stack.rule_based import RuleBasedAgent
@@ -40,7 +40,7 @@ def _rule_based(checkpoint: str | None = None) -> EpisodeRunner:
     return run
 
 
-def _autopilot(checkpoint: str | None = None) -> EpisodeRunner:
+def _autopilot(checkpoint: str | None = None, greedy: bool = False) -> EpisodeRunner:
     from common.sim.autopilot import Autopilot
     from common.sim.episode import drive_episode
 
@@ -52,7 +52,7 @@ def _autopilot(checkpoint: str | None = None) -> EpisodeRunner:
     return run
 
 
-def _expert(checkpoint: str | None = None) -> EpisodeRunner:
+def _expert(checkpoint: str | None = None, greedy: bool = False) -> EpisodeRunner:
     from common.experts.scripted import ScriptedExpert
     from common.sim.episode import drive_episode
 
@@ -65,9 +65,10 @@ def _expert(checkpoint: str | None = None) -> EpisodeRunner:
 
 
 def _learned(algo: str):
-    """A trained policy from a checkpoint, acting greedily: LBM through the modular stack, E2E and
-    BC on the controls directly."""
-    def factory(checkpoint: str | None = None) -> EpisodeRunner:
+    """A trained policy from a checkpoint: LBM through the modular stack, E2E and BC on the controls
+    directly. It samples its actions as in training (seeded by the episode seed, so episodes
+    repeat), or takes the most likely ones with ``greedy``."""
+    def factory(checkpoint: str | None = None, greedy: bool = False) -> EpisodeRunner:
         from learner.checkpoint import load_checkpoint
 
         if checkpoint is None:
@@ -80,9 +81,10 @@ def _learned(algo: str):
             from common.stack.rollout import generate_traj
             from learner.collector import PolicyAgent
 
-            agent, driver = PolicyAgent(learner, deterministic=True), ModularDriver()
+            agent, driver = PolicyAgent(learner, deterministic=greedy), ModularDriver()
 
             def run(scene: Scene, seed: int, on_tick=None, progress=None):
+                learner.generator.manual_seed(seed)
                 r = generate_traj(scene, agent, seed, driver=driver, on_tick=on_tick, progress=progress)
                 return r.metrics, r.path
             return run
@@ -92,10 +94,11 @@ def _learned(algo: str):
         observer = LocalMapObserver()
 
         def act(scene: Scene):
-            a, _ = learner.act(observer.observe(scene), deterministic=True)
+            a, _ = learner.act(observer.observe(scene), deterministic=greedy)
             return float(np.clip(a[0, 0], -1, 1)), float(np.clip(a[0, 1], -1, 1))
 
         def run_direct(scene: Scene, seed: int, on_tick=None, progress=None):
+            learner.generator.manual_seed(seed)
             return drive_episode(scene, act, seed, on_tick=on_tick, progress=progress)
         return run_direct
     return factory
@@ -106,10 +109,10 @@ AGENTS: dict[str, Callable[..., EpisodeRunner]] = {
     "lbm": _learned("lbm"), "e2e": _learned("e2e"), "bc": _learned("bc")}
 
 
-def make_runner(agent: str, checkpoint: str | None = None) -> EpisodeRunner:
+def make_runner(agent: str, checkpoint: str | None = None, greedy: bool = False) -> EpisodeRunner:
     if agent not in AGENTS:
         raise KeyError(f"unknown agent {agent!r}; valid: {', '.join(AGENTS)}")
-    return AGENTS[agent](checkpoint)
+    return AGENTS[agent](checkpoint, greedy)
 
 
 @dataclass(frozen=True)
@@ -118,11 +121,12 @@ class Job:
     scenario: ScenarioConfig
     seeds: tuple[int, ...]
     checkpoint: str | None = None
+    greedy: bool = False
 
 
 def run_job(job: Job) -> list[tuple[dict, list]]:
     """One worker's share: episodes of one scenario (one Scene reused), as (row, path) pairs."""
-    runner = make_runner(job.agent, job.checkpoint)
+    runner = make_runner(job.agent, job.checkpoint, job.greedy)
     scene = Scene(job.scenario, visuals=False)
     out = []
     try:
@@ -137,13 +141,13 @@ def run_job(job: Job) -> list[tuple[dict, list]]:
 
 
 def plan_jobs(agent: str, scenarios: Iterable[ScenarioConfig], episodes: int, seed: int,
-              chunk: int = 10, checkpoint: str | None = None) -> list[Job]:
+              chunk: int = 10, checkpoint: str | None = None, greedy: bool = False) -> list[Job]:
     """Episode i of every scenario uses seed + i, so scenarios are comparable seed by seed."""
     jobs = []
     for cfg in scenarios:
         seeds = [seed + i for i in range(episodes)]
         for k in range(0, len(seeds), chunk):
-            jobs.append(Job(agent, cfg, tuple(seeds[k:k + chunk]), checkpoint))
+            jobs.append(Job(agent, cfg, tuple(seeds[k:k + chunk]), checkpoint, greedy))
     return jobs
 
 

@@ -26,14 +26,15 @@ def checkpoint_for(checkpoints: dict[str, str] | None, scenario) -> str | None:
     raise KeyError(f"no checkpoint given for {scenario.label} (have {', '.join(checkpoints)})")
 
 
-def run_agents(agents: dict[str, dict[str, str] | None], scenarios, episodes: int, seed: int, workers: int, progress=None):
+def run_agents(agents: dict[str, dict[str, str] | None], scenarios, episodes: int, seed: int, workers: int, progress=None,
+               greedy: bool = False):
     """{agent: (summaries, results)} with results as (row, path) pairs. Each agent maps to its
     checkpoints by scenario (see ``checkpoint_for``) or to None for agents that need none. Every
     agent drives the same seeds."""
     out = {}
     for agent, checkpoints in agents.items():
         jobs = [j for sc in scenarios
-                for j in plan_jobs(agent, [sc], episodes, seed, checkpoint=checkpoint_for(checkpoints, sc))]
+                for j in plan_jobs(agent, [sc], episodes, seed, checkpoint=checkpoint_for(checkpoints, sc), greedy=greedy)]
         results = evaluate(jobs, workers, progress)
         out[agent] = (summarise([r for r, _ in results]), results)
     return out

@@ -147,6 +147,7 @@ def sim(name, speed, seed, episodes, out, video, camera, fps, time_limit, agent,
 @click.option("--agent", "-a", default="rule-based", show_default=True,
               help="rule-based, expert, autopilot, or a trained lbm, e2e or bc policy (with --checkpoint).")
 @click.option("--checkpoint", type=click.Path(dir_okay=False), default=None, help="Checkpoint of a trained policy.")
+@click.option("--greedy", is_flag=True, help="A learned policy takes its most likely action (default: sample, as trained).")
 @click.option("--scenario", "-s", "name", default="all", show_default=True,
               help="Scenario name, NAME@SPEED, or 'all' (every scenario and speed sub-environment).")
 @click.option("--all", "all_", is_flag=True, help="Same as --scenario all.")
@@ -155,7 +156,7 @@ def sim(name, speed, seed, episodes, out, video, camera, fps, time_limit, agent,
 @click.option("--workers", "-j", type=int, default=2, show_default=True, help="Worker processes.")
 @click.option("--out", type=click.Path(file_okay=False, path_type=Path), default=None,
               help="Output folder (default outputs/eval/AGENT).")
-def evaluate(agent, checkpoint, name, all_, episodes, seed, workers, out) -> None:
+def evaluate(agent, checkpoint, greedy, name, all_, episodes, seed, workers, out) -> None:
     """Evaluate an agent: one JSON row per episode, the paper's summary table, plots."""
     from tqdm import tqdm
 
@@ -176,7 +177,7 @@ def evaluate(agent, checkpoint, name, all_, episodes, seed, workers, out) -> Non
             raise ModdecError(str(e)) from None
     configs = _scenario_list("all" if all_ else name, None)
     out = out or Path("outputs/eval") / agent
-    jobs = plan_jobs(agent, configs, episodes, seed, checkpoint=checkpoint)
+    jobs = plan_jobs(agent, configs, episodes, seed, checkpoint=checkpoint, greedy=greedy)
     with tqdm(total=len(configs) * episodes, desc=f"evaluate {agent}", unit="episode", disable=None) as bar:
         results = run_eval(jobs, workers, progress=bar)
     rows = [r for r, _ in results]

@@ -105,7 +105,8 @@ def bench_update(batch: int, repeats: int) -> None:
 @click.option("--seed", type=int, default=1000, show_default=True, help="Episode i uses seed + i (held out from training).")
 @click.option("--workers", "-j", type=int, default=2, show_default=True)
 @click.option("--out", type=click.Path(file_okay=False, path_type=Path), default=Path("outputs/report"), show_default=True)
-def report(scenarios, lbm, e2e, bc, episodes, seed, workers, out) -> None:
+@click.option("--greedy", is_flag=True, help="Learned policies take their most likely action (default: sample, as trained).")
+def report(scenarios, lbm, e2e, bc, episodes, seed, workers, out, greedy) -> None:
     """The paper's comparison table (LBM, E2E, BC, rule-based, expert) as Markdown and PNG, with
     trajectory figures per scenario."""
     from tqdm import tqdm
@@ -130,8 +131,9 @@ def report(scenarios, lbm, e2e, bc, episodes, seed, workers, out) -> None:
             raise ModdecError(str(e).strip('"')) from None
     agents.update({"rule-based": None, "expert": None})
     with tqdm(total=len(agents) * len(configs) * episodes, desc="report", unit="episode", disable=None) as bar:
-        runs = run_agents(agents, configs, episodes, seed, workers, progress=bar)
-    table = comparison_markdown(runs)
+        runs = run_agents(agents, configs, episodes, seed, workers, progress=bar, greedy=greedy)
+    table = (f"Learned policies {'take their most likely action' if greedy else 'sample their actions (seeded per episode)'}; "
+             f"{episodes} episodes per sub-environment, seeds {seed}..{seed + episodes - 1}.\n\n" + comparison_markdown(runs))
     out.mkdir(parents=True, exist_ok=True)
     (out / "comparison.md").write_text(table)
     plot_comparison(runs, out / "comparison.png")

@@ -18,9 +18,13 @@ for scenario in single_lane_following crossroad_merge; do
   done
   wait
 done
-$BIN/moddec report -s single_lane_following -s crossroad_merge -n "$EPISODES" \
-  --lbm "single_lane_following=$OUT/lbm_single_lane_following/checkpoint.pt" \
-  --lbm "crossroad_merge=$OUT/lbm_crossroad_merge/checkpoint.pt" \
-  --e2e "single_lane_following=$OUT/e2e_single_lane_following/checkpoint.pt" \
-  --e2e "crossroad_merge=$OUT/e2e_crossroad_merge/checkpoint.pt" \
-  --out "$OUT/report"
+report() {  # report OUT_FOLDER [--greedy]: every agent on the same held-out seeds
+  $BIN/moddec report -s single_lane_following -s crossroad_merge -n "$EPISODES" "${@:2}" \
+    --lbm "single_lane_following=$OUT/lbm_single_lane_following/checkpoint.pt" \
+    --lbm "crossroad_merge=$OUT/lbm_crossroad_merge/checkpoint.pt" \
+    --e2e "single_lane_following=$OUT/e2e_single_lane_following/checkpoint.pt" \
+    --e2e "crossroad_merge=$OUT/e2e_crossroad_merge/checkpoint.pt" \
+    --out "$OUT/$1"
+}
+report report            # learned policies sample their actions, as in training
+report report_greedy --greedy

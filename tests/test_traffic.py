@@ -429,3 +429,15 @@ def test_priority_traffic_stops_for_an_ego_already_inside_the_junction():
     for _ in range(400):
         t2.step(0.05, [])
     assert not t2.active[slot2] or t2.s[slot2] > t.s[slot]
+
+
+def test_priority_traffic_does_not_yield_to_an_ego_waiting_with_its_nose_over_the_line():
+    net = build_map("crossroad")
+    t = Traffic(net, 4)
+    c = next(c for c in t.conflicts if c.yield_lane == "X:270_0>180_0" and c.priority_lane == "X:90_0>270_0")
+    path = ["arm90:b0"] + net.shortest_path("arm90:b0", "arm270:f0")[1:]
+    slot = t.spawn(path, 60.0, 26 / 3.6, 26 / 3.6)
+    waiting = OccupancyEntry(net.lane(c.yield_lane).index, -1.2, 0.0, 4.5)  # centre 1.2 m before the junction lane
+    for _ in range(400):
+        t.step(0.05, [waiting])
+    assert not t.active[slot] or t.s[slot] > 60.0 + 100.0  # drove on through

@@ -258,10 +258,12 @@ class Traffic:
         return p.max_accel * (free - np.where(np.isfinite(gap), inter, 0.0))
 
     def _committed_occupant_images(self, others) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """Images on priority lanes of the occupants driving a yielding junction lane, placed as far
-        before each conflict point as the occupant is (lane, s, v, length)."""
+        """Images on priority lanes of the occupants driving a yielding junction lane (their centre on
+        it), placed as far before each conflict point as the occupant is (lane, s, v, length)."""
         lanes, ss, vs, lens = [], [], [], []
         for o in others:
+            if o.s < 0.0:
+                continue  # its centre is not in the junction yet: a car waiting at the line (nose over it) has not committed
             ks = np.flatnonzero(self._yield_lane == o.lane)
             for k in ks:
                 to_point = self._yield_s[k] - o.s

@@ -25,20 +25,28 @@ from moddec.cli import ModdecError, bench, main
               help="Run folder (default outputs/train/ALGO_SCENARIOS).")
 @click.option("--resume", type=click.Path(dir_okay=False, path_type=Path), default=None, help="Checkpoint to continue from.")
 @click.option("--checkpoint-every", type=int, default=10, show_default=True, help="Iterations between checkpoints.")
-def train(scenarios, algo, steps, batch, envs, epochs, seed, dataset, out, resume, checkpoint_every) -> None:
+@click.option("--window", type=int, default=1, show_default=True,
+              help="Controls the discriminator sees (the last N); > 1 helps it tell goal distances apart.")
+def train(scenarios, algo, steps, batch, envs, epochs, seed, dataset, out, resume, checkpoint_every, window) -> None:
     """Train a policy from demonstrations; checkpoints, metrics.csv, TensorBoard and a learning curve."""
     import torch
     from tqdm import tqdm
 
     from common.recording.mcap_file import RecordingError
+    from learner.algo import LearnerConfig
     from learner.checkpoint import CheckpointError
+    from learner.gail import GAILConfig
     from learner.trainer import Trainer, TrainConfig
 
     torch.set_num_threads(1)  # small networks: the simulation, not torch, is the cost
     out = out or Path("outputs/train") / f"{algo}_{'+'.join(s.replace('@', '_') for s in scenarios)}"
     try:
+        if window < 1:
+            raise ValueError(f"--window must be at least 1, got {window}")
+        learner = LearnerConfig(gail=GAILConfig(window=window))
         cfg = TrainConfig(scenarios=tuple(scenarios), algo=algo, steps=steps, batch=batch, envs=envs, seed=seed,
-                          dataset=dataset, bc_epochs=epochs, checkpoint_every=checkpoint_every, out=str(out))
+                          dataset=dataset, bc_epochs=epochs, checkpoint_every=checkpoint_every, out=str(out),
+                          learner=learner)
         trainer = Trainer(cfg, resume=resume)
     except (KeyError, ValueError, RecordingError, CheckpointError) as e:
         raise ModdecError(str(e).strip('"')) from None

@@ -111,6 +111,8 @@ def test_train_cli_and_its_errors(dataset, tmp_path):
     assert "crossroad_merge@25" in r.output
     r = runner.invoke(main, ["evaluate", "-a", "lbm", "--checkpoint", str(tmp_path / "cli" / "checkpoint.pt"), "-s", LABEL])
     assert r.exit_code == 2 and "holds a bc policy" in r.output
+    r = runner.invoke(main, ["train", "-s", LABEL, "--window", "0", "--dataset", str(dataset)])
+    assert r.exit_code == 2 and "--window must be at least 1" in r.output
     r = runner.invoke(main, ["train", "-s", "nowhere"])
     assert r.exit_code == 2 and "unknown scenario" in r.output
     r = runner.invoke(main, ["train", "-s", "overtake", "--dataset", str(dataset)])

@@ -28,6 +28,15 @@ def _trainer(dataset, tmp_path, algo="lbm", steps=512, **kw):
     return Trainer(cfg)
 
 
+def _fresh_checkpoint(dataset, tmp_path, algo):
+    """A checkpoint of an untrained learner (for tests of what reads checkpoints)."""
+    t = _trainer(dataset, tmp_path, algo)
+    try:
+        return t.checkpoint()
+    finally:
+        t.close()
+
+
 @pytest.mark.parametrize("algo", ["lbm", "e2e", "bc"])
 def test_save_load_gives_identical_actions(dataset, tmp_path, algo):
     t = _trainer(dataset, tmp_path, algo)
@@ -65,11 +74,7 @@ def test_resume_continues_counts_and_state(dataset, tmp_path):
 
 
 def test_corrupt_and_foreign_checkpoints_are_refused(dataset, tmp_path):
-    t = _trainer(dataset, tmp_path, "bc")
-    try:
-        path = t.checkpoint()
-    finally:
-        t.close()
+    path = _fresh_checkpoint(dataset, tmp_path, "bc")
     data = bytearray(path.read_bytes())
     data[len(data) // 2] ^= 0xFF
     path.write_bytes(bytes(data))
@@ -135,11 +140,7 @@ def test_recovery_reports_agreement_per_head_against_the_planted_decisions(datas
         scene.close()
     write_index(oracle, [cfg], [{"label": LABEL, "attempted": 1, "rejected": [], "rejected_by_reason": {},
                                  "kept": [{"file": path.name, "seed": 0, "ticks": metrics.ticks}]}], {"driver": "oracle"})
-    t = _trainer(dataset, tmp_path, "lbm")
-    try:
-        ckpt = t.checkpoint()
-    finally:
-        t.close()
+    ckpt = _fresh_checkpoint(dataset, tmp_path, "lbm")
     r = CliRunner().invoke(main, ["recovery", "--checkpoint", str(ckpt), "--dataset", str(oracle)])
     assert r.exit_code == 0, r.output
     assert f"{metrics.ticks} held-out states" in r.output
@@ -150,11 +151,7 @@ def test_recovery_reports_agreement_per_head_against_the_planted_decisions(datas
 
 
 def test_report_compares_agents_on_the_same_seeds(dataset, tmp_path):
-    t = _trainer(dataset, tmp_path, "bc")
-    try:
-        ckpt = t.checkpoint()
-    finally:
-        t.close()
+    ckpt = _fresh_checkpoint(dataset, tmp_path, "bc")
     out = tmp_path / "report"
     r = CliRunner().invoke(main, ["report", "-s", LABEL, "--bc", f"{LABEL}={ckpt}", "-n", "1", "-j", "1", "--out", str(out)])
     assert r.exit_code == 0, r.output

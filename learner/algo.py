@@ -61,12 +61,13 @@ class Learner:
     def __init__(self, obs_size: int, head_sizes: tuple[int, ...], cfg: LearnerConfig, seed: int = 0) -> None:
         if cfg.algo not in ALGOS:
             raise ValueError(f"unknown algorithm {cfg.algo!r}; valid: {', '.join(ALGOS)}")
-        torch.manual_seed(seed)
         self.cfg, self.obs_size, self.head_sizes = cfg, obs_size, tuple(head_sizes)
-        self.policy = DecisionPolicy(obs_size, head_sizes, cfg.net) if cfg.algo == "lbm" \
-            else GaussianControlPolicy(obs_size, 2, cfg.net)
-        self.value = ValueNet(obs_size, cfg.net)
-        self.disc = Discriminator(obs_size, 2, cfg.gail.window, cfg.net)
+        with torch.random.fork_rng(devices=[]):  # seeded initial weights without touching the caller's RNG
+            torch.manual_seed(seed)
+            self.policy = DecisionPolicy(obs_size, head_sizes, cfg.net) if cfg.algo == "lbm" \
+                else GaussianControlPolicy(obs_size, 2, cfg.net)
+            self.value = ValueNet(obs_size, cfg.net)
+            self.disc = Discriminator(obs_size, 2, cfg.gail.window, cfg.net)
         self.norm = RunningNorm(obs_size)
         self.pv_params = list(self.policy.parameters()) + list(self.value.parameters())
         self.pv_opt = torch.optim.Adam(self.pv_params, lr=cfg.ppo.lr)

@@ -49,7 +49,6 @@ class Collector:
         self.stack = StackDriver(PolicyAgent(learner), observer=self.observer) if learner.cfg.algo == "lbm" else None
         self.seed, self.stride = seed, stride
         self.episode = 0
-        self.steps = 0
         self._start_episode()
 
     def _start_episode(self) -> None:
@@ -75,7 +74,6 @@ class Collector:
             obs = self.obs
             action, log_prob, mask, u = self._act(obs)
             report = self.scene.step(u)
-            self.steps += 1
             nxt = self.observer.observe(self.scene)
             end = report.termination
             rec["obs"].append(obs)

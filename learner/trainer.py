@@ -203,10 +203,9 @@ def plot_learning_curve(history: list[dict], out: Path, cfg: TrainConfig) -> Pat
     for ax, k in zip(axes[0], keys):
         y = np.array([h.get(k, np.nan) for h in history], dtype=float)
         ax.plot(x, y, lw=0.8, alpha=0.5)
-        if len(y) >= 5:
-            kernel = np.ones(5) / 5
-            ok = np.isfinite(y)
-            ax.plot(np.array(x)[ok][2:-2] if ok.sum() >= 5 else [], np.convolve(y[ok], kernel, "valid") if ok.sum() >= 5 else [], lw=1.6)
+        ok = np.isfinite(y)
+        if ok.sum() >= 5:  # a 5-point running mean over the iterations that have a value
+            ax.plot(np.array(x)[ok][2:-2], np.convolve(y[ok], np.ones(5) / 5, "valid"), lw=1.6)
         ax.set_title(k, fontsize=9)
         ax.set_xlabel("environment steps" if cfg.algo != "bc" else "epoch", fontsize=8)
     fig.suptitle(f"{cfg.algo} on {', '.join(cfg.scenarios)}", fontsize=10)

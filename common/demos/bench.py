@@ -3,11 +3,11 @@
 from __future__ import annotations
 
 import tempfile
-import time
 from pathlib import Path
 
 from common.demos.collect import record_episode
 from common.demos.drivers import make_driver
+from common.sim.bench import whole_episode_rate
 from common.sim.scene import Scene
 
 
@@ -15,17 +15,13 @@ def bench_collect(scenario, ticks: int = 3000, seed: int = 0) -> tuple[float, fl
     """(ticks per second, multiple of real time, episodes) over whole recorded episodes."""
     scene = Scene(scenario, visuals=False)
     driver = make_driver("expert")
-    done = episodes = 0
     try:
         with tempfile.TemporaryDirectory() as tmp:
-            t0 = time.perf_counter()
-            while done < ticks:
-                metrics, _ = record_episode(scene, driver, seed + episodes, Path(tmp) / f"{episodes}.mcap",
-                                            keep_only_success=False)
-                done += metrics.ticks
-                episodes += 1
-            elapsed = time.perf_counter() - t0
+            def run(s: int) -> int:
+                metrics, _ = record_episode(scene, driver, s, Path(tmp) / f"{s}.mcap", keep_only_success=False)
+                return metrics.ticks
+
+            rate, episodes = whole_episode_rate(run, ticks, seed)
     finally:
         scene.close()
-    rate = done / elapsed
     return rate, rate * scene.sim.tick, episodes

@@ -18,9 +18,10 @@ from dataclasses import dataclass
 from multiprocessing import get_context
 from pathlib import Path
 
-from common.demos.dataset import write_index
+from common.demos.dataset import Dataset, write_index
 from common.demos.drivers import ControlDriver, make_driver
 from common.demos.format import EpisodeRecorder
+from common.recording.mcap_file import RecordingError
 from common.scenarios import ScenarioConfig
 from common.sim.outcome import EpisodeMetrics
 from common.sim.scene import Scene
@@ -74,7 +75,7 @@ def record_episode(scene: Scene, driver: ControlDriver, seed: int, path: Path, k
         while True:
             obs = observer.observe(scene)
             u = driver.act(scene, obs)
-            rec.step(tick, obs, u, decision=driver.decision if driver.kind == "oracle" else None)
+            rec.step(tick, obs, u, decision=driver.decision)
             report = scene.step(u)
             tick += 1
             if on_tick is not None:
@@ -191,9 +192,6 @@ def collect(variants: list[ScenarioConfig], out_dir: Path, cfg: CollectConfig, p
 def ensure_dataset(variants: list[ScenarioConfig], root: Path, cfg: CollectConfig, progress=None):
     """The dataset at ``root`` if it already holds these sub-environments, collected the same way
     with this observation layout; otherwise collect it first (a cache for jobs that need demos)."""
-    from common.demos.dataset import Dataset
-    from common.recording.mcap_file import RecordingError
-
     root = Path(root)
     want = {"driver": cfg.driver, "seed": cfg.seed, "episodes": cfg.episodes, "keep": cfg.keep}
     try:

@@ -17,6 +17,9 @@ from common.sim.scene import Scene
 
 class ControlDriver(Protocol):
     kind: str
+    decision: tuple | None
+    """After ``act``: the planted (decision, newly decided, masks) for the oracle channel; None for
+    drivers that take no decisions."""
 
     def reset(self, scene: Scene, seed: int | None) -> None: ...
 

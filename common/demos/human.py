@@ -192,15 +192,16 @@ def drive_session(scene: Scene, driver: HumanDriver, out_dir: Path, episodes: in
 
     tick = scene.sim.tick
     results = []
+    last_tick: float | None = None
 
-    def pace(sc: Scene, _clock=[None]) -> None:
+    def pace(sc: Scene) -> None:
+        nonlocal last_tick
         if on_tick is not None:
             on_tick(sc)
         if realtime:
-            now = time.perf_counter()
-            if _clock[0] is not None:
-                time.sleep(max(0.0, tick - (now - _clock[0])))
-            _clock[0] = time.perf_counter()
+            if last_tick is not None:
+                time.sleep(max(0.0, tick - (time.perf_counter() - last_tick)))
+            last_tick = time.perf_counter()
 
     for k in range(episodes):
         path = Path(out_dir) / scene.config.label / episode_name(seed + k)

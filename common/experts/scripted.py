@@ -170,14 +170,14 @@ class ScriptedExpert:
     # ---- overtaking ---------------------------------------------------------------------------------
     def _overtake(self, scene: Scene, leader, desired: float) -> float:
         """Advance the overtake state machine; returns the desired speed for this tick."""
-        route, rp, net, st = scene.route, scene.route_pos, scene.network, self.style
+        route, rp, st = scene.route, scene.route_pos, self.style
         section = route.section_offsets(rp.index)
         lane, offset = route.lane_at(rp)
         here = next(k for k, (ln, _) in enumerate(section) if ln is lane)
         v = scene.state.speed
         junction_far = route.next_junction(rp.s)[0] > LANE_CHANGE_CLEARANCE and lane.junction is None
         if self._stage == "cruise":
-            left_ok = here > 0 and net.left_neighbour(lane.id) is not None and lane.left_line is LineType.DASHED
+            left_ok = here > 0 and lane.left_line is LineType.DASHED  # section_offsets lists left neighbours first
             if junction_far and left_ok and leader is not None and leader.gap < st.overtake_gap \
                     and leader.speed < desired - 5 / 3.6:
                 side_lane, side_off = section[here - 1]

@@ -117,7 +117,6 @@ class McapContents:
 
     metadata: dict[str, dict[str, str]]
     messages: list[tuple[Schema | None, Channel, Message]]
-    complete: bool
 
 
 def read_all(path: Path, topics: set[str] | None = None) -> McapContents:
@@ -135,7 +134,7 @@ def read_all(path: Path, topics: set[str] | None = None) -> McapContents:
         except (McapError, EOFError, ValueError, KeyError, OSError) as e:
             raise RecordingError(f"{path}: truncated or corrupt MCAP file ({type(e).__name__}: {e}); "
                                  f"`moddec demos salvage {path}` recovers its complete chunks") from None
-    return McapContents(metadata, messages, True)
+    return McapContents(metadata, messages)
 
 
 def iter_salvageable(fh: IO[bytes]) -> Iterator:

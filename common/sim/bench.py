@@ -52,6 +52,16 @@ def time_scene(scene: Scene, ticks: int, seed: int = 0) -> tuple[float, int]:
     return spent, episodes
 
 
+def whole_episode_rate(run_episode, ticks: int, seed: int = 0) -> tuple[float, int]:
+    """Ticks per second of ``run_episode(seed) -> ticks driven`` over whole episodes (seeds
+    ``seed``, ``seed + 1``, ...) until at least ``ticks`` ticks, and the episodes it took."""
+    done, episodes, t0 = 0, 0, time.perf_counter()
+    while done < ticks:
+        done += run_episode(seed + episodes)
+        episodes += 1
+    return done / (time.perf_counter() - t0), episodes
+
+
 def pin_to_one_core() -> int | None:
     """Run the benchmark on a single core (the figure is "per core"); returns the core used."""
     if not hasattr(os, "sched_setaffinity"):

@@ -150,17 +150,12 @@ def generate_traj(scene: Scene, agent: DecisionAgent, seed: int, driver: Modular
 def bench_loop(scenario, ticks: int = 2000, seed: int = 0) -> tuple[float, int]:
     """Full-loop rate with the rule-based agent (observe, decide, plan, control, step): ticks per
     second over at least ``ticks`` ticks of whole episodes, and the episodes it took."""
-    import time
-
+    from common.sim.bench import whole_episode_rate
     from common.stack.rule_based import RuleBasedAgent
 
     scene = Scene(scenario, visuals=False)
     agent, driver = RuleBasedAgent(), ModularDriver()
-    done, episodes, t0 = 0, 0, time.perf_counter()
     try:
-        while done < ticks:
-            done += len(generate_traj(scene, agent, seed + episodes, driver=driver))
-            episodes += 1
+        return whole_episode_rate(lambda s: len(generate_traj(scene, agent, s, driver=driver)), ticks, seed)
     finally:
         scene.close()
-    return done / (time.perf_counter() - t0), episodes

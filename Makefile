@@ -4,7 +4,7 @@ PYTHON ?= python3.11
 VENV   ?= .venv
 BIN     = $(VENV)/bin
 
-.PHONY: run test bench clean
+.PHONY: run sim test bench clean
 
 $(VENV)/.installed: pyproject.toml
 	@command -v $(PYTHON) >/dev/null || { echo "moddec needs Python 3.11 ($(PYTHON) not found; set PYTHON=...)"; exit 1; }
@@ -13,7 +13,10 @@ $(VENV)/.installed: pyproject.toml
 	$(BIN)/pip install --quiet -e '.[test]'
 	@touch $@
 
-run: $(VENV)/.installed  ## every scenario driven by the rule-based modular stack: GIFs, path plots, metrics in outputs/sim
+run: $(VENV)/.installed  ## the distributed trainer on this host: router, learner, watchdog with 2 actors, recorder
+	$(BIN)/moddec train --actors 2
+
+sim: $(VENV)/.installed  ## every scenario driven by the rule-based modular stack: GIFs, path plots, metrics in outputs/sim
 	$(BIN)/moddec sim --scenario all --fps 5 --out outputs/sim
 
 test: $(VENV)/.installed  ## static checks (undefined names, redefinitions, syntax), then the test suite

@@ -79,7 +79,7 @@ def _learned(algo: str):
         if algo == "lbm":
             from common.stack.modular import ModularDriver
             from common.stack.rollout import generate_traj
-            from learner.collector import PolicyAgent
+            from common.collector import PolicyAgent
 
             agent, driver = PolicyAgent(learner, deterministic=greedy), ModularDriver()
 

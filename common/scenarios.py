@@ -154,3 +154,12 @@ def get_scenario(name: str) -> ScenarioConfig:
 def all_variants() -> list[ScenarioConfig]:
     """Every scenario and speed sub-environment."""
     return [SCENARIOS[n].variant(v) for n in SCENARIOS for v in SCENARIOS[n].variants]
+
+
+def expand_scenarios(names) -> list[ScenarioConfig]:
+    """Each name's sub-environments: NAME@SPEED is one; a bare NAME is all its speeds."""
+    out = []
+    for name in names:
+        sc = get_scenario(name)
+        out += [sc] if "@" in name or not sc.speed_envs else [sc.variant(v) for v in sc.speed_envs]
+    return out

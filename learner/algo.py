@@ -13,35 +13,12 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
-from common.models.networks import DecisionPolicy, Discriminator, GaussianControlPolicy, NetConfig, ValueNet
+from common.batch import Batch
+from common.models.acting import build_policy, policy_act
+from common.models.networks import Discriminator, NetConfig, ValueNet
 from common.models.normalizer import RunningNorm
 from learner.gail import GAILConfig, control_windows, discriminator_rewards, discriminator_update
 from learner.ppo import PPOBatch, PPOConfig, compute_gae, ppo_update
-
-
-@dataclass
-class Batch:
-    """Steps from one or more episode segments, in order."""
-
-    obs: np.ndarray            # (T, obs)
-    actions: np.ndarray        # (T, heads) int for LBM, (T, 2) float for E2E
-    log_prob: np.ndarray       # (T, heads) for LBM, (T, 2) for E2E: per component, at collection
-    controls: np.ndarray       # (T, 2) what the car received
-    segment_start: np.ndarray  # indices where a segment (an episode or a piece of one) begins
-    dones: np.ndarray          # (T,) the step ended its segment
-    terminated: np.ndarray     # (T,) ... and the episode ended for real (no bootstrap)
-    reasons: list[str]         # (T,) termination reason at terminated steps, "" elsewhere
-    final_obs: np.ndarray      # (T, obs) the observation after the step, used where done & ~terminated
-    masks: list[np.ndarray] | None = None  # per head (T, size) bool, LBM only
-
-    def __post_init__(self) -> None:
-        t = len(self.obs)
-        for name in ("actions", "log_prob", "controls", "dones", "terminated", "final_obs"):
-            if len(getattr(self, name)) != t:
-                raise ValueError(f"batch field {name} has {len(getattr(self, name))} rows, obs has {t}")
-        for name in ("obs", "log_prob", "controls", "final_obs"):
-            if not np.all(np.isfinite(getattr(self, name))):
-                raise ValueError(f"batch field {name} contains NaN or infinity")
 
 
 ALGOS = ("lbm", "e2e", "bc")
@@ -64,8 +41,7 @@ class Learner:
         self.cfg, self.obs_size, self.head_sizes = cfg, obs_size, tuple(head_sizes)
         with torch.random.fork_rng(devices=[]):  # seeded initial weights without touching the caller's RNG
             torch.manual_seed(seed)
-            self.policy = DecisionPolicy(obs_size, head_sizes, cfg.net) if cfg.algo == "lbm" \
-                else GaussianControlPolicy(obs_size, 2, cfg.net)
+            self.policy = build_policy(cfg.algo, obs_size, head_sizes, cfg.net)
             self.value = ValueNet(obs_size, cfg.net)
             self.disc = Discriminator(obs_size, 2, cfg.gail.window, cfg.net)
         self.norm = RunningNorm(obs_size)
@@ -152,12 +128,10 @@ class Learner:
         return {"bc_nll": float(np.mean(losses)), "bc_mse": mse}
 
     # ---- acting -------------------------------------------------------------------------------
+    @property
+    def algo(self) -> str:
+        return self.cfg.algo
+
     def act(self, obs: np.ndarray, masks: list[np.ndarray] | None = None, deterministic: bool = False):
         """Actions and per-component log-probabilities for a batch of raw observations."""
-        o = self._t(self.norm(np.atleast_2d(obs)))
-        if self.cfg.algo == "lbm":
-            m = [self._t(np.atleast_2d(x), torch.bool) for x in masks] if masks is not None else None
-            out = self.policy.act(o, m, deterministic, self.generator)
-        else:
-            out = self.policy.act(o, deterministic, self.generator)
-        return out.actions.numpy(), out.log_prob.numpy()
+        return policy_act(self.policy, self.norm, self.cfg.algo, self.generator, obs, masks, deterministic)

@@ -19,14 +19,15 @@ from pathlib import Path
 
 import numpy as np
 
+from common.batch import Batch, concat_batches
+from common.collector import Collector
 from common.demos.collect import CollectConfig, ensure_dataset
 from common.demos.dataset import Dataset
-from common.scenarios import get_scenario
+from common.scenarios import expand_scenarios, get_scenario
 from common.stack.decision import DecisionSpace
 from common.stack.observation import LAYOUT
 from learner.algo import Learner, LearnerConfig
 from learner.checkpoint import load_checkpoint, save_checkpoint
-from learner.collector import Collector, concat_batches
 from learner.gail import control_windows
 
 
@@ -36,7 +37,7 @@ class TrainConfig:
     algo: str = "lbm"
     steps: int = 50_000            # environment steps in total
     batch: int = 512               # steps per update (the paper's batch)
-    envs: int = 2                  # environment copies in this process
+    envs: int = 2                  # environment copies in this process (0: experience comes from remote actors)
     seed: int = 0
     dataset: str | None = None     # default outputs/demos/expert, built on first use
     demo_keep: int = 100           # demonstrations per sub-environment when building the dataset
@@ -47,7 +48,7 @@ class TrainConfig:
     learner: LearnerConfig = field(default_factory=LearnerConfig)
 
     def __post_init__(self) -> None:
-        if self.batch % self.envs:
+        if self.envs and self.batch % self.envs:
             raise ValueError(f"batch ({self.batch}) must be a multiple of envs ({self.envs})")
         if self.steps < self.batch:
             raise ValueError(f"steps ({self.steps}) must be at least one batch ({self.batch})")
@@ -55,16 +56,12 @@ class TrainConfig:
             get_scenario(name)  # unknown names fail here, listing the valid ones
 
 
-def _labels(cfg: TrainConfig) -> list:
-    out = []
-    for name in cfg.scenarios:
-        sc = get_scenario(name)
-        out += [sc] if "@" in name or not sc.speed_envs else [sc.variant(v) for v in sc.speed_envs]
-    return out
+def scenario_labels(cfg: TrainConfig) -> list:
+    return expand_scenarios(cfg.scenarios)
 
 
 def load_expert(cfg: TrainConfig, progress=None) -> Dataset:
-    variants = _labels(cfg)
+    variants = scenario_labels(cfg)
     root = Path(cfg.dataset) if cfg.dataset else Path("outputs/demos/expert")
     if cfg.dataset and (root / "index.json").exists():
         ds = Dataset(root)
@@ -82,13 +79,15 @@ class Trainer:
         self.out = Path(cfg.out)
         self.out.mkdir(parents=True, exist_ok=True)
         self.dataset = dataset or load_expert(cfg)
-        labels = [v.label for v in _labels(cfg)]
+        labels = [v.label for v in scenario_labels(cfg)]
         expert = self.dataset.arrays(labels)
         self.expert_obs, self.expert_u, self.expert_starts = expert.obs, expert.control, expert.episode_start
         self.expert_windows = control_windows(self.expert_u, self.expert_starts, cfg.learner.gail.window)
         self.iteration, self.env_steps, self.history = 0, 0, []
+        self.checkpoint_extra: dict = {}   # what a caller wants kept with every checkpoint (the service's version)
         if resume is not None:
             self.learner, extra = load_checkpoint(resume)
+            self.checkpoint_extra = extra.get("caller", {})
             if extra.get("dataset_hash") != self.dataset.content_hash:
                 raise ValueError(f"{resume} was trained on dataset {extra.get('dataset_hash', '?')[:12]}, "
                                  f"this run has {self.dataset.content_hash[:12]}")
@@ -100,7 +99,7 @@ class Trainer:
                                    seed=cfg.seed)
             self.learner.norm.update(self.expert_obs)
             episode_counts = []
-        scenarios = _labels(cfg)
+        scenarios = scenario_labels(cfg)
         self.collectors = []
         if cfg.algo != "bc":
             for i in range(cfg.envs):
@@ -117,20 +116,25 @@ class Trainer:
     def checkpoint(self, name: str = "checkpoint.pt") -> Path:
         extra = {"iteration": self.iteration, "env_steps": self.env_steps, "dataset_hash": self.dataset.content_hash,
                  "scenarios": list(self.cfg.scenarios), "algo": self.cfg.algo, "history": self.history,
-                 "collector_episodes": [c.episode for c in self.collectors]}
+                 "collector_episodes": [c.episode for c in self.collectors], "caller": self.checkpoint_extra}
         return save_checkpoint(self.out / name, self.learner, extra)
 
     def step(self) -> dict:
-        """One iteration: collect a batch, update, log."""
+        """One iteration: collect a batch from this process's environment copies, update, log."""
         t0 = time.perf_counter()
         if self.cfg.algo == "bc":
+            return self.learn(None, [], t0)
+        per_env = self.cfg.batch // self.cfg.envs
+        segments = [c.collect(per_env) for c in self.collectors]
+        return self.learn(concat_batches([s.batch for s in segments]), [e for s in segments for e in s.episodes], t0)
+
+    def learn(self, batch: Batch | None, episodes: list[dict], t0: float | None = None) -> dict:
+        """The update and its history row, whoever collected the batch (this process's collectors or
+        remote actors): the single-process trainer and the distributed learner share it."""
+        t0 = time.perf_counter() if t0 is None else t0
+        if self.cfg.algo == "bc":
             stats = self.learner.bc_update(self.expert_obs, self.expert_u)
-            episodes: list[dict] = []
         else:
-            per_env = self.cfg.batch // self.cfg.envs
-            segments = [c.collect(per_env) for c in self.collectors]
-            batch = concat_batches([s.batch for s in segments])
-            episodes = [e for s in segments for e in s.episodes]
             self.env_steps += len(batch.obs)
             t1 = time.perf_counter()
             stats = self.learner.update(batch, self.expert_obs, self.expert_u, self.expert_starts, self.expert_windows)
@@ -152,32 +156,42 @@ class Trainer:
         return row
 
     def train(self, progress=None, tensorboard: bool = True) -> list[dict]:
-        writer = None
-        if tensorboard:
-            from torch.utils.tensorboard import SummaryWriter
-            writer = SummaryWriter(str(self.out / "tb"))
+        writer = self.open_writer(tensorboard)
         try:
             while self.iteration < self.iterations:
-                row = self.step()
-                self._log_csv(row)
-                if writer is not None:
-                    for k, v in row.items():
-                        if isinstance(v, (int, float)) and k != "iteration" and math.isfinite(v):
-                            writer.add_scalar(k, v, row["env_steps"] or row["iteration"])
-                if progress is not None:
-                    progress.update(1)
-                    progress.set_postfix_str(f"steps {row['env_steps']} success {row['success_rate']:.2f}")
-                if self.iteration % self.cfg.checkpoint_every == 0:
-                    self.checkpoint()
+                self.record(self.step(), writer, progress)
             self.checkpoint()
         finally:
             if writer is not None:
                 writer.close()
+        self.finish()
+        return self.history
+
+    def open_writer(self, tensorboard: bool):
+        if not tensorboard:
+            return None
+        from torch.utils.tensorboard import SummaryWriter
+        return SummaryWriter(str(self.out / "tb"))
+
+    def record(self, row: dict, writer=None, progress=None) -> None:
+        """CSV, TensorBoard, progress bar and the periodic checkpoint for one iteration's row."""
+        self._log_csv(row)
+        if writer is not None:
+            for k, v in row.items():
+                if isinstance(v, (int, float)) and k != "iteration" and math.isfinite(v):
+                    writer.add_scalar(k, v, row["env_steps"] or row["iteration"])
+        if progress is not None:
+            progress.update(1)
+            progress.set_postfix_str(f"steps {row['env_steps']} success {row['success_rate']:.2f}")
+        if self.iteration % self.cfg.checkpoint_every == 0:
+            self.checkpoint()
+
+    def finish(self) -> None:
+        """The learning curve and the run's configuration, at the end of a run."""
         plot_learning_curve(self.history, self.out / "learning_curve.png", self.cfg)
         (self.out / "config.json").write_text(json.dumps({"scenarios": self.cfg.scenarios, "algo": self.cfg.algo,
                                                            "steps": self.cfg.steps, "batch": self.cfg.batch,
                                                            "envs": self.cfg.envs, "seed": self.cfg.seed}, indent=1))
-        return self.history
 
     def _log_csv(self, row: dict) -> None:
         path = self.out / "metrics.csv"

@@ -252,7 +252,7 @@ def bench_loop_cmd(ticks: int, name: str) -> None:
         click.echo(f"{cfg.label:28} {rate:9.0f} {episodes:8d}")
 
 
-from moddec import demos_cli, train_cli  # noqa: E402,F401  (register their commands)
+from moddec import demos_cli, services_cli, train_cli  # noqa: E402,F401  (register their commands)
 
 if __name__ == "__main__":
     sys.exit(main())

@@ -9,49 +9,84 @@ import click
 from moddec.cli import ModdecError, bench, main
 
 
+TRAIN_OPTIONS = [
+    click.option("--scenario", "-s", "scenarios", multiple=True, default=("single_lane_following",), show_default=True,
+                 help="Scenario name or NAME@SPEED; repeat to mix several into one policy (distillation)."),
+    click.option("--algo", type=click.Choice(["lbm", "e2e", "bc"]), default="lbm", show_default=True,
+                 help="lbm: GAIL through the planner and controller; e2e: GAIL on controls; bc: behaviour cloning."),
+    click.option("--steps", type=int, default=50_000, show_default=True, help="Environment steps (bc: ignored)."),
+    click.option("--batch", type=int, default=512, show_default=True, help="Steps per update."),
+    click.option("--seed", type=int, default=0, show_default=True),
+    click.option("--dataset", type=click.Path(file_okay=False), default=None,
+                 help="Demonstration dataset (default outputs/demos/expert, collected on first use)."),
+    click.option("--out", type=click.Path(file_okay=False, path_type=Path), default=None,
+                 help="Run folder (default outputs/train/ALGO_SCENARIOS)."),
+    click.option("--window", type=int, default=1, show_default=True,
+                 help="Controls the discriminator sees (the last N); > 1 helps it tell goal distances apart."),
+]
+
+
+def train_options(f):
+    """The options every training entry point shares (single process, distributed learner, launcher)."""
+    for option in reversed(TRAIN_OPTIONS):
+        f = option(f)
+    return f
+
+
+def train_config(scenarios, algo, steps, batch, seed, dataset, out, window, **rest):
+    """One TrainConfig from the shared options; ValueError names what is wrong."""
+    from learner.algo import LearnerConfig
+    from learner.gail import GAILConfig
+    from learner.trainer import TrainConfig
+
+    if window < 1:
+        raise ValueError(f"--window must be at least 1, got {window}")
+    out = out or Path("outputs/train") / f"{algo}_{'+'.join(s.replace('@', '_') for s in scenarios)}"
+    return TrainConfig(scenarios=tuple(scenarios), algo=algo, steps=steps, batch=batch, seed=seed, dataset=dataset,
+                       out=str(out), learner=LearnerConfig(gail=GAILConfig(window=window)), **rest)
+
+
 @main.command()
-@click.option("--scenario", "-s", "scenarios", multiple=True, default=("single_lane_following",), show_default=True,
-              help="Scenario name or NAME@SPEED; repeat to mix several into one policy (distillation).")
-@click.option("--algo", type=click.Choice(["lbm", "e2e", "bc"]), default="lbm", show_default=True,
-              help="lbm: GAIL through the planner and controller; e2e: GAIL on controls; bc: behaviour cloning.")
-@click.option("--steps", type=int, default=50_000, show_default=True, help="Environment steps (bc: ignored).")
-@click.option("--batch", type=int, default=512, show_default=True, help="Steps per update.")
+@train_options
 @click.option("--envs", type=int, default=2, show_default=True, help="Environment copies in this process.")
 @click.option("--epochs", type=int, default=50, show_default=True, help="bc: passes over the demonstrations.")
-@click.option("--seed", type=int, default=0, show_default=True)
-@click.option("--dataset", type=click.Path(file_okay=False), default=None,
-              help="Demonstration dataset (default outputs/demos/expert, collected on first use).")
-@click.option("--out", type=click.Path(file_okay=False, path_type=Path), default=None,
-              help="Run folder (default outputs/train/ALGO_SCENARIOS).")
 @click.option("--resume", type=click.Path(dir_okay=False, path_type=Path), default=None, help="Checkpoint to continue from.")
 @click.option("--checkpoint-every", type=int, default=10, show_default=True, help="Iterations between checkpoints.")
-@click.option("--window", type=int, default=1, show_default=True,
-              help="Controls the discriminator sees (the last N); > 1 helps it tell goal distances apart.")
-def train(scenarios, algo, steps, batch, envs, epochs, seed, dataset, out, resume, checkpoint_every, window) -> None:
-    """Train a policy from demonstrations; checkpoints, metrics.csv, TensorBoard and a learning curve."""
+@click.option("--actors", type=int, default=0, show_default=True,
+              help="Distributed on this host: router, learner, N actor processes, watchdog and recorder over Zenoh.")
+@click.option("--run", "run_id", default="default", show_default=True, help="Run id (distributed: part of every key).")
+@click.option("--port", type=int, default=7447, show_default=True, help="Distributed: the router's port on 127.0.0.1.")
+@click.option("--chunk-steps", type=int, default=128, show_default=True, help="Distributed: steps per published chunk.")
+def train(envs, epochs, resume, checkpoint_every, actors, run_id, port, chunk_steps, **opts) -> None:
+    """Train a policy from demonstrations; checkpoints, metrics.csv, TensorBoard and a learning curve.
+
+    With --actors N the same training runs as a distributed system on this host (the learner
+    resumes from the run folder's checkpoint if there is one)."""
     import torch
     from tqdm import tqdm
 
     from common.recording.mcap_file import RecordingError
-    from learner.algo import LearnerConfig
     from learner.checkpoint import CheckpointError
-    from learner.gail import GAILConfig
-    from learner.trainer import Trainer, TrainConfig
+    from learner.trainer import Trainer
 
     torch.set_num_threads(1)  # small networks: the simulation, not torch, is the cost
-    out = out or Path("outputs/train") / f"{algo}_{'+'.join(s.replace('@', '_') for s in scenarios)}"
     try:
-        if window < 1:
-            raise ValueError(f"--window must be at least 1, got {window}")
-        learner = LearnerConfig(gail=GAILConfig(window=window))
-        cfg = TrainConfig(scenarios=tuple(scenarios), algo=algo, steps=steps, batch=batch, envs=envs, seed=seed,
-                          dataset=dataset, bc_epochs=epochs, checkpoint_every=checkpoint_every, out=str(out),
-                          learner=learner)
+        cfg = train_config(envs=envs, bc_epochs=epochs, checkpoint_every=checkpoint_every, **opts)
+        if actors:
+            from moddec.launch import Launch, launch_single_host
+
+            if cfg.algo == "bc":
+                raise ValueError("--actors: behaviour cloning has no rollouts to distribute; train it without --actors")
+            if resume is not None:
+                raise ValueError("--actors resumes from the run folder's checkpoint by itself; leave out --resume")
+            code = launch_single_host(Launch(cfg, actors=actors, run=run_id, port=port, chunk_steps=chunk_steps))
+            raise SystemExit(code)
         trainer = Trainer(cfg, resume=resume)
     except (KeyError, ValueError, RecordingError, CheckpointError) as e:
         raise ModdecError(str(e).strip('"')) from None
+    out = Path(cfg.out)
     try:
-        with tqdm(total=trainer.iterations, initial=trainer.iteration, desc=f"train {algo}", unit="update",
+        with tqdm(total=trainer.iterations, initial=trainer.iteration, desc=f"train {cfg.algo}", unit="update",
                   disable=None) as bar:
             history = trainer.train(progress=bar)
     except FloatingPointError as e:
@@ -76,7 +111,8 @@ def bench_update(batch: int, repeats: int) -> None:
     from common.sim.bench import pin_to_one_core
     from common.stack.decision import DecisionSpace
     from common.stack.observation import LAYOUT
-    from learner.algo import Batch, Learner, LearnerConfig
+    from common.batch import Batch
+    from learner.algo import Learner, LearnerConfig
 
     import torch
 

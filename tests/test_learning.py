@@ -8,7 +8,8 @@ import torch
 
 from common.models.networks import DecisionPolicy, Discriminator, ValueNet
 from common.models.normalizer import RunningNorm
-from learner.algo import Batch, Learner, LearnerConfig
+from common.batch import Batch
+from learner.algo import Learner, LearnerConfig
 from learner.gail import GAILConfig, control_windows, discriminator_update
 from learner.ppo import PPOBatch, PPOConfig, compute_gae, ppo_update
 

@@ -9,22 +9,31 @@ directly. Episode i of a collector uses seed ``seed + i * stride``, so copies ne
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Protocol
 
 import numpy as np
 
+from common.batch import Batch
 from common.scenarios import ScenarioConfig
 from common.sim.outcome import Termination
 from common.sim.scene import Scene
 from common.stack.decision import DecisionMasks
 from common.stack.observation import LocalMapObserver
 from common.stack.rollout import AgentOutput, StackDriver
-from learner.algo import Batch, Learner
+
+
+class Policy(Protocol):
+    """What collecting needs of a policy: the Learner and an actor's ActingPolicy both are one."""
+
+    algo: str
+
+    def act(self, obs: np.ndarray, masks: list[np.ndarray] | None = None, deterministic: bool = False): ...
 
 
 class PolicyAgent:
     """The learned decision policy as a DecisionAgent for the modular stack."""
 
-    def __init__(self, learner: Learner, deterministic: bool = False) -> None:
+    def __init__(self, learner: Policy, deterministic: bool = False) -> None:
         self.learner, self.deterministic = learner, deterministic
 
     def reset(self, scene: Scene) -> None:
@@ -42,11 +51,11 @@ class Segment:
 
 
 class Collector:
-    def __init__(self, scenario: ScenarioConfig, learner: Learner, seed: int, stride: int = 1_000_003) -> None:
+    def __init__(self, scenario: ScenarioConfig, learner: Policy, seed: int, stride: int = 1_000_003) -> None:
         self.scene = Scene(scenario, visuals=False)
         self.learner = learner
         self.observer = LocalMapObserver()
-        self.stack = StackDriver(PolicyAgent(learner), observer=self.observer) if learner.cfg.algo == "lbm" else None
+        self.stack = StackDriver(PolicyAgent(learner), observer=self.observer) if learner.algo == "lbm" else None
         self.seed, self.stride = seed, stride
         self.episode = 0
         self._start_episode()
@@ -102,19 +111,3 @@ class Collector:
 
     def close(self) -> None:
         self.scene.close()
-
-
-def concat_batches(batches: list[Batch]) -> Batch:
-    """One batch from several collectors' segments (each keeps its own segment boundaries)."""
-    offset, starts = 0, []
-    for b in batches:
-        starts.append(b.segment_start + offset)
-        offset += len(b.obs)
-    masks = None
-    if batches[0].masks is not None:
-        masks = [np.concatenate([b.masks[k] for b in batches]) for k in range(len(batches[0].masks))]
-    return Batch(np.concatenate([b.obs for b in batches]), np.concatenate([b.actions for b in batches]),
-                 np.concatenate([b.log_prob for b in batches]), np.concatenate([b.controls for b in batches]),
-                 np.concatenate(starts), np.concatenate([b.dones for b in batches]),
-                 np.concatenate([b.terminated for b in batches]), [r for b in batches for r in b.reasons],
-                 np.concatenate([b.final_obs for b in batches]), masks)

@@ -1,0 +1,120 @@
+"""Where the watchdog's actors run: local processes (single-host mode) or Docker containers."""
+
+from __future__ import annotations
+
+import ctypes
+import logging
+import os
+import signal
+import subprocess
+import sys
+from collections.abc import Callable
+from pathlib import Path
+
+from actor.watchdog import Slot
+
+log = logging.getLogger("moddec.watchdog")
+PR_SET_PDEATHSIG = 1
+
+
+def die_with_parent() -> None:
+    """preexec_fn for children: the kernel sends SIGTERM when their parent dies, so no orphans stay."""
+    try:
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGTERM)
+    except OSError:
+        pass
+
+
+class LocalProcessBackend:
+    """Each actor is a child process (``command(slot)`` gives its argv); logs go to ``log_dir``."""
+
+    def __init__(self, command: Callable[[Slot], list[str]], log_dir: Path | None = None) -> None:
+        self.command, self.log_dir = command, log_dir
+        self.procs: dict[str, subprocess.Popen] = {}
+
+    def start(self, slot: Slot) -> None:
+        out = subprocess.DEVNULL
+        if self.log_dir is not None:
+            self.log_dir.mkdir(parents=True, exist_ok=True)
+            out = open(self.log_dir / f"{slot.actor_id}.log", "ab")
+        self.procs[slot.actor_id] = subprocess.Popen(self.command(slot), stdout=out, stderr=subprocess.STDOUT,
+                                                     preexec_fn=die_with_parent, env={**os.environ, "PYTHONUNBUFFERED": "1"})
+        if out is not subprocess.DEVNULL:
+            out.close()
+
+    def pid(self, slot: Slot) -> int | None:
+        p = self.procs.get(slot.actor_id)
+        return p.pid if p else None
+
+    def exit_code(self, slot: Slot) -> int | None:
+        p = self.procs.get(slot.actor_id)
+        return None if p is None else p.poll()
+
+    def kill(self, slot: Slot) -> None:
+        p = self.procs.get(slot.actor_id)
+        if p is not None and p.poll() is None:
+            p.kill()          # SIGKILL also ends a SIGSTOPped process
+            p.wait(timeout=10)
+
+    def close(self, grace_s: float = 10.0) -> None:
+        """SIGTERM every actor (they finish their chunk), then SIGKILL what is left."""
+        for p in self.procs.values():
+            if p.poll() is None:
+                p.send_signal(signal.SIGCONT)   # a stopped process cannot handle SIGTERM
+                p.terminate()
+        for p in self.procs.values():
+            try:
+                p.wait(timeout=grace_s)
+            except subprocess.TimeoutExpired:
+                p.kill()
+                p.wait()
+
+
+def actor_command(slot: Slot, args: list[str]) -> list[str]:
+    return [sys.executable, "-m", "moddec", "actor", "--actor-id", slot.actor_id, "--index", str(slot.index),
+            "--restart", str(slot.restarts), *args]
+
+
+class DockerBackend:
+    """Actors are containers of a compose service; hung ones are restarted through the Docker API
+    (compose's restart policy only restarts containers that exit, never hung ones). Actor ids are
+    container hostnames (the actor's default id inside a container)."""
+
+    def __init__(self, label: str = "com.docker.compose.service=actor", client=None) -> None:
+        import docker
+
+        self.client = client or docker.from_env()
+        self.label = label
+
+    def containers(self) -> dict:
+        return {c.attrs["Config"]["Hostname"]: c for c in self.client.containers.list(all=True, filters={"label": self.label})}
+
+    def discover(self) -> list[Slot]:
+        return [Slot(actor_id=h, index=i) for i, h in enumerate(sorted(self.containers()))]
+
+    def start(self, slot: Slot) -> None:
+        c = self.containers().get(slot.actor_id)
+        if c is None:
+            log.warning("no container for actor %s", slot.actor_id)
+            return
+        if slot.restarts:
+            c.restart(timeout=5)
+        elif c.status != "running":
+            c.start()
+
+    def exit_code(self, slot: Slot) -> int | None:
+        c = self.containers().get(slot.actor_id)
+        if c is None:
+            return None
+        c.reload()
+        return int(c.attrs["State"]["ExitCode"]) if c.status in ("exited", "dead") else None
+
+    def kill(self, slot: Slot) -> None:
+        c = self.containers().get(slot.actor_id)
+        if c is not None and c.status in ("running", "paused"):
+            if c.status == "paused":
+                c.unpause()
+            c.kill()
+
+    def close(self) -> None:
+        self.client.close()

@@ -1,0 +1,163 @@
+"""An actor: one PyBullet scene driven by the latest policy it has, publishing its experience.
+
+It reuses the trainer's Collector unchanged (GENERATE-TRAJ through the modular stack for LBM),
+so a chunk is exactly a segment the single-process trainer would have collected. Weights are
+fetched from the learner's queryable on start and then taken from pushes, only between chunks,
+so every step of a chunk is stamped with the one version it was collected with. Heartbeats go out
+from the simulation loop itself: a loop that stops stops them, which is how the watchdog tells a
+hung actor from a live one.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import secrets
+import signal
+import threading
+import time
+from dataclasses import dataclass, field
+
+import zenoh
+
+from common.collector import Collector
+from common.models.acting import ActingPolicy
+from common.scenarios import expand_scenarios
+from common.stack.observation import LAYOUT_VERSION
+from common.wire.keys import Keys, check_name
+from common.wire.messages import (ChunkId, TrajChunk, WireError, decode, encode, encode_chunk, message, now,
+                                  policy_from_weights)
+from common.wire.session import SessionConfig, open_session
+
+log = logging.getLogger("moddec.actor")
+
+
+@dataclass(frozen=True)
+class ActorConfig:
+    run: str = "default"
+    actor_id: str = "actor-0"
+    index: int = 0                     # which scenario of the mix, and part of the episode seeds
+    restart: int = 0                   # how many times this actor slot was restarted (seeds, incarnation)
+    scenarios: tuple[str, ...] = ("single_lane_following",)
+    seed: int = 0
+    chunk_steps: int = 128             # steps per published chunk (a segment of the trainer's kind)
+    max_chunks: int | None = None      # stop after this many chunks (tests, benchmarks)
+    weights_retry_s: float = 0.5
+    session: SessionConfig = field(default_factory=SessionConfig)
+
+    def __post_init__(self) -> None:
+        check_name("actor id", self.actor_id)
+        expand_scenarios(self.scenarios)  # unknown names fail here, listing the valid ones
+
+    @property
+    def episode_seed(self) -> int:
+        """The first episode's seed; restarts never replay an earlier incarnation's episodes."""
+        return self.seed * 7919 + self.index + 100_003 * self.restart
+
+
+class Actor:
+    def __init__(self, cfg: ActorConfig) -> None:
+        self.cfg = cfg
+        self.keys = Keys(cfg.run)
+        self.incarnation = f"{cfg.restart}.{secrets.token_hex(4)}"
+        self.stop = threading.Event()
+        self.state = "starting"
+        self.sim_steps = self.chunks_sent = self.episodes = 0
+        self.policy: ActingPolicy | None = None
+
+    # ---- messages -----------------------------------------------------------------------------
+    def _heartbeat(self) -> None:
+        self.hb_pub.put(encode(message(
+            "heartbeat", self.cfg.run, actor=self.cfg.actor_id, incarnation=self.incarnation, pid=os.getpid(),
+            state=self.state, sim_steps=self.sim_steps, chunks_sent=self.chunks_sent, last_seq=self.chunks_sent - 1,
+            episodes=self.episodes, policy_version=self.policy.version if self.policy else -1, time=now())))
+
+    def _policy_from(self, payload: bytes) -> ActingPolicy | None:
+        try:
+            return policy_from_weights(decode(payload, "weights"), LAYOUT_VERSION, seed=self.cfg.episode_seed)
+        except WireError as e:
+            log.warning("ignoring weights: %s", e)
+            return None
+
+    def _fetch_weights(self) -> ActingPolicy:
+        """The learner's latest weights, asking again until it answers (it may start after us)."""
+        self.state = "waiting_weights"
+        while not self.stop.is_set():
+            self._heartbeat()
+            for reply in self.session.get(self.keys.weights, timeout=2.0):
+                if reply.ok is not None and (p := self._policy_from(reply.ok.payload.to_bytes())) is not None:
+                    return p
+            self.stop.wait(self.cfg.weights_retry_s)
+        raise SystemExit(0)
+
+    def _newest_pushed(self) -> None:
+        """Adopt the newest pushed weights, if newer than ours (between chunks only)."""
+        newest = None
+        while (sample := self.weights_sub.try_recv()) is not None:
+            p = self._policy_from(sample.payload.to_bytes())
+            if p is not None and p.version > self.policy.version and (newest is None or p.version > newest.version):
+                newest = p
+        if newest is not None:
+            self.policy.adopt(newest)
+
+    def _on_command(self, sample: zenoh.Sample) -> None:
+        try:
+            cmd = decode(sample.payload.to_bytes(), "command")
+        except WireError as e:
+            log.warning("ignoring command: %s", e)
+            return
+        if cmd["command"] == "stop":
+            log.info("stop command received")
+            self.stop.set()
+
+    # ---- the loop -----------------------------------------------------------------------------
+    def run(self) -> int:
+        cfg = self.cfg
+        scenario = expand_scenarios(cfg.scenarios)
+        scenario = scenario[cfg.index % len(scenario)]
+        self.session = open_session(cfg.session)
+        try:
+            self.token = self.session.liveliness().declare_token(self.keys.alive(cfg.actor_id))
+            self.hb_pub = self.session.declare_publisher(self.keys.heartbeat(cfg.actor_id))
+            traj_pub = self.session.declare_publisher(self.keys.traj(cfg.actor_id),
+                                                      congestion_control=zenoh.CongestionControl.BLOCK)
+            self.weights_sub = self.session.declare_subscriber(self.keys.weights, zenoh.handlers.FifoChannel(16))
+            subs = [self.session.declare_subscriber(self.keys.control(t), self._on_command)
+                    for t in ("actors", cfg.actor_id)]
+            self.policy = self._fetch_weights()
+            collector = Collector(scenario, self.policy, seed=cfg.episode_seed)
+            self.state = "running"
+            log.info("%s (%s) driving %s with weights v%d", cfg.actor_id, self.incarnation, scenario.label, self.policy.version)
+            while not self.stop.is_set() and (cfg.max_chunks is None or self.chunks_sent < cfg.max_chunks):
+                self._newest_pushed()
+                episode = collector.episode - 1
+                segment = collector.collect(cfg.chunk_steps)
+                self.sim_steps += len(segment.batch.obs)
+                self.episodes += len(segment.episodes)
+                chunk = TrajChunk(cfg.run, ChunkId(cfg.actor_id, self.incarnation, self.chunks_sent), episode,
+                                  self.policy.version, self.policy.algo, scenario.label, LAYOUT_VERSION,
+                                  segment.batch, segment.episodes)
+                traj_pub.put(encode_chunk(chunk))
+                self.chunks_sent += 1
+                self._heartbeat()
+            self.state = "stopping"
+            self._heartbeat()
+            collector.close()
+            for s in subs:
+                s.undeclare()
+            self.token.undeclare()
+            return 0
+        finally:
+            self.session.close()
+
+
+def run_actor(cfg: ActorConfig) -> int:
+    """The process entry point: SIGTERM and SIGINT finish the chunk being collected, then exit 0."""
+    actor = Actor(cfg)
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(sig, lambda *_: actor.stop.set())
+    start = time.monotonic()
+    code = actor.run()
+    log.info("%s stopped after %d chunks, %d steps, %.0f s", cfg.actor_id, actor.chunks_sent, actor.sim_steps,
+             time.monotonic() - start)
+    return code

@@ -1,0 +1,207 @@
+"""The watchdog: restarts actors that died or hung.
+
+Dead: the backend says the process or container exited (or its liveliness token vanished).
+Hung: alive but not progressing, which liveliness cannot see (Zenoh's own threads keep a stuck
+process's session and token up): no heartbeat for ``hang_timeout_s``, or heartbeats whose
+simulation step counter has not moved for that long while the actor says it is running. Restarts
+back off exponentially, and after ``max_restarts`` within ``restart_window_s`` a circuit breaker
+stops restarting that actor. Every event is logged and published; the status is served.
+"""
+
+from __future__ import annotations
+
+import logging
+import signal
+import threading
+import time
+from dataclasses import dataclass, field
+from typing import Protocol
+
+import zenoh
+
+from common.wire.keys import Keys
+from common.wire.messages import WireError, decode, encode, message, now
+from common.wire.session import SessionConfig, open_session
+
+log = logging.getLogger("moddec.watchdog")
+
+
+@dataclass(frozen=True)
+class WatchdogConfig:
+    run: str = "default"
+    hang_timeout_s: float = 10.0        # no heartbeat, or no simulation progress while running, for this long
+    start_grace_s: float = 60.0         # a (re)started actor may take this long to send its first heartbeat
+    poll_s: float = 0.2
+    backoff_initial_s: float = 0.0      # the first restart is immediate
+    backoff_max_s: float = 30.0
+    max_restarts: int = 5               # within restart_window_s, then the circuit opens
+    restart_window_s: float = 300.0
+    session: SessionConfig = field(default_factory=SessionConfig)
+
+
+@dataclass
+class Slot:
+    """One actor the watchdog keeps running."""
+    actor_id: str
+    index: int
+    restarts: int = 0
+    started_at: float = 0.0
+    last_beat_at: float | None = None
+    last_progress_at: float | None = None
+    sim_steps: int = -1
+    incarnation: str = ""
+    state: str = "starting"
+    restart_times: list = field(default_factory=list)
+    next_start_at: float | None = None     # a scheduled restart (back-off)
+    circuit_open: bool = False
+    finished: bool = False                 # exited cleanly: not restarted
+
+
+class Backend(Protocol):
+    """How actors are started and stopped: local processes or Docker containers."""
+
+    def start(self, slot: Slot) -> None: ...
+
+    def exit_code(self, slot: Slot) -> int | None:
+        """The exit status once the actor has exited; None while it runs."""
+
+    def kill(self, slot: Slot) -> None: ...
+
+    def close(self) -> None: ...
+
+
+class Watchdog:
+    def __init__(self, cfg: WatchdogConfig, backend: Backend, slots: list[Slot]) -> None:
+        self.cfg, self.backend, self.slots = cfg, backend, {s.actor_id: s for s in slots}
+        self.keys = Keys(cfg.run)
+        self.stop = threading.Event()
+        self.events: list[dict] = []
+        self._lock = threading.Lock()
+
+    # ---- inputs -------------------------------------------------------------------------------
+    def _on_heartbeat(self, sample: zenoh.Sample) -> None:
+        try:
+            hb = decode(sample.payload.to_bytes(), "heartbeat")
+        except WireError as e:
+            log.warning("ignoring heartbeat: %s", e)
+            return
+        with self._lock:
+            slot = self.slots.get(hb["actor"])
+            if slot is None:
+                return
+            t = time.monotonic()
+            if hb["incarnation"] != slot.incarnation:   # a new process of this slot
+                slot.incarnation, slot.sim_steps, slot.last_progress_at = hb["incarnation"], -1, t
+            slot.last_beat_at, slot.state = t, hb["state"]
+            if hb["sim_steps"] > slot.sim_steps:
+                slot.sim_steps, slot.last_progress_at = hb["sim_steps"], t
+
+    def _on_alive(self, sample: zenoh.Sample) -> None:
+        if sample.kind == zenoh.SampleKind.DELETE:
+            actor = self.keys.last_segment(sample.key_expr)
+            if actor in self.slots:
+                self._event("token_lost", actor, "liveliness token vanished")
+
+    # ---- decisions ----------------------------------------------------------------------------
+    def _event(self, event: str, actor: str | None, detail: str = "") -> None:
+        msg = message("event", self.cfg.run, source="watchdog", event=event, actor=actor, detail=detail, time=now())
+        self.events.append(msg)
+        log.info("%s %s %s", event, actor or "", detail)
+        if getattr(self, "session", None) is not None:
+            self.session.put(self.keys.events("watchdog"), encode(msg))
+
+    def problem(self, slot: Slot, t: float) -> str | None:
+        """Why this actor needs a restart now, or None."""
+        code = self.backend.exit_code(slot)
+        if code is not None:
+            return f"exited with status {code}"
+        if slot.last_beat_at is None or slot.last_beat_at < slot.started_at:
+            return f"no heartbeat {t - slot.started_at:.1f} s after start" if t - slot.started_at > self.cfg.start_grace_s else None
+        if t - slot.last_beat_at > self.cfg.hang_timeout_s:
+            return f"no heartbeat for {t - slot.last_beat_at:.1f} s"
+        if slot.state == "running" and t - slot.last_progress_at > self.cfg.hang_timeout_s:
+            return f"no simulation progress for {t - slot.last_progress_at:.1f} s (step {slot.sim_steps})"
+        return None
+
+    def _start(self, slot: Slot, t: float) -> None:
+        slot.started_at, slot.last_beat_at, slot.next_start_at, slot.state = t, None, None, "starting"
+        self.backend.start(slot)
+
+    def _check(self, slot: Slot, t: float) -> None:
+        if slot.finished or slot.circuit_open:
+            return
+        if slot.next_start_at is not None:
+            if t >= slot.next_start_at:
+                self._start(slot, t)
+                self._event("actor_restarted", slot.actor_id, f"restart {slot.restarts}")
+            return
+        why = self.problem(slot, t)
+        if why is None:
+            return
+        code = self.backend.exit_code(slot)
+        if code == 0:  # a clean exit is deliberate (stop command, SIGTERM): not restarted
+            slot.finished = True
+            self._event("actor_finished", slot.actor_id, "exited cleanly")
+            return
+        hung = code is None
+        self._event("actor_hung" if hung else "actor_dead", slot.actor_id, why)
+        if hung:
+            self.backend.kill(slot)
+        slot.restart_times = [x for x in slot.restart_times if t - x < self.cfg.restart_window_s] + [t]
+        if len(slot.restart_times) > self.cfg.max_restarts:
+            slot.circuit_open = True
+            self._event("circuit_open", slot.actor_id,
+                        f"{len(slot.restart_times)} failures within {self.cfg.restart_window_s:.0f} s; not restarting")
+            return
+        slot.restarts += 1
+        recent = len(slot.restart_times) - 1
+        delay = 0.0 if recent == 0 else min(self.cfg.backoff_max_s, max(self.cfg.backoff_initial_s, 1.0) * 2 ** (recent - 1))
+        slot.next_start_at = t + delay
+        if delay:
+            self._event("restart_backoff", slot.actor_id, f"restarting in {delay:.0f} s")
+        else:
+            self._check(slot, t)
+
+    def status(self) -> dict:
+        with self._lock:
+            actors = {a: {"restarts": s.restarts, "state": s.state, "sim_steps": s.sim_steps,
+                          "circuit_open": s.circuit_open, "finished": s.finished} for a, s in self.slots.items()}
+        return {"v": 1, "type": "watchdog_status", "run": self.cfg.run, "actors": actors, "events": len(self.events),
+                "time": now()}
+
+    @property
+    def all_finished(self) -> bool:
+        return all(s.finished or s.circuit_open for s in self.slots.values())
+
+    # ---- the loop -----------------------------------------------------------------------------
+    def run(self) -> int:
+        self.session = open_session(self.cfg.session)
+        s = self.session
+        try:
+            subs = [s.declare_subscriber(self.keys.heartbeat(), self._on_heartbeat),
+                    s.liveliness().declare_subscriber(self.keys.alive(), self._on_alive, history=True)]
+            self.latest_status = encode(self.status())
+            status_q = s.declare_queryable(self.keys.status("watchdog"), lambda q: q.reply(q.key_expr, self.latest_status))
+            t = time.monotonic()
+            for slot in self.slots.values():
+                self._start(slot, t)
+                self._event("actor_started", slot.actor_id, f"index {slot.index}")
+            while not self.stop.is_set() and not self.all_finished:
+                t = time.monotonic()
+                for slot in self.slots.values():
+                    with self._lock:
+                        self._check(slot, t)
+                self.latest_status = encode(self.status())
+                self.stop.wait(self.cfg.poll_s)
+            for x in subs + [status_q]:
+                x.undeclare()
+        finally:
+            self.backend.close()
+            s.close()
+        return 0
+
+
+def run_watchdog(watchdog: Watchdog) -> int:
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(sig, lambda *_: watchdog.stop.set())
+    return watchdog.run()

@@ -1,0 +1,1 @@
+"""What crosses process boundaries in the distributed system: key expressions, messages, sessions."""

@@ -1,0 +1,275 @@
+"""The wire format: msgpack maps whose fields are those of the schemas in ``proto/`` (the schema
+files are the single source of truth for which fields a message must carry). Arrays travel as raw
+little-endian bytes. Decoding never trusts its input: every refusal is a ``WireError`` whose
+``reason`` is one short word the learner counts by (malformed, oversized, wrong_type,
+wrong_version, invalid, non_finite, checksum). No pickle anywhere.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import time
+from dataclasses import dataclass
+from functools import lru_cache
+
+import msgpack
+import numpy as np
+import torch
+
+from common.batch import Batch
+from common.models.acting import ActingPolicy, build_policy
+from common.models.networks import NetConfig
+from common.models.normalizer import RunningNorm
+from common.proto import schema
+
+WIRE_VERSION = 1
+MAX_MESSAGE_BYTES = 16 * 1024 * 1024
+TYPES = ("traj_chunk", "weights", "heartbeat", "learner_status", "command", "event", "update")
+ALLOWED_DTYPES = ("<f4", "<f8", "<i4", "<i8", "|u1")
+
+
+class WireError(ValueError):
+    def __init__(self, reason: str, message: str) -> None:
+        super().__init__(message)
+        self.reason = reason
+
+
+@lru_cache(maxsize=None)
+def required_fields(kind: str) -> tuple[str, ...]:
+    return tuple(schema(f"{kind}.v{WIRE_VERSION}.schema.json")["required"])
+
+
+# ---- arrays ---------------------------------------------------------------------------------------
+def pack_array(a: np.ndarray, dtype: str) -> dict:
+    a = np.ascontiguousarray(a, dtype=np.dtype(dtype))
+    return {"dtype": dtype, "shape": list(a.shape), "data": a.tobytes()}
+
+
+def unpack_array(d, name: str, dtype: str, shape: tuple[int | None, ...]) -> np.ndarray:
+    """The array in ``d``, which must have this dtype and shape (None: any length on that axis)."""
+    if not isinstance(d, dict) or set(d) != {"dtype", "shape", "data"}:
+        raise WireError("invalid", f"field {name!r} is not an array map {{dtype, shape, data}}")
+    if d["dtype"] != dtype:
+        raise WireError("invalid", f"field {name!r} has dtype {d['dtype']!r}, expected {dtype!r}")
+    got = d["shape"]
+    if not isinstance(got, list) or len(got) != len(shape) or not all(isinstance(n, int) and n >= 0 for n in got):
+        raise WireError("invalid", f"field {name!r} has shape {got!r}, expected {len(shape)} dimensions")
+    for axis, (n, want) in enumerate(zip(got, shape)):
+        if want is not None and n != want:
+            raise WireError("invalid", f"field {name!r} has {n} entries on axis {axis}, expected {want}")
+    if not isinstance(d["data"], bytes) or len(d["data"]) != int(np.prod(got)) * np.dtype(dtype).itemsize:
+        raise WireError("invalid", f"field {name!r}: {len(d['data']) if isinstance(d['data'], bytes) else 'no'} bytes "
+                                   f"for shape {got} of {dtype}")
+    a = np.frombuffer(d["data"], dtype=np.dtype(dtype)).reshape(got)
+    if a.dtype.kind == "f" and not np.all(np.isfinite(a)):
+        raise WireError("non_finite", f"field {name!r} contains NaN or infinity")
+    return a
+
+
+# ---- envelope -------------------------------------------------------------------------------------
+def message(kind: str, run: str, **fields) -> dict:
+    return {"v": WIRE_VERSION, "type": kind, "run": run, **fields}
+
+
+def encode(msg: dict) -> bytes:
+    data = msgpack.packb(msg, use_bin_type=True)
+    if len(data) > MAX_MESSAGE_BYTES:
+        raise WireError("oversized", f"{msg.get('type')} message of {len(data)} bytes exceeds {MAX_MESSAGE_BYTES}")
+    return data
+
+
+def decode(payload: bytes, kind: str, max_bytes: int = MAX_MESSAGE_BYTES) -> dict:
+    """The message map, checked for size, encoding, type, version and required fields."""
+    if len(payload) > max_bytes:
+        raise WireError("oversized", f"{len(payload)}-byte message exceeds the {max_bytes}-byte limit")
+    try:
+        msg = msgpack.unpackb(payload, raw=False, strict_map_key=True, max_bin_len=max_bytes)
+    except Exception as e:  # msgpack raises several types for damaged input
+        raise WireError("malformed", f"not a msgpack message ({type(e).__name__}: {str(e)[:80]})") from None
+    if not isinstance(msg, dict):
+        raise WireError("malformed", f"message is a msgpack {type(msg).__name__}, not a map")
+    if msg.get("type") != kind:
+        raise WireError("wrong_type", f"message type {msg.get('type')!r}, expected {kind!r}")
+    if msg.get("v") != WIRE_VERSION:
+        raise WireError("wrong_version", f"{kind} schema version {msg.get('v')!r}; this moddec reads version {WIRE_VERSION}")
+    missing = [f for f in required_fields(kind) if f not in msg]
+    if missing:
+        raise WireError("invalid", f"{kind} message lacks field(s) {', '.join(missing)}")
+    return msg
+
+
+def _int(msg: dict, name: str, minimum: int = 0) -> int:
+    x = msg[name]
+    if not isinstance(x, int) or isinstance(x, bool) or x < minimum:
+        raise WireError("invalid", f"field {name!r} must be an integer >= {minimum}, got {x!r}")
+    return x
+
+
+def _str(msg: dict, name: str) -> str:
+    x = msg[name]
+    if not isinstance(x, str) or not x:
+        raise WireError("invalid", f"field {name!r} must be a non-empty string, got {x!r}")
+    return x
+
+
+# ---- trajectory chunks ----------------------------------------------------------------------------
+@dataclass(frozen=True)
+class ChunkId:
+    actor: str
+    incarnation: str
+    seq: int
+
+    def as_list(self) -> list:
+        return [self.actor, self.incarnation, self.seq]
+
+
+@dataclass
+class TrajChunk:
+    run: str
+    id: ChunkId
+    episode: int
+    policy_version: int
+    algo: str
+    scenario: str
+    layout_version: str
+    batch: Batch
+    episodes: list[dict]
+
+
+def encode_chunk(chunk: TrajChunk) -> bytes:
+    b = chunk.batch
+    lbm = chunk.algo == "lbm"
+    rows = np.flatnonzero(b.dones)
+    reasons = [[int(t), b.reasons[t]] for t in range(len(b.obs)) if b.reasons[t]]
+    return encode(message(
+        "traj_chunk", chunk.run, actor=chunk.id.actor, incarnation=chunk.id.incarnation, seq=chunk.id.seq,
+        episode=chunk.episode, policy_version=chunk.policy_version, algo=chunk.algo, scenario=chunk.scenario,
+        layout_version=chunk.layout_version, obs=pack_array(b.obs, "<f4"),
+        actions=pack_array(b.actions, "<i4" if lbm else "<f4"), log_prob=pack_array(b.log_prob, "<f4"),
+        masks=pack_array(np.concatenate(b.masks, axis=1), "|u1") if lbm else None,
+        head_sizes=[m.shape[1] for m in b.masks] if lbm else None,
+        controls=pack_array(b.controls, "<f4"), segment_start=pack_array(b.segment_start, "<i4"),
+        dones=pack_array(b.dones, "|u1"), terminated=pack_array(b.terminated, "|u1"), reasons=reasons,
+        final_obs_rows=pack_array(rows, "<i4"), final_obs=pack_array(b.final_obs[rows], "<f4"),
+        episodes=chunk.episodes))
+
+
+def decode_chunk(payload: bytes, obs_size: int, layout_version: str, max_bytes: int = MAX_MESSAGE_BYTES) -> TrajChunk:
+    msg = decode(payload, "traj_chunk", max_bytes)
+    if msg["layout_version"] != layout_version:
+        raise WireError("wrong_version", f"chunk observation layout {msg['layout_version']!r}, the learner uses {layout_version!r}")
+    algo = msg["algo"]
+    if algo not in ("lbm", "e2e"):
+        raise WireError("invalid", f"chunk algo {algo!r} is not lbm or e2e")
+    cid = ChunkId(_str(msg, "actor"), _str(msg, "incarnation"), _int(msg, "seq"))
+    obs = unpack_array(msg["obs"], "obs", "<f4", (None, obs_size))
+    n = len(obs)
+    if n == 0:
+        raise WireError("invalid", "chunk has no steps")
+    lbm = algo == "lbm"
+    if lbm:
+        sizes = msg["head_sizes"]
+        if not isinstance(sizes, list) or not sizes or not all(isinstance(k, int) and k > 0 for k in sizes):
+            raise WireError("invalid", f"lbm chunk head_sizes {sizes!r} invalid")
+        actions = unpack_array(msg["actions"], "actions", "<i4", (n, len(sizes)))
+        if np.any(actions < 0) or np.any(actions >= np.array(sizes)):
+            raise WireError("invalid", "decision index outside its head")
+        flat = unpack_array(msg["masks"], "masks", "|u1", (n, sum(sizes))).astype(bool)
+        masks = np.split(flat, np.cumsum(sizes)[:-1], axis=1)
+        if not all(m[np.arange(n), actions[:, k]].all() for k, m in enumerate(masks)):
+            raise WireError("invalid", "a chunk step took a masked decision")
+        lp_cols = len(sizes)
+    else:
+        actions = unpack_array(msg["actions"], "actions", "<f4", (n, 2))
+        masks, lp_cols = None, 2
+    log_prob = unpack_array(msg["log_prob"], "log_prob", "<f4", (n, lp_cols))
+    controls = unpack_array(msg["controls"], "controls", "<f4", (n, 2))
+    if np.any(np.abs(controls) > 1.0):
+        raise WireError("invalid", "control outside [-1, 1]")
+    starts = unpack_array(msg["segment_start"], "segment_start", "<i4", (None,))
+    if len(starts) == 0 or starts[0] != 0 or np.any(np.diff(starts) <= 0) or starts[-1] >= n:
+        raise WireError("invalid", f"segment_start {starts[:8].tolist()} must rise from 0 within {n} steps")
+    dones = unpack_array(msg["dones"], "dones", "|u1", (n,)).astype(bool)
+    terminated = unpack_array(msg["terminated"], "terminated", "|u1", (n,)).astype(bool)
+    if not dones[-1] or np.any(terminated & ~dones):
+        raise WireError("invalid", "a chunk's last step must end its segment and terminated steps must be done")
+    rows = unpack_array(msg["final_obs_rows"], "final_obs_rows", "<i4", (None,))
+    if not np.array_equal(rows, np.flatnonzero(dones)):
+        raise WireError("invalid", "final_obs_rows must list exactly the done rows")
+    final_rows = unpack_array(msg["final_obs"], "final_obs", "<f4", (len(rows), obs_size))
+    final = obs.copy()  # rows that are not done never use final_obs: any finite value serves
+    final[rows] = final_rows
+    reasons = [""] * n
+    if not isinstance(msg["reasons"], list):
+        raise WireError("invalid", "reasons must be a list of [row, reason]")
+    for item in msg["reasons"]:
+        if not (isinstance(item, list) and len(item) == 2 and isinstance(item[0], int) and 0 <= item[0] < n
+                and isinstance(item[1], str)):
+            raise WireError("invalid", f"reason entry {item!r} is not [row, text]")
+        reasons[item[0]] = item[1]
+    if not isinstance(msg["episodes"], list) or not all(isinstance(e, dict) for e in msg["episodes"]):
+        raise WireError("invalid", "episodes must be a list of metric maps")
+    try:
+        batch = Batch(obs, actions.astype(np.int64) if lbm else actions, log_prob, controls, starts.astype(np.int64),
+                      dones, terminated, reasons, final, masks)
+    except ValueError as e:
+        raise WireError("invalid", str(e)) from None
+    return TrajChunk(msg["run"], cid, _int(msg, "episode"), _int(msg, "policy_version"), algo, str(msg["scenario"]),
+                     msg["layout_version"], batch, msg["episodes"])
+
+
+# ---- weights ---------------------------------------------------------------------------------------
+def _weights_digest(tensors: dict[str, bytes], mean: bytes, m2: bytes) -> str:
+    h = hashlib.sha256()
+    for name in sorted(tensors):
+        h.update(name.encode())
+        h.update(tensors[name])
+    h.update(mean)
+    h.update(m2)
+    return h.hexdigest()
+
+
+def weights_message(run: str, version: int, algo: str, policy: torch.nn.Module, norm: RunningNorm, net: NetConfig,
+                    obs_size: int, head_sizes: tuple[int, ...], layout_version: str) -> dict:
+    tensors = {k: pack_array(v.detach().numpy(), "<f4") for k, v in policy.state_dict().items()}
+    mean, m2 = pack_array(norm.mean, "<f8"), pack_array(norm.m2, "<f8")
+    digest = _weights_digest({k: t["data"] for k, t in tensors.items()}, mean["data"], m2["data"])
+    return message("weights", run, version=version, algo=algo, layout_version=layout_version, obs_size=obs_size,
+                   head_sizes=list(head_sizes), net={"hidden": list(net.hidden), "activation": net.activation},
+                   tensors=tensors, norm={"count": norm.count, "clip": norm.clip, "mean": mean, "m2": m2}, checksum=digest)
+
+
+def policy_from_weights(msg: dict, layout_version: str, seed: int = 0) -> ActingPolicy:
+    """An acting policy from a decoded weights message; refuses a checksum mismatch or another layout."""
+    if msg["layout_version"] != layout_version:
+        raise WireError("wrong_version", f"weights for observation layout {msg['layout_version']!r}, this actor uses {layout_version!r}")
+    obs_size, sizes = _int(msg, "obs_size", 1), tuple(msg["head_sizes"])
+    tensors = msg["tensors"]
+    if not isinstance(tensors, dict):
+        raise WireError("invalid", "weights tensors must be a map")
+    for k, t in tensors.items():
+        if not isinstance(t, dict) or not isinstance(t.get("data"), bytes):
+            raise WireError("invalid", f"weights tensor {k!r} is not an array map")
+    norm_msg = msg["norm"]
+    digest = _weights_digest({k: t["data"] for k, t in tensors.items()}, norm_msg["mean"]["data"], norm_msg["m2"]["data"])
+    if digest != msg["checksum"]:
+        raise WireError("checksum", f"weights version {msg.get('version')}: checksum mismatch")
+    try:
+        net = NetConfig(hidden=tuple(msg["net"]["hidden"]), activation=msg["net"]["activation"])
+        policy = build_policy(msg["algo"], obs_size, sizes, net)
+        shapes = {k: tuple(v.shape) for k, v in policy.state_dict().items()}
+        if set(shapes) != set(tensors):
+            raise WireError("invalid", f"weights tensors {sorted(tensors)} do not match the policy's {sorted(shapes)}")
+        state = {k: torch.from_numpy(unpack_array(tensors[k], k, "<f4", shapes[k]).copy()) for k in shapes}
+        policy.load_state_dict(state)
+    except (KeyError, TypeError) as e:
+        raise WireError("invalid", f"weights message: {e}") from None
+    norm = RunningNorm(obs_size, float(norm_msg["clip"]))
+    norm.count = int(norm_msg["count"])
+    norm.mean = unpack_array(norm_msg["mean"], "norm.mean", "<f8", (obs_size,)).copy()
+    norm.m2 = unpack_array(norm_msg["m2"], "norm.m2", "<f8", (obs_size,)).copy()
+    return ActingPolicy(msg["algo"], policy, norm, seed=seed, version=_int(msg, "version"))
+
+
+def now() -> float:
+    return time.time()

@@ -1,0 +1,55 @@
+"""Opening Zenoh sessions the same way everywhere: multicast scouting off, explicit endpoints,
+clients that wait and retry for their router instead of failing at once."""
+
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+import zenoh
+
+DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
+ROUTER_ENV = "MODDEC_ROUTER"         # endpoint(s), comma-separated, overriding the default
+ZENOH_CONFIG_ENV = "MODDEC_ZENOH_CONFIG"  # a Zenoh JSON5 config file merged first (TLS, authentication)
+
+
+@dataclass(frozen=True)
+class SessionConfig:
+    mode: str = "client"                 # client (actors, learner...) or router
+    connect: tuple[str, ...] = ()        # default: $MODDEC_ROUTER or DEFAULT_ENDPOINT (clients)
+    listen: tuple[str, ...] = ()         # routers: where to listen
+    config_file: str | None = None       # a Zenoh config file for what moddec does not set (TLS, users)
+
+    def endpoints(self) -> tuple[str, ...]:
+        if self.connect:
+            return self.connect
+        env = os.environ.get(ROUTER_ENV, "")
+        return tuple(e.strip() for e in env.split(",") if e.strip()) or (DEFAULT_ENDPOINT,)
+
+
+def zenoh_config(cfg: SessionConfig) -> zenoh.Config:
+    path = cfg.config_file or os.environ.get(ZENOH_CONFIG_ENV)
+    if path:
+        if not Path(path).is_file():
+            raise FileNotFoundError(f"Zenoh config file {path} not found")
+        zc = zenoh.Config.from_file(path)
+    else:
+        zc = zenoh.Config()
+    zc.insert_json5("mode", json.dumps(cfg.mode))
+    zc.insert_json5("scouting/multicast/enabled", "false")
+    if cfg.mode == "router":
+        zc.insert_json5("listen/endpoints", json.dumps(list(cfg.listen or (DEFAULT_ENDPOINT,))))
+        if cfg.connect:
+            zc.insert_json5("connect/endpoints", json.dumps(list(cfg.connect)))
+    else:
+        zc.insert_json5("connect/endpoints", json.dumps(list(cfg.endpoints())))
+        zc.insert_json5("connect/timeout_ms", "-1")           # wait for the router instead of failing at once
+        zc.insert_json5("connect/exit_on_failure", "false")
+        zc.insert_json5("connect/retry", "{period_init_ms: 200, period_max_ms: 2000, period_increase_factor: 2}")
+    return zc
+
+
+def open_session(cfg: SessionConfig = SessionConfig()) -> zenoh.Session:
+    return zenoh.open(zenoh_config(cfg))

@@ -1,0 +1,138 @@
+"""Benchmarks of the distributed system against the single-process trainer on this host:
+environment steps per second into learner updates, and weight-broadcast latency."""
+
+from __future__ import annotations
+
+import statistics
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+import click
+
+from common.demos.collect import CollectConfig, collect
+from common.scenarios import get_scenario
+from learner.trainer import Trainer, TrainConfig
+
+
+def _rate(history: list[dict]) -> float:
+    """Steps per second between the first and the last update (start-up excluded alike for both)."""
+    return (history[-1]["env_steps"] - history[0]["env_steps"]) / max(1e-9, history[-1]["t"] - history[0]["t"])
+
+
+def single_process(cfg: TrainConfig) -> float:
+    trainer = Trainer(cfg)
+    history = []
+    try:
+        while trainer.iteration < trainer.iterations:
+            row = trainer.step()
+            history.append({"env_steps": row["env_steps"], "t": time.perf_counter()})
+    finally:
+        trainer.close()
+    return _rate(history)
+
+
+def distributed(cfg: TrainConfig, actors: int, chunk_steps: int, port: int, logs: Path) -> tuple[float, dict]:
+    from common.wire.keys import Keys
+    from common.wire.messages import decode
+    from common.wire.session import SessionConfig, open_session
+    from moddec.launch import Processes, _wait_for_port, train_args
+
+    endpoint = f"tcp/127.0.0.1:{port}"
+    common = ["--run", "bench", "--router", endpoint]
+    procs = Processes(logs)
+    history, status = [], {}
+    try:
+        router = procs.start("router", ["router", "--listen", endpoint])
+        _wait_for_port(port, router)
+        session = open_session(SessionConfig(connect=(endpoint,)))
+
+        def on_update(sample) -> None:
+            u = decode(sample.payload.to_bytes(), "update")
+            history.append({"env_steps": u["stats"]["env_steps"], "t": time.perf_counter()})
+
+        def on_status(sample) -> None:
+            status.update(decode(sample.payload.to_bytes(), "learner_status"))
+
+        subs = [session.declare_subscriber(Keys("bench").updates, on_update),
+                session.declare_subscriber(Keys("bench").status("learner"), on_status)]
+        learner = procs.start("learner", ["learner", *train_args(cfg), *common, "--no-resume"])
+        for i in range(actors):
+            procs.start(f"actor-{i}", ["actor", *common, "--actor-id", f"actor-{i}", "--index", str(i),
+                                       "--chunk-steps", str(chunk_steps), *[a for s in cfg.scenarios for a in ("-s", s)]])
+        learner.wait(timeout=3600)
+        for s in subs:
+            s.undeclare()
+        session.close()
+    finally:
+        procs.stop([f"actor-{i}" for i in range(actors)] + ["learner"])
+        procs.stop(["router"])
+    return _rate(history), status
+
+
+def broadcast_latency(port: int, logs: Path, repeats: int = 200) -> dict:
+    """Weights of the default LBM policy: put by one session, received by another, via the router;
+    and fetched through a queryable as a starting actor does."""
+    import zenoh
+
+    from common.stack.decision import DecisionSpace
+    from common.stack.observation import LAYOUT, LAYOUT_VERSION
+    from common.wire.messages import encode, weights_message
+    from common.wire.session import SessionConfig, open_session
+    from learner.algo import Learner, LearnerConfig
+    from moddec.launch import Processes, _wait_for_port
+
+    lr = Learner(LAYOUT.size, DecisionSpace().sizes, LearnerConfig())
+    payload = encode(weights_message("bench", 0, "lbm", lr.policy, lr.norm, lr.cfg.net, lr.obs_size, lr.head_sizes,
+                                     LAYOUT_VERSION))
+    endpoint = f"tcp/127.0.0.1:{port}"
+    procs = Processes(logs)
+    try:
+        _wait_for_port(port, procs.start("router", ["router", "--listen", endpoint]))
+        a, b = (open_session(SessionConfig(connect=(endpoint,))) for _ in range(2))
+        got = threading.Event()
+        arrived = []
+        sub = b.declare_subscriber("bench/weights", lambda s: (arrived.append(time.perf_counter()), got.set()))
+        pub = a.declare_publisher("bench/weights", congestion_control=zenoh.CongestionControl.BLOCK)
+        queryable = b.declare_queryable("bench/latest", lambda q: q.reply(q.key_expr, payload))
+        time.sleep(0.5)
+        push, fetch = [], []
+        for _ in range(repeats):
+            got.clear()
+            t0 = time.perf_counter()
+            pub.put(payload)
+            got.wait(5)
+            push.append(arrived[-1] - t0)
+        for _ in range(max(20, repeats // 5)):
+            t0 = time.perf_counter()
+            list(a.get("bench/latest", timeout=5))
+            fetch.append(time.perf_counter() - t0)
+        for x in (sub, pub, queryable):
+            x.undeclare()
+        a.close()
+        b.close()
+    finally:
+        procs.stop(["router"])
+    q = lambda xs: (statistics.median(xs) * 1e3, sorted(xs)[int(0.95 * len(xs))] * 1e3)  # noqa: E731
+    return {"bytes": len(payload), "push_ms": q(push), "fetch_ms": q(fetch)}
+
+
+def run_bench(scenario: str, steps: int, actors: int, chunk_steps: int, port: int) -> None:
+    with tempfile.TemporaryDirectory() as tmp:
+        tmp = Path(tmp)
+        click.echo(f"demonstrations for {scenario} (2 episodes) ...")
+        collect([get_scenario(scenario)], tmp / "demos", CollectConfig(episodes=5, keep=2))
+        base = TrainConfig(scenarios=(scenario,), steps=steps, batch=512, dataset=str(tmp / "demos"), checkpoint_every=10**9)
+        lat = broadcast_latency(port, tmp / "logs")
+        click.echo(f"weight broadcast ({lat['bytes'] / 1024:.1f} KiB, via the router): push median {lat['push_ms'][0]:.2f} ms, "
+                   f"p95 {lat['push_ms'][1]:.2f} ms; queryable fetch median {lat['fetch_ms'][0]:.2f} ms, p95 {lat['fetch_ms'][1]:.2f} ms")
+        click.echo(f"single process, 2 environment copies, {steps} steps ...")
+        single = single_process(TrainConfig(**{**base.__dict__, "envs": 2, "out": str(tmp / "single")}))
+        click.echo(f"  {single:.0f} steps/s")
+        click.echo(f"distributed: router, learner, {actors} actors over Zenoh, {steps} steps ...")
+        dist, status = distributed(TrainConfig(**{**base.__dict__, "envs": 0, "out": str(tmp / "dist")}), actors,
+                                   chunk_steps, port, tmp / "logs")
+        click.echo(f"  {dist:.0f} steps/s; policy lag mean {status.get('lag', {}).get('mean', float('nan')):.2f} versions; "
+                   f"rejected {status.get('rejected', {})}")
+        click.echo(f"distributed / single process: {100 * dist / single:.0f} % (target >= 90 %)")

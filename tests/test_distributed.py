@@ -1,0 +1,255 @@
+"""The distributed system with real processes, real signals and real Zenoh on 127.0.0.1: a router,
+a learner and a watchdog running two actors, broken in the ways real clusters break."""
+
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import zenoh
+
+from common.demos.collect import CollectConfig, collect
+from common.scenarios import get_scenario
+from common.wire.keys import Keys
+from common.wire.messages import decode, encode, message
+from common.wire.session import SessionConfig, open_session
+
+LABEL = "crossroad_merge@25"
+RUN = "dist-test"
+HANG_TIMEOUT = 3.0
+pytestmark = pytest.mark.slow
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def wait_for(predicate, timeout: float, what: str, poll: float = 0.1):
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        value = predicate()
+        if value:
+            return value
+        time.sleep(poll)
+    raise AssertionError(f"timed out after {timeout:.0f} s waiting for {what}")
+
+
+class Monitor:
+    """A client of the run that keeps every event, the latest heartbeat per actor and the learner status."""
+
+    def __init__(self, endpoint: str) -> None:
+        self.keys = Keys(RUN)
+        self.session = open_session(SessionConfig(connect=(endpoint,)))
+        self.events, self.heartbeats, self.status, self.versions = [], {}, {}, []
+        self.subs = [self.session.declare_subscriber(self.keys.events(), self._event),
+                     self.session.declare_subscriber(self.keys.heartbeat(), self._beat),
+                     self.session.declare_subscriber(self.keys.status("learner"), self._status)]
+
+    def _event(self, s):
+        self.events.append((time.monotonic(), decode(s.payload.to_bytes(), "event")))
+
+    def _beat(self, s):
+        hb = decode(s.payload.to_bytes(), "heartbeat")
+        self.heartbeats[hb["actor"]] = hb
+
+    def _status(self, s):
+        self.status = decode(s.payload.to_bytes(), "learner_status")
+        self.versions.append((time.monotonic(), self.status["version"]))
+
+    def event(self, name, actor=None, after=0.0):
+        return next((t for t, e in self.events if e["event"] == name and (actor is None or e["actor"] == actor)
+                     and t >= after), None)
+
+    def version(self) -> int:
+        return self.status.get("version", -1)
+
+    def close(self):
+        self.session.close()
+
+
+def moddec(*args, log: Path) -> subprocess.Popen:
+    with open(log, "ab") as out:
+        return subprocess.Popen([sys.executable, "-m", "moddec", *args], stdout=out, stderr=subprocess.STDOUT)
+
+
+@pytest.fixture(scope="module")
+def system(tmp_path_factory):
+    root = tmp_path_factory.mktemp("dist")
+    dataset = root / "demos"
+    collect([get_scenario(LABEL)], dataset, CollectConfig(episodes=3, keep=2))
+    port = free_port()
+    endpoint = f"tcp/127.0.0.1:{port}"
+    common = ["--run", RUN, "--router", endpoint]
+    learner_args = ["learner", "-s", LABEL, "--steps", "10000000", "--batch", "256", "--dataset", str(dataset),
+                    "--out", str(root / "run"), "--checkpoint-every", "5", *common]
+    procs = {"router": moddec("router", "--listen", endpoint, log=root / "router.log")}
+    wait_for(lambda: socket.socket().connect_ex(("127.0.0.1", port)) == 0, 20, "the router")
+    procs["learner"] = moddec(*learner_args, log=root / "learner.log")
+    procs["watchdog"] = moddec("watchdog", *common, "--actors", "2", "--hang-timeout", str(HANG_TIMEOUT),
+                               "--log-dir", str(root / "logs"), "--actor-arg=-s", f"--actor-arg={LABEL}",
+                               "--actor-arg=--chunk-steps=64", log=root / "watchdog.log")
+    monitor = Monitor(endpoint)
+    sys_ = {"root": root, "procs": procs, "monitor": monitor, "endpoint": endpoint, "common": common,
+            "learner_args": learner_args}
+    try:
+        wait_for(lambda: monitor.version() >= 2, 120, "the first learner updates")
+        yield sys_
+    finally:
+        monitor.close()
+        for name in ("watchdog", "learner", "router"):
+            p = procs[name]
+            if p.poll() is None:
+                p.terminate()
+            try:
+                p.wait(timeout=30)
+            except subprocess.TimeoutExpired:
+                p.kill()
+        for f in sorted(root.glob("*.log")) + sorted((root / "logs").glob("*.log")):
+            print(f"==== {f.name}\n" + f.read_text()[-3000:])
+
+
+def _running(monitor, actor, incarnation=None):
+    hb = monitor.heartbeats.get(actor)
+    return hb is not None and hb["state"] == "running" and (incarnation is None or hb["incarnation"] != incarnation)
+
+
+def test_training_progresses_with_two_actors(system):
+    m = system["monitor"]
+    wait_for(lambda: _running(m, "actor-0") and _running(m, "actor-1"), 60, "both actors running")
+    v = m.version()
+    wait_for(lambda: m.version() >= v + 2, 60, "two more updates")
+    assert set(m.status["actors"]) == {"actor-0", "actor-1"}
+
+
+def test_sigkilled_actor_is_restarted_within_5_s_and_training_goes_on(system):
+    m, procs = system["monitor"], system["procs"]
+    hb = m.heartbeats["actor-0"]
+    os.kill(hb["pid"], signal.SIGKILL)
+    t0 = time.monotonic()
+    restarted = wait_for(lambda: m.event("actor_restarted", "actor-0", after=t0), 10, "the restart of actor-0")
+    assert restarted - t0 < 5.0
+    wait_for(lambda: _running(m, "actor-0", hb["incarnation"]), 60, "actor-0's new incarnation running")
+    v = m.version()
+    wait_for(lambda: m.version() >= v + 2, 60, "updates after the restart")
+    assert procs["learner"].poll() is None
+
+
+def test_sigstopped_actor_is_found_by_heartbeat_progress_and_restarted(system):
+    m = system["monitor"]
+    hb = m.heartbeats["actor-1"]
+    os.kill(hb["pid"], signal.SIGSTOP)  # the process keeps its Zenoh session (and token) for a while
+    t0 = time.monotonic()
+    hung = wait_for(lambda: m.event("actor_hung", "actor-1", after=t0), HANG_TIMEOUT + 10, "the hang of actor-1")
+    assert hung - t0 < HANG_TIMEOUT + 3.0
+    wait_for(lambda: m.event("actor_restarted", "actor-1", after=t0), 10, "the restart of actor-1")
+    wait_for(lambda: _running(m, "actor-1", hb["incarnation"]), 60, "actor-1's new incarnation running")
+    with pytest.raises(ProcessLookupError):
+        for _ in range(50):  # the stopped process was killed, not left behind
+            os.kill(hb["pid"], 0)
+            time.sleep(0.1)
+
+
+def test_garbage_on_the_trajectory_keys_is_counted_while_training_goes_on(system):
+    m = system["monitor"]
+    before = dict(m.status["rejected"])
+    v = m.version()
+    pub = m.session.declare_publisher(m.keys.traj("intruder"), congestion_control=zenoh.CongestionControl.BLOCK)
+    bad = {"malformed": [b"\xc1garbage", b"\x85\xa1v"], "oversized": [b"\x00" * (17 * 1024 * 1024)],
+           "wrong_version": [encode({"v": 99, "type": "traj_chunk"})], "invalid": [encode(message("traj_chunk", RUN))]}
+    for payloads in bad.values():
+        for p in payloads:
+            pub.put(p)
+
+    def counted():
+        got = m.status["rejected"]
+        return all(got.get(r, 0) - before.get(r, 0) >= len(p) for r, p in bad.items())
+
+    wait_for(counted, 30, f"rejections {bad.keys()} in the learner status")
+    wait_for(lambda: m.version() >= v + 2, 60, "updates after the garbage")
+    pub.undeclare()
+
+
+def test_learner_killed_and_restarted_resumes_and_actors_follow(system):
+    """The learner checkpoints every 5 updates here, so a kill loses up to 4: the actors then hold
+    weights the resumed learner never had, and their chunks must make it jump past those versions."""
+    m, procs, root = system["monitor"], system["procs"], system["root"]
+    incarnations = {a: m.heartbeats[a]["incarnation"] for a in ("actor-0", "actor-1")}
+    wait_for(lambda: m.version() % 5 != 0, 30, "a version between checkpoints")
+    procs["learner"].send_signal(signal.SIGKILL)
+    procs["learner"].wait()
+    v_before = m.version()
+    t0 = time.monotonic()
+    procs["learner"] = moddec(*system["learner_args"], log=root / "learner.log")
+    wait_for(lambda: m.event("learner_resumed", after=t0), 60, "the learner's resume")
+    assert m.event("version_jump", after=t0) is not None   # past the updates lost with the kill
+    wait_for(lambda: m.version() >= v_before + 3, 90, "updates after the restart")
+    assert all(v > v_before for t, v in m.versions if t > t0)  # never a version below one published before the kill
+    assert m.status["rejected"].get("stale", 0) > 0           # chunks collected with the lost versions
+    # the actors were not restarted and collect with the new versions
+    wait_for(lambda: all(m.heartbeats[a]["policy_version"] > v_before for a in incarnations), 30, "actors on new weights")
+    assert {a: m.heartbeats[a]["incarnation"] for a in incarnations} == incarnations
+
+
+def test_every_step_published_while_the_learner_is_up_is_received(system):
+    m = system["monitor"]
+    probe = moddec("actor", *system["common"], "--actor-id", "probe", "--index", "7", "-s", LABEL,
+                   "--chunk-steps", "64", "--max-chunks", "20", log=system["root"] / "probe.log")
+    assert probe.wait(timeout=180) == 0
+    sent = m.heartbeats["probe"]["chunks_sent"]
+    assert sent == 20
+    wait_for(lambda: m.status["actors"].get("probe", {}).get("chunks") == sent, 10, "the learner's count for the probe")
+    assert m.status["actors"]["probe"]["steps"] == 20 * 64
+
+
+def test_stop_command_ends_actors_cleanly(system):
+    m = system["monitor"]
+    m.session.put(m.keys.control("actors"), encode(message("command", RUN, command="stop", target="actors", time=0.0)))
+    t0 = time.monotonic()
+    wait_for(lambda: m.event("actor_finished", "actor-0", after=t0) and m.event("actor_finished", "actor-1", after=t0),
+             30, "both actors finishing")
+    assert m.event("actor_restarted", after=t0) is None
+
+
+def _orphans(marker: str) -> list[str]:
+    out = []
+    for pid in os.listdir("/proc"):
+        if pid.isdigit():
+            try:
+                cmd = Path(f"/proc/{pid}/cmdline").read_bytes().replace(b"\0", b" ").decode()
+            except OSError:
+                continue
+            if marker in cmd and "pytest" not in cmd:
+                out.append(f"{pid}: {cmd}")
+    return out
+
+
+def test_single_host_mode_stops_cleanly_on_ctrl_c_and_its_recording_replays(tmp_path):
+    dataset = tmp_path / "demos"
+    collect([get_scenario(LABEL)], dataset, CollectConfig(episodes=3, keep=2))
+    port, out = free_port(), tmp_path / "run"
+    args = ["train", "--actors", "2", "-s", LABEL, "--steps", "1000000", "--batch", "256", "--chunk-steps", "64",
+            "--dataset", str(dataset), "--out", str(out), "--port", str(port), "--run", "ctrlc"]
+    launcher = subprocess.Popen([sys.executable, "-m", "moddec", *args], stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+    try:
+        wait_for(lambda: (out / "metrics.csv").exists() and len((out / "metrics.csv").read_text().splitlines()) > 3,
+                 180, "three updates")
+    finally:
+        launcher.send_signal(signal.SIGINT)
+        output = launcher.communicate(timeout=90)[0].decode()
+    print(output)
+    assert launcher.returncode == 130 and "stopping (Ctrl-C)" in output
+    assert _orphans(str(out)) == [] and _orphans(f"127.0.0.1:{port}") == []
+    recordings = sorted((out / "recordings").glob("*"))
+    assert recordings and all(p.suffix == ".mcap" for p in recordings), recordings  # finished, none left .partial
+    replay = subprocess.run([sys.executable, "-m", "moddec", "replay", str(out / "recordings"), "-s", LABEL, "--steps",
+                             "1000000", "--batch", "256", "--dataset", str(dataset), "--out", str(tmp_path / "replay")],
+                            capture_output=True, text=True, timeout=300)
+    assert replay.returncode == 0, replay.stdout + replay.stderr
+    assert "reproduced the recorded weights exactly" in replay.stdout
+

@@ -1,0 +1,187 @@
+"""The wire format and the learner's intake: exact round trips of real chunks and weights, every
+message valid against its schema in proto/, and every kind of bad input refused and counted."""
+
+import msgpack
+import numpy as np
+import pytest
+from jsonschema import Draft202012Validator
+
+from common.collector import Collector
+from common.proto import schema
+from common.scenarios import get_scenario
+from common.stack.decision import DecisionSpace
+from common.stack.observation import LAYOUT, LAYOUT_VERSION
+from common.wire.keys import Keys
+from common.wire.messages import (MAX_MESSAGE_BYTES, ChunkId, TrajChunk, WireError, decode, decode_chunk, encode,
+                                  encode_chunk, message, policy_from_weights, weights_message)
+from learner.algo import Learner, LearnerConfig
+from learner.intake import ChunkIntake, IntakeConfig
+
+RUN = "t"
+
+
+def _learner(algo="lbm"):
+    return Learner(LAYOUT.size, DecisionSpace().sizes, LearnerConfig(algo=algo), seed=3)
+
+
+def _weights(learner, version=0):
+    return weights_message(RUN, version, learner.cfg.algo, learner.policy, learner.norm, learner.cfg.net,
+                           learner.obs_size, learner.head_sizes, LAYOUT_VERSION)
+
+
+@pytest.fixture(scope="module", params=["lbm", "e2e"])
+def segments(request):
+    """Real segments collected through the modular stack (lbm) or directly (e2e)."""
+    learner = _learner(request.param)
+    c = Collector(get_scenario("crossroad_merge@25"), learner, seed=11)
+    try:
+        return request.param, [c.collect(48) for _ in range(4)]
+    finally:
+        c.close()
+
+
+def _chunk(algo, segment, seq, version=0, actor="a0", incarnation="0.x"):
+    return TrajChunk(RUN, ChunkId(actor, incarnation, seq), 0, version, algo, "crossroad_merge@25", LAYOUT_VERSION,
+                     segment.batch, segment.episodes)
+
+
+def test_chunk_round_trip_is_exact(segments):
+    algo, segs = segments
+    payload = encode_chunk(_chunk(algo, segs[0], 5, version=2))
+    got = decode_chunk(payload, LAYOUT.size, LAYOUT_VERSION)
+    b, g = segs[0].batch, got.batch
+    assert got.id == ChunkId("a0", "0.x", 5) and got.policy_version == 2 and got.algo == algo
+    for name in ("obs", "actions", "log_prob", "controls", "segment_start", "dones", "terminated"):
+        assert np.array_equal(getattr(b, name), getattr(g, name)), name
+    done = b.dones
+    assert np.array_equal(b.final_obs[done], g.final_obs[done]) and g.reasons == b.reasons
+    if algo == "lbm":
+        assert all(np.array_equal(x, y) for x, y in zip(b.masks, g.masks))
+
+
+def _validate(kind, msg):
+    # jsonschema knows no bytes type: the schema leaves raw byte fields untyped, as msgpack bin
+    Draft202012Validator(schema(f"{kind}.v1.schema.json")).validate(msgpack.unpackb(encode(msg), raw=False))
+
+
+def test_every_message_matches_its_schema(segments):
+    algo, segs = segments
+    _validate("traj_chunk", msgpack.unpackb(encode_chunk(_chunk(algo, segs[0], 0)), raw=False))
+    _validate("weights", _weights(_learner(algo)))
+    _validate("heartbeat", message("heartbeat", RUN, actor="a0", incarnation="0.x", pid=1, state="running", sim_steps=9,
+                                   chunks_sent=1, last_seq=0, episodes=0, policy_version=0, time=1.0))
+    _validate("command", message("command", RUN, command="stop", target="actors", time=1.0))
+    _validate("event", message("event", RUN, source="watchdog", event="actor_dead", actor="a0", detail="", time=1.0))
+    _validate("update", message("update", RUN, version=1, chunks=[["a0", "0.x", 0]], steps=48, checksum="0" * 64,
+                                stats={"x": 1.0}, time=1.0))
+
+
+def test_weights_round_trip_acts_identically():
+    learner = _learner()
+    learner.norm.update(np.random.default_rng(0).standard_normal((100, LAYOUT.size)))
+    policy = policy_from_weights(decode(encode(_weights(learner, 7)), "weights"), LAYOUT_VERSION)
+    obs = np.random.default_rng(1).standard_normal((20, LAYOUT.size)).astype(np.float32)
+    masks = [np.ones((20, k), bool) for k in learner.head_sizes]
+    assert policy.version == 7
+    assert np.array_equal(learner.act(obs, masks, True)[0], policy.act(obs, masks, True)[0])
+
+
+def test_weights_with_a_flipped_byte_are_refused():
+    msg = _weights(_learner())
+    name = sorted(msg["tensors"])[0]
+    data = bytearray(msg["tensors"][name]["data"])
+    data[3] ^= 0x40
+    msg["tensors"][name]["data"] = bytes(data)
+    with pytest.raises(WireError, match="checksum") as e:
+        policy_from_weights(decode(encode(msg), "weights"), LAYOUT_VERSION)
+    assert e.value.reason == "checksum"
+
+
+def _intake(algo, max_lag=3):
+    return ChunkIntake(IntakeConfig(LAYOUT.size, LAYOUT_VERSION, algo, RUN, max_lag=max_lag))
+
+
+def _tamper(payload, **changes):
+    msg = msgpack.unpackb(payload, raw=False)
+    msg.update(changes)
+    return msgpack.packb(msg, use_bin_type=True)
+
+
+def test_bad_messages_are_rejected_and_counted_by_reason(segments):
+    algo, segs = segments
+    good = encode_chunk(_chunk(algo, segs[0], 0))
+    nan = msgpack.unpackb(good, raw=False)
+    controls = np.frombuffer(nan["controls"]["data"], "<f4").copy()
+    controls[3] = np.nan
+    nan["controls"]["data"] = controls.tobytes()
+    short = msgpack.unpackb(good, raw=False)
+    short["obs"]["data"] = short["obs"]["data"][:-4]
+    intake = _intake(algo)
+    bad = {
+        "malformed": [b"\x00garbage\xff" * 10, good[: len(good) // 2], msgpack.packb([1, 2, 3])],
+        "oversized": [b"\x00" * (MAX_MESSAGE_BYTES + 1)],
+        "wrong_version": [_tamper(good, v=2), _tamper(good, layout_version="0")],
+        "wrong_type": [encode(message("heartbeat", RUN))],
+        "non_finite": [msgpack.packb(nan, use_bin_type=True)],
+        "invalid": [msgpack.packb(short, use_bin_type=True), _tamper(good, seq=-1)],
+        "other_run": [_tamper(good, run="someone-else")],
+    }
+    for reason, payloads in bad.items():
+        for p in payloads:
+            assert intake.offer(p, version=0) is None, reason
+        assert intake.rejected[reason] == len(payloads), (reason, dict(intake.rejected))
+    assert intake.offer(good, version=0) is not None  # and the intake still works
+
+
+def test_wrong_version_error_names_both_versions(segments):
+    algo, segs = segments
+    with pytest.raises(WireError, match="version 2; this moddec reads version 1"):
+        decode_chunk(_tamper(encode_chunk(_chunk(algo, segs[0], 0)), v=2), LAYOUT.size, LAYOUT_VERSION)
+
+
+def test_duplicated_and_reordered_chunks_are_used_exactly_once(segments):
+    algo, segs = segments
+    payloads = [encode_chunk(_chunk(algo, s, i)) for i, s in enumerate(segs)]
+    arrival = [payloads[2], payloads[0], payloads[2], payloads[3], payloads[1], payloads[0], payloads[3]]
+    intake = _intake(algo)
+    for p in arrival:
+        intake.offer(p, version=0)
+    assert intake.rejected["duplicate"] == 3
+    used = intake.take(4 * 48, version=0)
+    assert sorted(c.id.seq for c in used) == [0, 1, 2, 3] and intake.pending_steps == 0
+    assert intake.steps_received == 4 * 48
+
+
+def test_stale_and_unknown_versions_are_dropped(segments):
+    algo, segs = segments
+    intake = _intake(algo, max_lag=2)
+    assert intake.offer(encode_chunk(_chunk(algo, segs[0], 0, version=1)), version=5) is None
+    assert intake.offer(encode_chunk(_chunk(algo, segs[1], 1, version=9)), version=5) is None
+    assert intake.offer(encode_chunk(_chunk(algo, segs[2], 2, version=4)), version=5) is not None
+    assert intake.rejected["stale"] == 1 and intake.rejected["unknown_version"] == 1
+    # a pending chunk that goes stale while waiting for a batch is dropped when batches are taken
+    assert intake.take(10_000, version=9) is None and intake.rejected["stale"] == 2 and intake.pending_steps == 0
+
+
+def test_a_departed_actors_unfinished_episode_is_discarded(segments):
+    algo, segs = segments
+    intake = _intake(algo)
+
+    def offer(seg, seq, episode, ended=(), actor="a0"):
+        c = _chunk(algo, seg, seq, actor=actor)
+        c.episode, c.episodes = episode, list(ended)
+        return intake.offer(encode_chunk(c), 0)
+
+    offer(segs[0], 0, episode=0)                             # inside episode 0
+    offer(segs[1], 1, episode=0, ended=[{"success": True}])  # episode 0 ends, episode 1 begins
+    offer(segs[2], 2, episode=1)                             # inside episode 1, which never ends
+    offer(segs[3], 0, episode=0, actor="a1")
+    assert intake.forget("a0") == 2 * 48
+    assert sorted((c.id.actor, c.id.seq) for c in intake.take(2 * 48, 0)) == [("a0", 0), ("a1", 0)]
+    assert intake.rejected["unfinished_episode"] == 2
+
+
+def test_keys_refuse_names_that_would_break_key_expressions():
+    assert Keys("run-1").traj("actor-0") == "moddec/run-1/traj/actor-0"
+    with pytest.raises(ValueError, match="may contain only"):
+        Keys("a/b")

@@ -1,15 +1,122 @@
-# Minimal for now: one service that runs the simulator demo. The distributed training stack
-# (router, learner, actors, watchdog, recorder) arrives with the Zenoh and compose issues.
+# moddec's distributed training: router, learner, N actors, watchdog and recorder, one image.
+#
+#   docker compose up -d                      # build on first use, start with MODDEC_ACTORS actors (default 2)
+#   docker compose up -d --scale actor=4      # more actors
+#   docker compose logs -f learner            # progress
+#   docker compose down                       # stop: checkpoints and MCAP recordings are finished first
+#
+# Settings come from the environment or .env (documented defaults in .env.example). Every service
+# uses the host's network, so all traffic stays on 127.0.0.1 unless MODDEC_LISTEN says otherwise.
 name: moddec
+
+x-moddec: &moddec
+  image: ${MODDEC_IMAGE:-moddec:latest}
+  network_mode: host
+  environment:
+    MODDEC_RUN: ${MODDEC_RUN:-default}
+    MODDEC_ROUTER: ${MODDEC_ROUTER:-tcp/127.0.0.1:7447}
+    MODDEC_CONNECT_TIMEOUT: ${MODDEC_CONNECT_TIMEOUT:-60}
+    MODDEC_LOG_DIR: /data/logs
+  volumes:
+    - logs:/data/logs
+
 services:
-  sim:
+  router:
+    <<: *moddec
     build:
       context: .
       dockerfile: docker/Dockerfile
-    image: moddec:latest
-    command: ["sim", "--scenario", "${MODDEC_SCENARIO:-all}", "--out", "/data/sim"]
-    network_mode: host
+      network: host
+      args:
+        BASE_IMAGE: ${MODDEC_BASE_IMAGE:-python:3.11-slim-bookworm}
+    command: ["router", "--listen", "${MODDEC_LISTEN:-tcp/127.0.0.1:7447}"]
+    healthcheck:
+      test: ["CMD", "moddec", "status", "router"]
+      interval: 5s
+      timeout: 5s
+      retries: 12
+    restart: unless-stopped
+
+  learner:
+    <<: *moddec
+    command: ["learner", "-s", "${MODDEC_SCENARIO:-single_lane_following}", "--algo", "${MODDEC_ALGO:-lbm}",
+              "--steps", "${MODDEC_STEPS:-50000}", "--seed", "${MODDEC_SEED:-0}", "--window", "${MODDEC_WINDOW:-1}",
+              "--out", "/data/checkpoints/${MODDEC_RUN:-default}"]
+    environment:
+      MODDEC_RUN: ${MODDEC_RUN:-default}
+      MODDEC_ROUTER: ${MODDEC_ROUTER:-tcp/127.0.0.1:7447}
+      MODDEC_CONNECT_TIMEOUT: ${MODDEC_CONNECT_TIMEOUT:-60}
+      MODDEC_LOG_DIR: /data/logs
+      MODDEC_DATASET: ${MODDEC_DATASET:-}          # empty: collect expert demonstrations on first use
+      MODDEC_DEMOS_DIR: /data/datasets/expert
     volumes:
-      - outputs:/data
+      - datasets:/data/datasets
+      - checkpoints:/data/checkpoints
+      - logs:/data/logs
+    depends_on:
+      router: {condition: service_healthy}
+    healthcheck:
+      test: ["CMD", "moddec", "status", "learner"]
+      interval: 10s
+      timeout: 8s
+      retries: 60           # collecting demonstrations on first use takes minutes
+      start_period: 30s
+    stop_grace_period: 60s  # SIGTERM: finish the update in hand, write the checkpoint
+    restart: on-failure:5   # a configuration error stops after 5 tries, its message in the log
+
+  actor:
+    <<: *moddec
+    command: ["actor", "-s", "${MODDEC_SCENARIO:-single_lane_following}", "--seed", "${MODDEC_SEED:-0}",
+              "--chunk-steps", "${MODDEC_CHUNK_STEPS:-128}"]
+    deploy:
+      replicas: ${MODDEC_ACTORS:-2}
+    depends_on:
+      router: {condition: service_healthy}
+    healthcheck:
+      test: ["CMD", "moddec", "status", "actor"]
+      interval: 10s
+      timeout: 5s
+      retries: 6
+      start_period: 20s
+    stop_grace_period: 30s  # SIGTERM: finish and publish the chunk in hand
+    restart: on-failure:5   # exits are compose's to restart; hangs are the watchdog's
+
+  watchdog:
+    <<: *moddec
+    user: "0:0"             # the Docker socket belongs to root
+    command: ["watchdog", "--backend", "docker", "--hang-timeout", "${MODDEC_HANG_TIMEOUT:-30}"]
+    environment:
+      MODDEC_RUN: ${MODDEC_RUN:-default}
+      MODDEC_ROUTER: ${MODDEC_ROUTER:-tcp/127.0.0.1:7447}
+      MODDEC_CONNECT_TIMEOUT: ${MODDEC_CONNECT_TIMEOUT:-60}
+      MODDEC_LOG_DIR: /data/logs
+      MODDEC_COMPOSE_PROJECT: ${COMPOSE_PROJECT_NAME:-moddec}
+    volumes:
+      - /var/run/docker.sock:/var/run/docker.sock
+      - logs:/data/logs
+    depends_on:
+      router: {condition: service_healthy}
+    healthcheck:
+      test: ["CMD", "moddec", "status", "watchdog"]
+      interval: 10s
+      timeout: 5s
+      retries: 6
+      start_period: 20s
+    restart: on-failure:5
+
+  recorder:
+    <<: *moddec
+    command: ["recorder", "--out", "/data/recordings/${MODDEC_RUN:-default}"]
+    volumes:
+      - recordings:/data/recordings
+      - logs:/data/logs
+    depends_on:
+      router: {condition: service_healthy}
+    stop_grace_period: 30s  # SIGTERM: finish the open MCAP file
+    restart: on-failure:5
+
 volumes:
-  outputs:
+  datasets:
+  checkpoints:
+  recordings:
+  logs:

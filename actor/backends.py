@@ -78,18 +78,21 @@ def actor_command(slot: Slot, args: list[str]) -> list[str]:
 class DockerBackend:
     """Actors are containers of a compose service; hung ones are restarted through the Docker API
     (compose's restart policy only restarts containers that exit, never hung ones). Actor ids are
-    container hostnames (the actor's default id inside a container)."""
+    short container ids (the actor's default id inside a container: with host networking every
+    container has the host's name)."""
 
-    def __init__(self, label: str = "com.docker.compose.service=actor", client=None) -> None:
+    def __init__(self, service: str = "actor", project: str | None = None, client=None) -> None:
         import docker
 
         self.client = client or docker.from_env()
-        self.label = label
+        self.labels = [f"com.docker.compose.service={service}"] + ([f"com.docker.compose.project={project}"] if project else [])
 
     def containers(self) -> dict:
-        return {c.attrs["Config"]["Hostname"]: c for c in self.client.containers.list(all=True, filters={"label": self.label})}
+        found = self.client.containers.list(all=True, filters={"label": self.labels})
+        return {c.id[:12]: c for c in found}
 
     def discover(self) -> list[Slot]:
+        """One slot per actor container (``docker compose up --scale actor=N`` adds some at any time)."""
         return [Slot(actor_id=h, index=i) for i, h in enumerate(sorted(self.containers()))]
 
     def start(self, slot: Slot) -> None:

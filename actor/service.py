@@ -17,6 +17,7 @@ import signal
 import threading
 import time
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import zenoh
 
@@ -43,6 +44,7 @@ class ActorConfig:
     chunk_steps: int = 128             # steps per published chunk (a segment of the trainer's kind)
     max_chunks: int | None = None      # stop after this many chunks (tests, benchmarks)
     weights_retry_s: float = 0.5
+    health_file: str | None = None     # touched with every heartbeat (a container healthcheck reads its age)
     session: SessionConfig = field(default_factory=SessionConfig)
 
     def __post_init__(self) -> None:
@@ -71,6 +73,8 @@ class Actor:
             "heartbeat", self.cfg.run, actor=self.cfg.actor_id, incarnation=self.incarnation, pid=os.getpid(),
             state=self.state, sim_steps=self.sim_steps, chunks_sent=self.chunks_sent, last_seq=self.chunks_sent - 1,
             episodes=self.episodes, policy_version=self.policy.version if self.policy else -1, time=now())))
+        if self.cfg.health_file:
+            Path(self.cfg.health_file).touch()
 
     def _policy_from(self, payload: bytes) -> ActingPolicy | None:
         try:

@@ -36,6 +36,7 @@ class WatchdogConfig:
     backoff_max_s: float = 30.0
     max_restarts: int = 5               # within restart_window_s, then the circuit opens
     restart_window_s: float = 300.0
+    discover_s: float = 10.0            # backends that can (Docker) are asked this often for new actors
     session: SessionConfig = field(default_factory=SessionConfig)
 
 
@@ -186,8 +187,17 @@ class Watchdog:
             for slot in self.slots.values():
                 self._start(slot, t)
                 self._event("actor_started", slot.actor_id, f"index {slot.index}")
+            last_discovery = time.monotonic()
             while not self.stop.is_set() and not self.all_finished:
                 t = time.monotonic()
+                if hasattr(self.backend, "discover") and t - last_discovery > self.cfg.discover_s:
+                    last_discovery = t
+                    for slot in self.backend.discover():
+                        if slot.actor_id not in self.slots:
+                            with self._lock:
+                                self.slots[slot.actor_id] = slot
+                            self._start(slot, t)
+                            self._event("actor_discovered", slot.actor_id, "a new actor container")
                 for slot in self.slots.values():
                     with self._lock:
                         self._check(slot, t)

@@ -12,8 +12,10 @@ HEADS = ("lateral", "distance", "speed")
 
 
 def decision_agreement(learner: Learner, dataset: Dataset, labels: list[str] | None = None) -> dict:
-    """Per head: agreement of the greedy policy with the planted decisions, and the agreement a
-    constant guess of the most frequent planted class would get (the floor to beat)."""
+    """Per head: agreement of the greedy policy with the planted decisions, the agreement a
+    constant guess of the most frequent planted class would get (the floor to beat), and the
+    recall of every planted class with their mean (balanced agreement: a constant guess scores
+    1 / classes planted, however rare the other classes are)."""
     if learner.cfg.algo != "lbm":
         raise ValueError(f"decision recovery needs an lbm policy, this one is {learner.cfg.algo}")
     obs, planted, masks = [], [], [[], [], []]
@@ -28,7 +30,10 @@ def decision_agreement(learner: Learner, dataset: Dataset, labels: list[str] | N
     out = {"states": int(len(obs))}
     for k, name in enumerate(HEADS):
         counts = np.bincount(planted[:, k], minlength=learner.head_sizes[k])
+        recall = [float((greedy[planted[:, k] == c, k] == c).mean()) if counts[c] else None for c in range(len(counts))]
+        present = [r for r in recall if r is not None]
         out[name] = {"agreement": float((greedy[:, k] == planted[:, k]).mean()),
+                     "recall_per_class": recall, "balanced_agreement": float(np.mean(present)),
                      "majority_baseline": float(counts.max() / counts.sum()),
                      "planted_distribution": (counts / counts.sum()).round(4).tolist()}
     return out

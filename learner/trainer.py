@@ -39,7 +39,8 @@ class TrainConfig:
     batch: int = 512               # steps per update (the paper's batch)
     envs: int = 2                  # environment copies in this process (0: experience comes from remote actors)
     seed: int = 0
-    dataset: str | None = None     # default outputs/demos/expert, built on first use
+    dataset: str | None = None     # an existing dataset; None: the one in demos_dir, collected on first use
+    demos_dir: str = "outputs/demos/expert"
     demo_keep: int = 100           # demonstrations per sub-environment when building the dataset
     demo_attempts: int = 1000
     bc_epochs: int = 50
@@ -62,15 +63,18 @@ def scenario_labels(cfg: TrainConfig) -> list:
 
 def load_expert(cfg: TrainConfig, progress=None) -> Dataset:
     variants = scenario_labels(cfg)
-    root = Path(cfg.dataset) if cfg.dataset else Path("outputs/demos/expert")
-    if cfg.dataset and (root / "index.json").exists():
+    if cfg.dataset:
+        root = Path(cfg.dataset)
+        if not root.exists():
+            raise ValueError(f"dataset {root} does not exist; collect one with `moddec demos collect --out {root}`, "
+                             "or leave out --dataset to collect demonstrations on first use")
         ds = Dataset(root)
         missing = [v.label for v in variants if v.label not in ds.labels]
         if missing:
             raise ValueError(f"dataset {root} has no demonstrations for {', '.join(missing)} (it has {', '.join(ds.labels)})")
         return ds
-    return ensure_dataset(variants, root, CollectConfig(episodes=cfg.demo_attempts, keep=cfg.demo_keep, workers=2),
-                          progress=progress)
+    return ensure_dataset(variants, Path(cfg.demos_dir),
+                          CollectConfig(episodes=cfg.demo_attempts, keep=cfg.demo_keep, workers=2), progress=progress)
 
 
 class Trainer:
@@ -223,4 +227,29 @@ def plot_learning_curve(history: list[dict], out: Path, cfg: TrainConfig) -> Pat
         ax.set_title(k, fontsize=9)
         ax.set_xlabel("environment steps" if cfg.algo != "bc" else "epoch", fontsize=8)
     fig.suptitle(f"{cfg.algo} on {', '.join(cfg.scenarios)}", fontsize=10)
+    return save_figure(fig, out)
+
+
+CURVE_KEYS = ("reward_mean", "disc_acc_expert", "disc_acc_policy", "success_rate", "collision_rate")
+
+
+def plot_runs(runs: dict[str, Path], out: Path, window: int = 9) -> Path:
+    """Several runs' metrics.csv on shared axes (running means over ``window`` updates)."""
+    from common.sim.plots import plt, save_figure
+
+    fig, axes = plt.subplots(1, len(CURVE_KEYS), figsize=(3.6 * len(CURVE_KEYS), 3.2), squeeze=False)
+    for label, folder in runs.items():
+        with open(Path(folder) / "metrics.csv") as fh:
+            rows = list(csv.DictReader(fh))
+        x = np.array([float(r["env_steps"]) for r in rows])
+        for ax, k in zip(axes[0], CURVE_KEYS):
+            y = np.array([float(r[k]) if r.get(k) not in (None, "") else np.nan for r in rows])
+            ok = np.isfinite(y)
+            if ok.sum() >= window:
+                ax.plot(x[ok][window - 1:], np.convolve(y[ok], np.ones(window) / window, "valid"), lw=1.5, label=label)
+            elif ok.any():
+                ax.plot(x[ok], y[ok], lw=1.0, label=label)
+            ax.set_title(k, fontsize=9)
+            ax.set_xlabel("environment steps", fontsize=8)
+    axes[0][0].legend(fontsize=7)
     return save_figure(fig, out)

@@ -4,9 +4,13 @@ runs one per container, ``moddec train --actors N`` runs them all on this host."
 
 from __future__ import annotations
 
+import dataclasses
+import functools
 import logging
+import os
 import socket
 import time
+import zlib
 from pathlib import Path
 
 import click
@@ -14,29 +18,53 @@ import click
 from moddec.cli import ModdecError, bench, main
 from moddec.train_cli import train_config, train_options
 
-RUN = click.option("--run", "run_id", envvar="MODDEC_RUN", default="default", show_default=True,
-                   help="Run id: part of every key expression (env MODDEC_RUN).")
-ROUTER = click.option("--router", "routers", multiple=True, envvar="MODDEC_ROUTER",
-                      help="Router endpoint(s) to connect to (env MODDEC_ROUTER, default tcp/127.0.0.1:7447).")
-ZCONFIG = click.option("--zenoh-config", type=click.Path(dir_okay=False), envvar="MODDEC_ZENOH_CONFIG", default=None,
-                       help="A Zenoh JSON5 config file for TLS, authentication and the like (env MODDEC_ZENOH_CONFIG).")
+def client_options(f):
+    """--run, --router, --zenoh-config and --connect-timeout (each with its MODDEC_ variable) become
+    ``run_id`` and a ``session`` for the command; an unreachable router becomes a one-line error."""
+    @click.option("--run", "run_id", envvar="MODDEC_RUN", default="default", show_default=True,
+                  help="Run id: part of every key expression (env MODDEC_RUN).")
+    @click.option("--router", "routers", multiple=True, envvar="MODDEC_ROUTER",
+                  help="Router endpoint(s) to connect to (env MODDEC_ROUTER, default tcp/127.0.0.1:7447).")
+    @click.option("--zenoh-config", type=click.Path(dir_okay=False), envvar="MODDEC_ZENOH_CONFIG", default=None,
+                  help="A Zenoh JSON5 config file for TLS, authentication and the like (env MODDEC_ZENOH_CONFIG).")
+    @click.option("--connect-timeout", type=float, envvar="MODDEC_CONNECT_TIMEOUT", default=None,
+                  help="Give up on the router after this many seconds (env MODDEC_CONNECT_TIMEOUT; default: wait).")
+    @functools.wraps(f)
+    def wrapper(run_id, routers, zenoh_config, connect_timeout, **kw):
+        from common.wire.keys import check_name
+        from common.wire.session import RouterUnreachable, SessionConfig
+
+        eps = tuple(e.strip() for r in routers for e in r.split(",") if e.strip())
+        try:
+            check_name("run id", run_id)
+            session = SessionConfig(connect=eps, config_file=zenoh_config,
+                                    connect_timeout_s=connect_timeout if connect_timeout else None)
+            return f(run_id=run_id, session=session, **kw)
+        except (RouterUnreachable, FileNotFoundError, ValueError) as e:
+            raise ModdecError(str(e)) from None
+    return wrapper
 
 
-def _logging() -> None:
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
+def _logging(role: str) -> None:
+    """Log lines to stderr and, where MODDEC_LOG_DIR is set (compose's logs volume), to a file."""
+    from common.wire.identity import process_name
 
-
-def _session(routers, zenoh_config):
-    from common.wire.session import SessionConfig
-
-    eps = tuple(e for r in routers for e in r.split(",") if e)
-    return SessionConfig(connect=eps, config_file=zenoh_config)
+    handlers: list[logging.Handler] = [logging.StreamHandler()]
+    log_dir = os.environ.get("MODDEC_LOG_DIR")
+    if log_dir:
+        try:
+            Path(log_dir).mkdir(parents=True, exist_ok=True)
+            handlers.append(logging.FileHandler(Path(log_dir) / f"{role}-{process_name()}.log"))
+        except OSError as e:
+            raise ModdecError(f"cannot write logs to {log_dir} (MODDEC_LOG_DIR): {e}") from None
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s", handlers=handlers)
 
 
 @main.command()
 @click.option("--listen", multiple=True, default=("tcp/127.0.0.1:7447",), show_default=True,
               help="Endpoint(s) to listen on (tcp/0.0.0.0:7447 for other hosts).")
-@ZCONFIG
+@click.option("--zenoh-config", type=click.Path(dir_okay=False), envvar="MODDEC_ZENOH_CONFIG", default=None,
+              help="A Zenoh JSON5 config file for TLS, authentication and the like (env MODDEC_ZENOH_CONFIG).")
 def router(listen, zenoh_config) -> None:
     """A Zenoh router in this process: pub/sub, queries and liveliness for every other role."""
     import signal
@@ -44,7 +72,7 @@ def router(listen, zenoh_config) -> None:
 
     from common.wire.session import SessionConfig, open_session
 
-    _logging()
+    _logging("router")
     stop = threading.Event()
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, lambda *_: stop.set())
@@ -59,13 +87,11 @@ def router(listen, zenoh_config) -> None:
 
 @main.command()
 @train_options
-@RUN
-@ROUTER
-@ZCONFIG
+@client_options
 @click.option("--max-lag", type=int, default=3, show_default=True, help="Policy versions a chunk may lag and still be used.")
 @click.option("--checkpoint-every", type=int, default=1, show_default=True, help="Updates between checkpoints.")
 @click.option("--no-resume", is_flag=True, help="Start afresh even if the run folder has a checkpoint.")
-def learner(run_id, routers, zenoh_config, max_lag, checkpoint_every, no_resume, **opts) -> None:
+def learner(run_id, session, max_lag, checkpoint_every, no_resume, **opts) -> None:
     """The distributed learner: updates from actors' chunks, publishes weights (resumes by default)."""
     import torch
 
@@ -73,11 +99,11 @@ def learner(run_id, routers, zenoh_config, max_lag, checkpoint_every, no_resume,
     from learner.checkpoint import CheckpointError
     from learner.service import LearnerServiceConfig, run_learner
 
-    _logging()
+    _logging("learner")
     torch.set_num_threads(1)
     try:
         cfg = LearnerServiceConfig(train=train_config(envs=0, checkpoint_every=checkpoint_every, **opts), run=run_id,
-                                   max_lag=max_lag, resume=not no_resume, session=_session(routers, zenoh_config))
+                                   max_lag=max_lag, resume=not no_resume, session=session)
         code = run_learner(cfg)
     except (KeyError, ValueError, RecordingError, CheckpointError, FileNotFoundError) as e:
         raise ModdecError(str(e).strip('"')) from None
@@ -87,38 +113,42 @@ def learner(run_id, routers, zenoh_config, max_lag, checkpoint_every, no_resume,
 
 
 @main.command()
-@RUN
-@ROUTER
-@ZCONFIG
-@click.option("--actor-id", envvar="MODDEC_ACTOR_ID", default=None, help="Default: this host's name (a container's id).")
-@click.option("--index", type=int, envvar="MODDEC_ACTOR_INDEX", default=0, show_default=True,
+@client_options
+@click.option("--actor-id", envvar="MODDEC_ACTOR_ID", default=None,
+              help="Default: the container's id inside Docker, else this host's name.")
+@click.option("--index", type=int, envvar="MODDEC_ACTOR_INDEX", default=None,
               help="Which scenario of the mix this actor drives; part of its episode seeds.")
 @click.option("--restart", type=int, default=0, show_default=True, help="Restart count (the watchdog sets it).")
 @click.option("--scenario", "-s", "scenarios", multiple=True, default=("single_lane_following",), show_default=True)
 @click.option("--seed", type=int, default=0, show_default=True)
 @click.option("--chunk-steps", type=int, default=128, show_default=True)
 @click.option("--max-chunks", type=int, default=None, help="Stop after this many chunks.")
-def actor(run_id, routers, zenoh_config, actor_id, index, restart, scenarios, seed, chunk_steps, max_chunks) -> None:
+@click.option("--health-file", type=click.Path(dir_okay=False), envvar="MODDEC_HEALTH_FILE",
+              default="/tmp/moddec-actor.alive", show_default=True, help="Touched with every heartbeat (container healthchecks).")
+def actor(run_id, session, actor_id, index, restart, scenarios, seed, chunk_steps, max_chunks, health_file) -> None:
     """One actor: a PyBullet scene driven through the modular stack by the latest weights."""
     import torch
 
     from actor.service import ActorConfig, run_actor
 
-    _logging()
+    _logging("actor")
     torch.set_num_threads(1)
+    from common.wire.identity import process_name
+
+    actor_id = actor_id or process_name()
+    if index is None:  # compose replicas are alike: a stable index from the container's name
+        index = zlib.crc32(actor_id.encode()) % 1000
     try:
-        cfg = ActorConfig(run=run_id, actor_id=actor_id or socket.gethostname(), index=index, restart=restart,
-                          scenarios=tuple(scenarios), seed=seed, chunk_steps=chunk_steps, max_chunks=max_chunks,
-                          session=_session(routers, zenoh_config))
+        cfg = ActorConfig(run=run_id, actor_id=actor_id, index=index, restart=restart, scenarios=tuple(scenarios),
+                          seed=seed, chunk_steps=chunk_steps, max_chunks=max_chunks, health_file=health_file,
+                          session=session)
     except (KeyError, ValueError) as e:
         raise ModdecError(str(e).strip('"')) from None
     raise SystemExit(run_actor(cfg))
 
 
 @main.command()
-@RUN
-@ROUTER
-@ZCONFIG
+@client_options
 @click.option("--backend", type=click.Choice(["local", "docker"]), default="local", show_default=True,
               help="local: start N actor processes itself; docker: watch the compose project's actor containers.")
 @click.option("--actors", type=int, default=2, show_default=True, help="local: how many actors.")
@@ -127,22 +157,22 @@ def actor(run_id, routers, zenoh_config, actor_id, index, restart, scenarios, se
 @click.option("--max-restarts", type=int, default=5, show_default=True, help="Within 5 minutes, then the circuit opens.")
 @click.option("--log-dir", type=click.Path(file_okay=False, path_type=Path), default=None, help="local: actors' logs.")
 @click.option("--actor-arg", "actor_args", multiple=True, help="local: an argument passed on to every actor (repeat).")
-def watchdog(run_id, routers, zenoh_config, backend, actors, hang_timeout, start_grace, max_restarts, log_dir,
+def watchdog(run_id, session, backend, actors, hang_timeout, start_grace, max_restarts, log_dir,
              actor_args) -> None:
     """Restart dead and hung actors (local processes or Docker containers)."""
     from actor.backends import DockerBackend, LocalProcessBackend, actor_command
     from actor.watchdog import Slot, Watchdog, WatchdogConfig, run_watchdog
 
-    _logging()
+    _logging("watchdog")
     cfg = WatchdogConfig(run=run_id, hang_timeout_s=hang_timeout, start_grace_s=start_grace, max_restarts=max_restarts,
-                         session=_session(routers, zenoh_config))
+                         session=session)
     if backend == "local":
-        passed = ["--run", run_id, *[a for r in routers for a in ("--router", r)], *actor_args]
+        passed = ["--run", run_id, *[a for r in session.connect for a in ("--router", r)], *actor_args]
         be = LocalProcessBackend(lambda slot: actor_command(slot, passed), log_dir)
         slots = [Slot(actor_id=f"actor-{i}", index=i) for i in range(actors)]
     else:
         try:
-            be = DockerBackend()
+            be = DockerBackend(project=os.environ.get("MODDEC_COMPOSE_PROJECT"))
         except Exception as e:
             raise ModdecError(f"cannot reach the Docker engine (is /var/run/docker.sock mounted?): {e}") from None
         slots = []
@@ -157,21 +187,19 @@ def watchdog(run_id, routers, zenoh_config, backend, actors, hang_timeout, start
 
 
 @main.command()
-@RUN
-@ROUTER
-@ZCONFIG
+@client_options
 @click.option("--out", type=click.Path(file_okay=False), default="outputs/recordings", show_default=True)
 @click.option("--rotate-mb", type=int, default=256, show_default=True, help="Start a new file after this many MB.")
 @click.option("--rotate-s", type=float, default=600.0, show_default=True, help="... or after this many seconds.")
-def recorder(run_id, routers, zenoh_config, out, rotate_mb, rotate_s) -> None:
+def recorder(run_id, session, out, rotate_mb, rotate_s) -> None:
     """Record a run (chunks, weights, updates, status, events, heartbeats) to rotating MCAP files."""
     import signal
 
     from common.recording.recorder import Recorder, RecorderConfig
 
-    _logging()
+    _logging("recorder")
     rec = Recorder(RecorderConfig(run=run_id, out=out, rotate_bytes=rotate_mb * 1024 * 1024, rotate_s=rotate_s,
-                                  session=_session(routers, zenoh_config)))
+                                  session=session))
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, lambda *_: rec.stop.set())
     code = rec.run()
@@ -220,3 +248,48 @@ def bench_distributed(scenario, steps, actors, chunk_steps, port) -> None:
 
     torch.set_num_threads(1)
     run_bench(scenario, steps, actors, chunk_steps, port)
+
+
+@main.command()
+@click.argument("service", type=click.Choice(["router", "learner", "watchdog", "actor"]))
+@client_options
+@click.option("--timeout", type=float, default=5.0, show_default=True, help="Seconds to wait for an answer.")
+@click.option("--max-age", type=float, default=60.0, show_default=True,
+              help="actor: the health file must be younger than this (seconds).")
+@click.option("--health-file", envvar="MODDEC_HEALTH_FILE", default="/tmp/moddec-actor.alive", show_default=True)
+def status(service, run_id, session, timeout, max_age, health_file) -> None:
+    """Is a service up? router: its port answers; learner, watchdog: their status (printed as JSON);
+    actor (inside its container): its heartbeat file is fresh. Exit 0 if so, 1 if not (healthchecks)."""
+    import json
+
+    if service == "actor":
+        age = time.time() - os.path.getmtime(health_file) if os.path.exists(health_file) else float("inf")
+        click.echo(f"last heartbeat {age:.1f} s ago")
+        raise SystemExit(0 if age < max_age else 1)
+    if service == "router":
+        endpoint = session.endpoints()[0]
+        host, _, port = endpoint.split("/", 1)[1].rpartition(":")
+        try:
+            socket.create_connection((host, int(port)), timeout=timeout).close()
+        except OSError as e:
+            click.echo(f"router {endpoint}: {e}")
+            raise SystemExit(1)
+        click.echo(f"router {endpoint}: up")
+        return
+    from common.wire.keys import Keys
+    from common.wire.session import open_session
+
+    s = open_session(session if session.connect_timeout_s else dataclasses.replace(session, connect_timeout_s=timeout))
+    try:
+        replies = list(s.get(Keys(run_id).status(service), timeout=timeout))
+    finally:
+        s.close()
+    for r in replies:
+        if r.ok is not None:
+            import msgpack
+
+            msg = msgpack.unpackb(r.ok.payload.to_bytes(), raw=False)
+            click.echo(json.dumps({k: v for k, v in msg.items() if k not in ("last",)}, default=str))
+            return
+    click.echo(f"no answer from the {service} of run {run_id!r} within {timeout:g} s")
+    raise SystemExit(1)

@@ -17,8 +17,12 @@ TRAIN_OPTIONS = [
     click.option("--steps", type=int, default=50_000, show_default=True, help="Environment steps (bc: ignored)."),
     click.option("--batch", type=int, default=512, show_default=True, help="Steps per update."),
     click.option("--seed", type=int, default=0, show_default=True),
-    click.option("--dataset", type=click.Path(file_okay=False), default=None,
-                 help="Demonstration dataset (default outputs/demos/expert, collected on first use)."),
+    click.option("--dataset", type=click.Path(file_okay=False), default=None, envvar="MODDEC_DATASET",
+                 help="An existing demonstration dataset (env MODDEC_DATASET; default: the one in --demos-dir)."),
+    click.option("--demos-dir", type=click.Path(file_okay=False), default="outputs/demos/expert", show_default=True,
+                 envvar="MODDEC_DEMOS_DIR", help="Where demonstrations are collected on first use and then reused."),
+    click.option("--demo-keep", type=int, default=100, show_default=True, envvar="MODDEC_DEMO_KEEP",
+                 help="Demonstrations per sub-environment when collecting (the paper: 100 of 1000)."),
     click.option("--out", type=click.Path(file_okay=False, path_type=Path), default=None,
                  help="Run folder (default outputs/train/ALGO_SCENARIOS)."),
     click.option("--window", type=int, default=1, show_default=True,
@@ -33,7 +37,7 @@ def train_options(f):
     return f
 
 
-def train_config(scenarios, algo, steps, batch, seed, dataset, out, window, **rest):
+def train_config(scenarios, algo, steps, batch, seed, dataset, demos_dir, demo_keep, out, window, **rest):
     """One TrainConfig from the shared options; ValueError names what is wrong."""
     from learner.algo import LearnerConfig
     from learner.gail import GAILConfig
@@ -42,7 +46,8 @@ def train_config(scenarios, algo, steps, batch, seed, dataset, out, window, **re
     if window < 1:
         raise ValueError(f"--window must be at least 1, got {window}")
     out = out or Path("outputs/train") / f"{algo}_{'+'.join(s.replace('@', '_') for s in scenarios)}"
-    return TrainConfig(scenarios=tuple(scenarios), algo=algo, steps=steps, batch=batch, seed=seed, dataset=dataset,
+    return TrainConfig(scenarios=tuple(scenarios), algo=algo, steps=steps, batch=batch, seed=seed, dataset=dataset or None,
+                       demos_dir=demos_dir, demo_keep=demo_keep,
                        out=str(out), learner=LearnerConfig(gail=GAILConfig(window=window)), **rest)
 
 
@@ -97,6 +102,19 @@ def train(envs, epochs, resume, checkpoint_every, actors, run_id, port, chunk_st
     click.echo(f"{trainer.iteration} updates, {trainer.env_steps} environment steps; last: "
                + ", ".join(f"{k} {v:.3g}" for k, v in last.items() if isinstance(v, float)))
     click.echo(f"wrote {out / 'checkpoint.pt'}, metrics.csv, tb/ and learning_curve.png in {out}/")
+
+
+@main.command()
+@click.argument("runs", nargs=-1, required=True, type=click.Path(exists=True, file_okay=False, path_type=Path))
+@click.option("--out", type=click.Path(dir_okay=False, path_type=Path), default=Path("outputs/curves.png"), show_default=True)
+def curves(runs, out) -> None:
+    """Learning curves of several runs (their metrics.csv) on shared axes, e.g. distributed vs single process."""
+    from learner.trainer import plot_runs
+
+    missing = [str(r) for r in runs if not (r / "metrics.csv").exists()]
+    if missing:
+        raise ModdecError(f"no metrics.csv in {', '.join(missing)}")
+    click.echo(f"wrote {plot_runs({r.name: r for r in runs}, out)}")
 
 
 @bench.command("update")
@@ -209,5 +227,7 @@ def recovery(checkpoint, dataset, labels) -> None:
     click.echo(f"{result['states']} held-out states")
     for head in ("lateral", "distance", "speed"):
         r = result[head]
-        click.echo(f"{head:9s} agreement {100 * r['agreement']:5.1f} %  (always-the-most-frequent: {100 * r['majority_baseline']:5.1f} %)")
+        recall = ", ".join("-" if x is None else f"{100 * x:.0f}" for x in r["recall_per_class"])
+        click.echo(f"{head:9s} agreement {100 * r['agreement']:5.1f} %  (always-the-most-frequent: {100 * r['majority_baseline']:5.1f} %)"
+                   f"  balanced {100 * r['balanced_agreement']:5.1f} %  recall per class [{recall}] %")
     (Path(checkpoint).parent / "recovery.json").write_text(json.dumps(result, indent=1))

@@ -21,6 +21,7 @@ class SessionConfig:
     connect: tuple[str, ...] = ()        # default: $MODDEC_ROUTER or DEFAULT_ENDPOINT (clients)
     listen: tuple[str, ...] = ()         # routers: where to listen
     config_file: str | None = None       # a Zenoh config file for what moddec does not set (TLS, users)
+    connect_timeout_s: float | None = None  # clients: give up on the router after this long (None: wait)
 
     def endpoints(self) -> tuple[str, ...]:
         if self.connect:
@@ -45,11 +46,22 @@ def zenoh_config(cfg: SessionConfig) -> zenoh.Config:
             zc.insert_json5("connect/endpoints", json.dumps(list(cfg.connect)))
     else:
         zc.insert_json5("connect/endpoints", json.dumps(list(cfg.endpoints())))
-        zc.insert_json5("connect/timeout_ms", "-1")           # wait for the router instead of failing at once
+        timeout = -1 if cfg.connect_timeout_s is None else int(cfg.connect_timeout_s * 1000)
+        zc.insert_json5("connect/timeout_ms", str(timeout))   # wait for the router instead of failing at once
         zc.insert_json5("connect/exit_on_failure", "false")
         zc.insert_json5("connect/retry", "{period_init_ms: 200, period_max_ms: 2000, period_increase_factor: 2}")
     return zc
 
 
+class RouterUnreachable(ConnectionError):
+    pass
+
+
 def open_session(cfg: SessionConfig = SessionConfig()) -> zenoh.Session:
-    return zenoh.open(zenoh_config(cfg))
+    try:
+        return zenoh.open(zenoh_config(cfg))
+    except zenoh.ZError as e:
+        if cfg.mode != "router" and "Unable to connect" in str(e):
+            raise RouterUnreachable(f"cannot reach the router at {', '.join(cfg.endpoints())} within "
+                                    f"{cfg.connect_timeout_s:g} s (is it running? see MODDEC_ROUTER)") from None
+        raise

@@ -1,0 +1,46 @@
+#!/usr/bin/env bash
+# What the compose test needs on a bare machine of this kind, each step skipped when already done:
+#   1. a Docker engine (Debian's docker.io; dockerd without bridge or iptables: containers use host networking),
+#   2. a local base image, since no image registry is reachable: debootstrap a minimal bookworm with
+#      python3 and python3-venv and `docker import` it as moddec-base:bookworm,
+#   3. the wheelhouse docker/wheels/ (every Python dependency as a wheel, torch's CPU build included),
+#      so that the image builds offline.
+# `prepare.sh --stop-engine` stops a dockerd this script started.
+set -euo pipefail
+cd "$(dirname "$0")/../.."
+PIDFILE=/tmp/moddec-dockerd.pid
+PYTHON=${PYTHON:-.venv/bin/python}
+MIRROR=${DEBIAN_MIRROR:-$(awk '/^URIs:/ {print $2; exit}' /etc/apt/sources.list.d/debian.sources 2>/dev/null || true)}
+MIRROR=${MIRROR:-http://deb.debian.org/debian}
+
+if [ "${1:-}" = "--stop-engine" ]; then
+  if [ -f "$PIDFILE" ]; then kill "$(cat "$PIDFILE")" 2>/dev/null || true; rm -f "$PIDFILE"; echo "stopped dockerd"; fi
+  exit 0
+fi
+
+if ! docker info >/dev/null 2>&1; then
+  if ! command -v dockerd >/dev/null; then
+    apt-get update -q >/dev/null
+    DEBIAN_FRONTEND=noninteractive apt-get install -y -q docker.io >/dev/null
+  fi
+  nohup dockerd --bridge=none --iptables=false --ip6tables=false >/tmp/moddec-dockerd.log 2>&1 &
+  echo $! >"$PIDFILE"
+  for _ in $(seq 60); do docker info >/dev/null 2>&1 && break; sleep 1; done
+  docker info >/dev/null 2>&1 || { tail -20 /tmp/moddec-dockerd.log; echo "dockerd did not start"; exit 1; }
+  echo "started dockerd"
+fi
+
+if ! docker image inspect moddec-base:bookworm >/dev/null 2>&1; then
+  command -v debootstrap >/dev/null || DEBIAN_FRONTEND=noninteractive apt-get install -y -q debootstrap >/dev/null
+  dir=$(mktemp -d)
+  debootstrap --variant=minbase --include=python3,python3-venv,ca-certificates bookworm "$dir" "$MIRROR" >/tmp/moddec-debootstrap.log 2>&1 \
+    || { tail -20 /tmp/moddec-debootstrap.log; exit 1; }
+  tar -C "$dir" -c . | docker import - moddec-base:bookworm >/dev/null
+  rm -rf "$dir"
+  echo "built moddec-base:bookworm"
+fi
+
+"$PYTHON" -m pip wheel -q --wheel-dir docker/wheels . "setuptools>=68" wheel >/tmp/moddec-wheelhouse.log 2>&1 \
+  || { tail -30 /tmp/moddec-wheelhouse.log; exit 1; }
+rm -f docker/wheels/moddec-*.whl
+echo "wheelhouse: $(ls docker/wheels/*.whl | wc -l) wheels, $(du -sh docker/wheels | cut -f1)"

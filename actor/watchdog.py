@@ -167,8 +167,7 @@ class Watchdog:
         with self._lock:
             actors = {a: {"restarts": s.restarts, "state": s.state, "sim_steps": s.sim_steps,
                           "circuit_open": s.circuit_open, "finished": s.finished} for a, s in self.slots.items()}
-        return {"v": 1, "type": "watchdog_status", "run": self.cfg.run, "actors": actors, "events": len(self.events),
-                "time": now()}
+        return message("watchdog_status", self.cfg.run, actors=actors, events=len(self.events), time=now())
 
     @property
     def all_finished(self) -> bool:

@@ -64,11 +64,15 @@ def save_checkpoint(path: Path, learner: Learner, extra: dict) -> Path:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "wb") as fh:
-        fh.write(HEADER + hashlib.sha256(data).hexdigest().encode() + b"\n" + data)
-        fh.flush()
-        os.fsync(fh.fileno())
-    os.replace(tmp, path)
+    try:
+        with open(tmp, "wb") as fh:
+            fh.write(HEADER + hashlib.sha256(data).hexdigest().encode() + b"\n" + data)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    except OSError as e:  # a full disk: the previous checkpoint stays as it was
+        tmp.unlink(missing_ok=True)
+        raise CheckpointError(f"cannot write checkpoint {path} ({e}); the previous one is unchanged") from None
     return path
 
 

@@ -94,7 +94,7 @@ def train(envs, epochs, resume, checkpoint_every, actors, run_id, port, chunk_st
         with tqdm(total=trainer.iterations, initial=trainer.iteration, desc=f"train {cfg.algo}", unit="update",
                   disable=None) as bar:
             history = trainer.train(progress=bar)
-    except FloatingPointError as e:
+    except (FloatingPointError, CheckpointError) as e:
         raise ModdecError(f"training stopped: {e}") from None
     finally:
         trainer.close()

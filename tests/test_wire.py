@@ -71,6 +71,8 @@ def test_every_message_matches_its_schema(segments):
     _validate("heartbeat", message("heartbeat", RUN, actor="a0", incarnation="0.x", pid=1, state="running", sim_steps=9,
                                    chunks_sent=1, last_seq=0, episodes=0, policy_version=0, time=1.0))
     _validate("command", message("command", RUN, command="stop", target="actors", time=1.0))
+    _validate("watchdog_status", message("watchdog_status", RUN, actors={"a0": {"restarts": 1, "state": "running",
+              "sim_steps": 5, "circuit_open": False, "finished": False}}, events=2, time=1.0))
     _validate("event", message("event", RUN, source="watchdog", event="actor_dead", actor="a0", detail="", time=1.0))
     _validate("update", message("update", RUN, version=1, chunks=[["a0", "0.x", 0]], steps=48, checksum="0" * 64,
                                 stats={"x": 1.0}, time=1.0))

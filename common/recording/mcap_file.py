@@ -86,13 +86,19 @@ class McapFileWriter:
         return None
 
     def abandon(self) -> None:
-        """Close without renaming: what was written stays in the ``.partial`` file for salvage."""
+        """Close without renaming: what was written stays in the ``.partial`` file for salvage.
+        Best effort: on a full disk neither the summary nor the last buffer can be written."""
         if not self.finished:
+            self.finished = True
             try:
                 self._writer.finish()
+            except OSError:
+                pass
             finally:
-                self._fh.close()
-                self.finished = True
+                try:
+                    self._fh.close()
+                except OSError:
+                    pass
 
     def __enter__(self) -> "McapFileWriter":
         return self

@@ -24,7 +24,7 @@ from common.proto import schema
 
 WIRE_VERSION = 1
 MAX_MESSAGE_BYTES = 16 * 1024 * 1024
-TYPES = ("traj_chunk", "weights", "heartbeat", "learner_status", "command", "event", "update")
+TYPES = ("traj_chunk", "weights", "heartbeat", "learner_status", "watchdog_status", "command", "event", "update")
 ALLOWED_DTYPES = ("<f4", "<f8", "<i4", "<i8", "|u1")
 
 
@@ -49,7 +49,7 @@ def unpack_array(d, name: str, dtype: str, shape: tuple[int | None, ...]) -> np.
     """The array in ``d``, which must have this dtype and shape (None: any length on that axis)."""
     if not isinstance(d, dict) or set(d) != {"dtype", "shape", "data"}:
         raise WireError("invalid", f"field {name!r} is not an array map {{dtype, shape, data}}")
-    if d["dtype"] != dtype:
+    if d["dtype"] not in ALLOWED_DTYPES or d["dtype"] != dtype:
         raise WireError("invalid", f"field {name!r} has dtype {d['dtype']!r}, expected {dtype!r}")
     got = d["shape"]
     if not isinstance(got, list) or len(got) != len(shape) or not all(isinstance(n, int) and n >= 0 for n in got):
@@ -80,6 +80,8 @@ def encode(msg: dict) -> bytes:
 
 def decode(payload: bytes, kind: str, max_bytes: int = MAX_MESSAGE_BYTES) -> dict:
     """The message map, checked for size, encoding, type, version and required fields."""
+    if kind not in TYPES:
+        raise ValueError(f"unknown message type {kind!r}; known: {', '.join(TYPES)}")
     if len(payload) > max_bytes:
         raise WireError("oversized", f"{len(payload)}-byte message exceeds the {max_bytes}-byte limit")
     try:

@@ -64,10 +64,40 @@ def _expert(checkpoint: str | None = None, greedy: bool = False) -> EpisodeRunne
     return run
 
 
+def policy_runner(policy, greedy: bool = False) -> EpisodeRunner:
+    """Episodes driven by a learned policy (anything with ``algo``, ``act`` and a ``generator``):
+    LBM through the modular stack, E2E and BC on the controls directly. It samples its actions as
+    in training, seeded by the episode seed so that episodes repeat, or takes the most likely
+    ones with ``greedy``."""
+    if policy.algo == "lbm":
+        from common.collector import PolicyAgent
+        from common.stack.modular import ModularDriver
+        from common.stack.rollout import generate_traj
+
+        agent, driver = PolicyAgent(policy, deterministic=greedy), ModularDriver()
+
+        def run(scene: Scene, seed: int, on_tick=None, progress=None):
+            policy.generator.manual_seed(seed)
+            r = generate_traj(scene, agent, seed, driver=driver, on_tick=on_tick, progress=progress)
+            return r.metrics, r.path
+        return run
+    from common.sim.episode import drive_episode
+    from common.stack.observation import LocalMapObserver
+
+    observer = LocalMapObserver()
+
+    def act(scene: Scene):
+        a, _ = policy.act(observer.observe(scene), deterministic=greedy)
+        return float(np.clip(a[0, 0], -1, 1)), float(np.clip(a[0, 1], -1, 1))
+
+    def run_direct(scene: Scene, seed: int, on_tick=None, progress=None):
+        policy.generator.manual_seed(seed)
+        return drive_episode(scene, act, seed, on_tick=on_tick, progress=progress)
+    return run_direct
+
+
 def _learned(algo: str):
-    """A trained policy from a checkpoint: LBM through the modular stack, E2E and BC on the controls
-    directly. It samples its actions as in training (seeded by the episode seed, so episodes
-    repeat), or takes the most likely ones with ``greedy``."""
+    """A trained policy from a checkpoint (see ``policy_runner``)."""
     def factory(checkpoint: str | None = None, greedy: bool = False) -> EpisodeRunner:
         from learner.checkpoint import load_checkpoint
 
@@ -76,31 +106,7 @@ def _learned(algo: str):
         learner, _ = load_checkpoint(checkpoint)
         if learner.cfg.algo != algo:
             raise ValueError(f"{checkpoint} holds a {learner.cfg.algo} policy, not {algo}")
-        if algo == "lbm":
-            from common.stack.modular import ModularDriver
-            from common.stack.rollout import generate_traj
-            from common.collector import PolicyAgent
-
-            agent, driver = PolicyAgent(learner, deterministic=greedy), ModularDriver()
-
-            def run(scene: Scene, seed: int, on_tick=None, progress=None):
-                learner.generator.manual_seed(seed)
-                r = generate_traj(scene, agent, seed, driver=driver, on_tick=on_tick, progress=progress)
-                return r.metrics, r.path
-            return run
-        from common.sim.episode import drive_episode
-        from common.stack.observation import LocalMapObserver
-
-        observer = LocalMapObserver()
-
-        def act(scene: Scene):
-            a, _ = learner.act(observer.observe(scene), deterministic=greedy)
-            return float(np.clip(a[0, 0], -1, 1)), float(np.clip(a[0, 1], -1, 1))
-
-        def run_direct(scene: Scene, seed: int, on_tick=None, progress=None):
-            learner.generator.manual_seed(seed)
-            return drive_episode(scene, act, seed, on_tick=on_tick, progress=progress)
-        return run_direct
+        return policy_runner(learner, greedy)
     return factory
 
 

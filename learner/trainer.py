@@ -31,6 +31,9 @@ from learner.checkpoint import load_checkpoint, save_checkpoint
 from learner.gail import control_windows
 
 
+EVAL_KEYS = ("eval_success_rate", "eval_collision_rate", "eval_jerk")
+
+
 @dataclass(frozen=True)
 class TrainConfig:
     scenarios: tuple[str, ...] = ("single_lane_following",)
@@ -45,6 +48,9 @@ class TrainConfig:
     demo_attempts: int = 1000
     bc_epochs: int = 50
     checkpoint_every: int = 10
+    eval_every: int = 0            # updates between held-out evaluations (0: none); they cost simulation time
+    eval_episodes: int = 5         # per sub-environment, seeds eval_seed, eval_seed + 1, ... (the same each time)
+    eval_seed: int = 1_000_000     # far from training seeds (seed * 7919 + copy + episode * 1_000_003 ...)
     out: str = "outputs/train/run"
     learner: LearnerConfig = field(default_factory=LearnerConfig)
 
@@ -156,8 +162,31 @@ class Trainer:
             if isinstance(v, list):
                 for j, x in enumerate(v):
                     row[f"{k}_{j}"] = x
+        if self.cfg.eval_every and self.cfg.algo != "bc":  # the columns in every row: metrics.csv keeps the first row's
+            due = self.iteration % self.cfg.eval_every == 0
+            row.update(self.evaluate() if due else dict.fromkeys(EVAL_KEYS, float("nan")))
         self.history.append(row)
         return row
+
+    def evaluate(self) -> dict:
+        """The current policy on held-out seeds (sampling, as it trains, with an RNG of its own so
+        training's random stream is untouched): success and collision rates, mean |jerk|."""
+        from common.evaluation import policy_runner
+        from common.models.acting import ActingPolicy
+        from common.sim.scene import Scene
+
+        lr = self.learner
+        runner = policy_runner(ActingPolicy(lr.algo, lr.policy, lr.norm))
+        metrics = []
+        for variant in scenario_labels(self.cfg):
+            scene = Scene(variant, visuals=False)
+            try:
+                metrics += [runner(scene, self.cfg.eval_seed + i)[0].as_dict() for i in range(self.cfg.eval_episodes)]
+            finally:
+                scene.close()
+        return dict(zip(EVAL_KEYS, (float(np.mean([m["success"] for m in metrics])),
+                                    float(np.mean([m["collision"] for m in metrics])),
+                                    float(np.nanmean([m["mean_abs_jerk"] for m in metrics])))))
 
     def train(self, progress=None, tensorboard: bool = True) -> list[dict]:
         writer = self.open_writer(tensorboard)
@@ -215,7 +244,8 @@ def plot_learning_curve(history: list[dict], out: Path, cfg: TrainConfig) -> Pat
     from common.sim.plots import plt, save_figure
 
     x = [h["env_steps"] or h["iteration"] for h in history]
-    keys = [k for k in ("success_rate", "collision_rate", "reward_mean", "disc_acc_expert", "disc_acc_policy", "bc_mse")
+    keys = [k for k in ("success_rate", "collision_rate", "eval_success_rate", "eval_collision_rate", "reward_mean",
+                        "disc_acc_expert", "disc_acc_policy", "bc_mse")
             if any(k in h for h in history)]
     fig, axes = plt.subplots(1, len(keys), figsize=(3.6 * len(keys), 3.2), squeeze=False)
     for ax, k in zip(axes[0], keys):
@@ -230,7 +260,8 @@ def plot_learning_curve(history: list[dict], out: Path, cfg: TrainConfig) -> Pat
     return save_figure(fig, out)
 
 
-CURVE_KEYS = ("reward_mean", "disc_acc_expert", "disc_acc_policy", "success_rate", "collision_rate")
+CURVE_KEYS = ("eval_success_rate", "eval_collision_rate", "reward_mean", "disc_acc_expert", "disc_acc_policy",
+              "success_rate", "collision_rate")
 
 
 def plot_runs(runs: dict[str, Path], out: Path, window: int = 9) -> Path:

@@ -27,6 +27,9 @@ TRAIN_OPTIONS = [
                  help="Run folder (default outputs/train/ALGO_SCENARIOS)."),
     click.option("--window", type=int, default=1, show_default=True,
                  help="Controls the discriminator sees (the last N); > 1 helps it tell goal distances apart."),
+    click.option("--eval-every", type=int, default=0, show_default=True,
+                 help="Updates between held-out evaluations (success, collisions, jerk in metrics.csv; 0: none)."),
+    click.option("--eval-episodes", type=int, default=5, show_default=True, help="Episodes per sub-environment per evaluation."),
 ]
 
 
@@ -37,7 +40,8 @@ def train_options(f):
     return f
 
 
-def train_config(scenarios, algo, steps, batch, seed, dataset, demos_dir, demo_keep, out, window, **rest):
+def train_config(scenarios, algo, steps, batch, seed, dataset, demos_dir, demo_keep, out, window, eval_every,
+                 eval_episodes, **rest):
     """One TrainConfig from the shared options; ValueError names what is wrong."""
     from learner.algo import LearnerConfig
     from learner.gail import GAILConfig
@@ -47,7 +51,7 @@ def train_config(scenarios, algo, steps, batch, seed, dataset, demos_dir, demo_k
         raise ValueError(f"--window must be at least 1, got {window}")
     out = out or Path("outputs/train") / f"{algo}_{'+'.join(s.replace('@', '_') for s in scenarios)}"
     return TrainConfig(scenarios=tuple(scenarios), algo=algo, steps=steps, batch=batch, seed=seed, dataset=dataset or None,
-                       demos_dir=demos_dir, demo_keep=demo_keep,
+                       demos_dir=demos_dir, demo_keep=demo_keep, eval_every=eval_every, eval_episodes=eval_episodes,
                        out=str(out), learner=LearnerConfig(gail=GAILConfig(window=window)), **rest)
 
 

@@ -136,6 +136,17 @@ def test_rss_same_direction_by_hand():
     assert rss.longitudinal_same_direction(20.0, 15.0, q) == pytest.approx(43.1)
 
 
+def test_a_lane_change_gap_gives_the_car_behind_the_longer_response_time():
+    p = rss.RSSParams()  # rho 1 (ego), rho_other 2
+    behind_at_rho1 = rss.longitudinal_same_direction(15.0, 10.0, p)             # 53.3 m
+    behind_at_rho2 = rss.longitudinal_same_direction(15.0, 10.0, p, rho=2.0)    # 91.3 m
+    gap = 0.5 * (behind_at_rho1 + behind_at_rho2)  # enough for a 1 s driver, not for a 2 s one
+    assert not rss.lane_gap_is_safe(10.0, None, (gap, 15.0), p)
+    assert rss.lane_gap_is_safe(10.0, None, (behind_at_rho2 + 0.1, 15.0), p)
+    ahead = rss.longitudinal_same_direction(10.0, 15.0, p)  # the ego behind the car ahead: rho 1
+    assert rss.lane_gap_is_safe(10.0, (ahead + 0.1, 15.0), None, p) and not rss.lane_gap_is_safe(10.0, (ahead - 0.1, 15.0), None, p)
+
+
 def test_rss_opposite_directions_by_hand():
     p = rss.RSSParams()  # rho 1, a 3.5, b_min 4, b_min_correct 3
     # v1 10 -> 13.5, |v2| 5 -> 8.5: 23.5/2 + 13.5^2/6 + 13.5/2 + 8.5^2/8

@@ -160,3 +160,19 @@ def test_report_compares_agents_on_the_same_seeds(dataset, tmp_path):
     assert (out / "comparison.png").exists() and (out / "trajectories_crossroad_merge_25.png").exists()
     r = CliRunner().invoke(main, ["report", "-s", LABEL, "--bc", f"overtake={ckpt}", "-n", "1"])
     assert r.exit_code == 2 and "no checkpoint given for crossroad_merge@25" in r.output
+
+
+def test_held_out_evaluation_is_logged_and_leaves_training_untouched(dataset, tmp_path):
+    rows = {}
+    for every in (0, 1):
+        t = _trainer(dataset, tmp_path / f"eval{every}", steps=512, eval_every=every, eval_episodes=1)
+        try:
+            rows[every] = t.train(tensorboard=False)
+        finally:
+            t.close()
+    with_eval = rows[1]
+    assert all(0.0 <= r["eval_success_rate"] <= 1.0 and 0.0 <= r["eval_collision_rate"] <= 1.0 for r in with_eval)
+    for a, b in zip(rows[0], with_eval):  # evaluation samples with its own RNG: training is the same run
+        assert a["reward_mean"] == b["reward_mean"] and a["disc_loss"] == b["disc_loss"]
+    header = (tmp_path / "eval1" / "lbm" / "metrics.csv").read_text().splitlines()[0]
+    assert "eval_success_rate" in header

@@ -31,6 +31,15 @@ def longitudinal_same_direction(v_rear: float, v_front: float, p: RSSParams = RS
     return max(d, 0.0)
 
 
+def lane_gap_is_safe(v_ego: float, front: tuple[float, float] | None, rear: tuple[float, float] | None,
+                     p: RSSParams = RSSParams()) -> bool:
+    """Whether the ego may take a lane with a car ``front`` = (gap, speed) ahead and ``rear`` =
+    (gap, speed) behind (gaps positive): the ego responds within ``rho`` to the car ahead; the car
+    behind is another driver, who responds within ``rho_other``."""
+    return ((front is None or front[0] > longitudinal_same_direction(v_ego, max(front[1], 0.0), p))
+            and (rear is None or rear[0] > longitudinal_same_direction(max(rear[1], 0.0), v_ego, p, rho=p.rho_other)))
+
+
 def longitudinal_opposite(v1: float, v2: float, p: RSSParams = RSSParams()) -> float:
     """Minimal distance between two cars driving towards each other, car 1 in its correct lane:
     (v1 + v1_rho)/2 rho + v1_rho^2/(2 b_min,correct) + (v2 + v2_rho)/2 rho + v2_rho^2/(2 b_min)."""

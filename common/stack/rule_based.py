@@ -77,9 +77,7 @@ class RuleBasedAgent:
         """RSS distances hold to the cars ahead and behind in the lane ``side`` = (lane, offset)."""
         lane, offset = side
         front, rear = lane_neighbours(scene, offset, lane.width)
-        p = self.cfg.rss
-        return ((front is None or front.gap > rss.longitudinal_same_direction(v_ego, max(front.speed, 0.0), p))
-                and (rear is None or -rear.gap > rss.longitudinal_same_direction(max(rear.speed, 0.0), v_ego, p)))
+        return rss.lane_gap_is_safe(v_ego, front and (front.gap, front.speed), rear and (-rear.gap, rear.speed), self.cfg.rss)
 
     # ---- rules --------------------------------------------------------------------------------
     def _follow_speed(self, v_ego: float, leader: Neighbour | None, desired: float) -> tuple[float, bool]:
@@ -131,7 +129,8 @@ class RuleBasedAgent:
                         return max(to_stop, 0.0), cap  # just merged ahead of us: let it get away first
                     continue
                 if merge:
-                    need = v_z * t_clear + rss.longitudinal_same_direction(v_z, self.cfg.cruise_speed, self.cfg.rss)
+                    need = v_z * t_clear + rss.longitudinal_same_direction(v_z, self.cfg.cruise_speed, self.cfg.rss,
+                                                                           rho=self.cfg.rss.rho_other)  # it is behind us
                 else:
                     need = v_z * (t_clear + self.cfg.crossing_margin)
                 if dist < need:

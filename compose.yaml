@@ -12,6 +12,7 @@ name: moddec
 x-moddec: &moddec
   image: ${MODDEC_IMAGE:-moddec:latest}
   network_mode: host
+  init: true              # a small init as PID 1 forwards signals (and reaps), so SIGTERM always arrives
   environment:
     MODDEC_RUN: ${MODDEC_RUN:-default}
     MODDEC_ROUTER: ${MODDEC_ROUTER:-tcp/127.0.0.1:7447}

@@ -8,7 +8,9 @@ import os
 import signal
 import subprocess
 import sys
+import time
 from collections.abc import Callable
+from datetime import datetime, timezone
 from pathlib import Path
 
 from actor.watchdog import Slot
@@ -54,7 +56,10 @@ class LocalProcessBackend:
         p = self.procs.get(slot.actor_id)
         if p is not None and p.poll() is None:
             p.kill()          # SIGKILL also ends a SIGSTOPped process
-            p.wait(timeout=10)
+            try:
+                p.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                log.error("actor %s (pid %d) survived SIGKILL for 10 s", slot.actor_id, p.pid)
 
     def close(self, grace_s: float = 10.0) -> None:
         """SIGTERM every actor (they finish their chunk), then SIGKILL what is left."""
@@ -81,15 +86,28 @@ class DockerBackend:
     short container ids (the actor's default id inside a container: with host networking every
     container has the host's name)."""
 
-    def __init__(self, service: str = "actor", project: str | None = None, client=None) -> None:
+    finite = False   # containers can be started again: the watchdog keeps watching
+
+    def __init__(self, service: str = "actor", project: str | None = None, client=None,
+                 exit_grace_s: float = 30.0, cache_s: float = 0.5) -> None:
         import docker
 
         self.client = client or docker.from_env()
         self.labels = [f"com.docker.compose.service={service}"] + ([f"com.docker.compose.project={project}"] if project else [])
+        self.exit_grace_s, self.cache_s = exit_grace_s, cache_s
+        self._cache: tuple[float, dict] = (-1e9, {})
 
     def containers(self) -> dict:
-        found = self.client.containers.list(all=True, filters={"label": self.labels})
-        return {c.id[:12]: c for c in found}
+        """Actor containers by short id: one listing per ``cache_s`` (each costs the Docker API)."""
+        t = time.monotonic()
+        if t - self._cache[0] > self.cache_s:
+            found = self.client.containers.list(all=True, filters={"label": self.labels}, ignore_removed=True)
+            self._cache = (t, {c.id[:12]: c for c in found})
+        return self._cache[1]
+
+    def running_again(self, slot: Slot) -> bool:
+        c = self.containers().get(slot.actor_id)
+        return c is not None and c.status == "running"
 
     def discover(self) -> list[Slot]:
         """One slot per actor container (``docker compose up --scale actor=N`` adds some at any time)."""
@@ -106,11 +124,17 @@ class DockerBackend:
             c.start()
 
     def exit_code(self, slot: Slot) -> int | None:
+        """A clean exit at once; a failed one only once compose's restart policy has had
+        ``exit_grace_s`` to act (two parties restarting the same container conflict)."""
         c = self.containers().get(slot.actor_id)
-        if c is None:
+        if c is None or c.status not in ("exited", "dead"):
             return None
-        c.reload()
-        return int(c.attrs["State"]["ExitCode"]) if c.status in ("exited", "dead") else None
+        state = c.attrs["State"]
+        code = int(state["ExitCode"])
+        if code == 0:
+            return 0
+        finished = datetime.fromisoformat(state["FinishedAt"][:26].rstrip("Z") + "+00:00")
+        return code if (datetime.now(timezone.utc) - finished).total_seconds() > self.exit_grace_s else None
 
     def kill(self, slot: Slot) -> None:
         c = self.containers().get(slot.actor_id)

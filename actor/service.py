@@ -13,7 +13,6 @@ from __future__ import annotations
 import logging
 import os
 import secrets
-import signal
 import threading
 import time
 from dataclasses import dataclass, field
@@ -29,6 +28,7 @@ from common.wire.keys import Keys, check_name
 from common.wire.messages import (ChunkId, TrajChunk, WireError, decode, encode, encode_chunk, message, now,
                                   policy_from_weights)
 from common.wire.session import SessionConfig, open_session
+from common.wire.signals import stop_on_signals
 
 log = logging.getLogger("moddec.actor")
 
@@ -44,6 +44,7 @@ class ActorConfig:
     chunk_steps: int = 128             # steps per published chunk (a segment of the trainer's kind)
     max_chunks: int | None = None      # stop after this many chunks (tests, benchmarks)
     weights_retry_s: float = 0.5
+    heartbeat_s: float = 1.0           # at most this long between heartbeats while running
     health_file: str | None = None     # touched with every heartbeat (a container healthcheck reads its age)
     session: SessionConfig = field(default_factory=SessionConfig)
 
@@ -125,18 +126,26 @@ class Actor:
             self.hb_pub = self.session.declare_publisher(self.keys.heartbeat(cfg.actor_id))
             traj_pub = self.session.declare_publisher(self.keys.traj(cfg.actor_id),
                                                       congestion_control=zenoh.CongestionControl.BLOCK)
-            self.weights_sub = self.session.declare_subscriber(self.keys.weights, zenoh.handlers.FifoChannel(16))
+            # only the newest push matters: a ring of one never blocks Zenoh's thread
+            self.weights_sub = self.session.declare_subscriber(self.keys.weights, zenoh.handlers.RingChannel(1))
             subs = [self.session.declare_subscriber(self.keys.control(t), self._on_command)
                     for t in ("actors", cfg.actor_id)]
             self.policy = self._fetch_weights()
             collector = Collector(scenario, self.policy, seed=cfg.episode_seed)
             self.state = "running"
+            self._heartbeat()
+            last_beat = [time.monotonic()]
+
+            def beat_now_and_then() -> None:  # progress even within a long chunk, about once a second
+                self.sim_steps += 1
+                if time.monotonic() - last_beat[0] > cfg.heartbeat_s:
+                    last_beat[0] = time.monotonic()
+                    self._heartbeat()
             log.info("%s (%s) driving %s with weights v%d", cfg.actor_id, self.incarnation, scenario.label, self.policy.version)
             while not self.stop.is_set() and (cfg.max_chunks is None or self.chunks_sent < cfg.max_chunks):
                 self._newest_pushed()
                 episode = collector.episode - 1
-                segment = collector.collect(cfg.chunk_steps)
-                self.sim_steps += len(segment.batch.obs)
+                segment = collector.collect(cfg.chunk_steps, on_tick=beat_now_and_then)
                 self.episodes += len(segment.episodes)
                 chunk = TrajChunk(cfg.run, ChunkId(cfg.actor_id, self.incarnation, self.chunks_sent), episode,
                                   self.policy.version, self.policy.algo, scenario.label, LAYOUT_VERSION,
@@ -158,8 +167,7 @@ class Actor:
 def run_actor(cfg: ActorConfig) -> int:
     """The process entry point: SIGTERM and SIGINT finish the chunk being collected, then exit 0."""
     actor = Actor(cfg)
-    for sig in (signal.SIGTERM, signal.SIGINT):
-        signal.signal(sig, lambda *_: actor.stop.set())
+    stop_on_signals(actor.stop)
     start = time.monotonic()
     code = actor.run()
     log.info("%s stopped after %d chunks, %d steps, %.0f s", cfg.actor_id, actor.chunks_sent, actor.sim_steps,

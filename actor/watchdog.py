@@ -1,6 +1,7 @@
 """The watchdog: restarts actors that died or hung.
 
-Dead: the backend says the process or container exited (or its liveliness token vanished).
+Dead: the backend says the process or container exited (a vanished liveliness token is logged;
+the exit or the missing heartbeats then decide).
 Hung: alive but not progressing, which liveliness cannot see (Zenoh's own threads keep a stuck
 process's session and token up): no heartbeat for ``hang_timeout_s``, or heartbeats whose
 simulation step counter has not moved for that long while the actor says it is running. Restarts
@@ -54,6 +55,7 @@ class Slot:
     state: str = "starting"
     restart_times: list = field(default_factory=list)
     next_start_at: float | None = None     # a scheduled restart (back-off)
+    dead_incarnations: set = field(default_factory=set)  # late heartbeats of killed processes are ignored
     circuit_open: bool = False
     finished: bool = False                 # exited cleanly: not restarted
 
@@ -86,9 +88,12 @@ class Watchdog:
         except WireError as e:
             log.warning("ignoring heartbeat: %s", e)
             return
+        if not isinstance(hb["sim_steps"], int) or not isinstance(hb["incarnation"], str):
+            log.warning("ignoring a heartbeat with malformed fields from %r", hb.get("actor"))
+            return
         with self._lock:
             slot = self.slots.get(hb["actor"])
-            if slot is None:
+            if slot is None or hb["incarnation"] in slot.dead_incarnations:
                 return
             t = time.monotonic()
             if hb["incarnation"] != slot.incarnation:   # a new process of this slot
@@ -129,6 +134,9 @@ class Watchdog:
         self.backend.start(slot)
 
     def _check(self, slot: Slot, t: float) -> None:
+        if slot.finished and getattr(self.backend, "running_again", lambda s: False)(slot):
+            slot.finished = False        # a container started again after a clean stop
+            self._start(slot, t)
         if slot.finished or slot.circuit_open:
             return
         if slot.next_start_at is not None:
@@ -146,6 +154,8 @@ class Watchdog:
             return
         hung = code is None
         self._event("actor_hung" if hung else "actor_dead", slot.actor_id, why)
+        with self._lock:
+            slot.dead_incarnations.add(slot.incarnation)
         if hung:
             self.backend.kill(slot)
         slot.restart_times = [x for x in slot.restart_times if t - x < self.cfg.restart_window_s] + [t]
@@ -171,7 +181,9 @@ class Watchdog:
 
     @property
     def all_finished(self) -> bool:
-        return all(s.finished or s.circuit_open for s in self.slots.values())
+        """Every actor exited cleanly or gave up (local mode ends then; a Docker watchdog never does:
+        containers can be started again)."""
+        return getattr(self.backend, "finite", True) and all(s.finished or s.circuit_open for s in self.slots.values())
 
     # ---- the loop -----------------------------------------------------------------------------
     def run(self) -> int:
@@ -197,9 +209,11 @@ class Watchdog:
                                 self.slots[slot.actor_id] = slot
                             self._start(slot, t)
                             self._event("actor_discovered", slot.actor_id, "a new actor container")
-                for slot in self.slots.values():
-                    with self._lock:
+                for slot in list(self.slots.values()):
+                    try:  # backend calls (Docker API) happen outside the lock the heartbeat callback takes
                         self._check(slot, t)
+                    except Exception as e:
+                        self._event("backend_error", slot.actor_id, f"{type(e).__name__}: {str(e)[:160]}")
                 self.latest_status = encode(self.status())
                 self.stop.wait(self.cfg.poll_s)
             for x in subs + [status_q]:

@@ -75,7 +75,8 @@ class Collector:
         a = actions[0]
         return a, log_prob[0], None, (float(np.clip(a[0], -1, 1)), float(np.clip(a[1], -1, 1)))
 
-    def collect(self, steps: int) -> Segment:
+    def collect(self, steps: int, on_tick=None) -> Segment:
+        """``steps`` consecutive steps; ``on_tick()`` is called after every one (an actor's heartbeat)."""
         rec = {k: [] for k in ("obs", "act", "lp", "u", "done", "term", "reason", "final")}
         masks: list[list[np.ndarray]] = []
         starts, episodes = [0], []
@@ -92,6 +93,8 @@ class Collector:
             rec["final"].append(nxt)
             if mask is not None:
                 masks.append(mask)
+            if on_tick is not None:
+                on_tick()
             last = t == steps - 1
             rec["done"].append(end is not None or last)
             rec["term"].append(end is not None and end is not Termination.TIMEOUT)

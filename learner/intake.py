@@ -28,6 +28,7 @@ class IntakeConfig:
     algo: str
     run: str
     max_lag: int = 3                  # a chunk collected with weights older than version - max_lag is dropped
+    max_version_jump: int = 10_000    # chunks from at most this many versions ahead can make the learner jump
     max_message_bytes: int = MAX_MESSAGE_BYTES
 
 
@@ -90,7 +91,8 @@ class ChunkIntake:
     def _fresh(self, chunk: TrajChunk, version: int) -> bool:
         if chunk.policy_version > version:
             self._reject("unknown_version")   # weights this learner never published (updates lost in a crash)
-            self.future_max = max(self.future_max, chunk.policy_version)
+            if chunk.policy_version - version <= self.cfg.max_version_jump:  # farther is no lost update: ignore
+                self.future_max = max(self.future_max, chunk.policy_version)
             return False
         if version - chunk.policy_version > self.cfg.max_lag or chunk.policy_version < self.floor:
             self._reject("stale")
@@ -111,18 +113,20 @@ class ChunkIntake:
             if cut is None:
                 return None
             out, self._pending = self._pending[:cut], self._pending[cut:]
-            self.lags += [version - c.policy_version for c in out]
+            self.lags = (self.lags + [version - c.policy_version for c in out])[-1000:]
             return out
 
     def forget(self, actor: str) -> int:
         """Drop the pending chunks of a departed actor's unfinished episode (chunks of its finished
-        episodes stay usable); returns the steps dropped."""
+        episodes stay usable; a chunk that also holds the end of the previous episode goes with
+        it); returns the steps dropped."""
         with self._lock:
             counts = self.actors.get(actor)
             if counts is None:
                 return 0
+            # a chunk holds steps of the unfinished episode unless its last step ended an episode
             drop = {id(c) for c in self._pending if c.id.actor == actor and c.id.incarnation == counts.incarnation
-                    and c.episode + len(c.episodes) == counts.open_episode}
+                    and c.episode + len(c.episodes) == counts.open_episode and not c.batch.reasons[-1]}
             steps = sum(len(c.batch.obs) for c in self._pending if id(c) in drop)
             self._pending = [c for c in self._pending if id(c) not in drop]
             if drop:
@@ -130,7 +134,9 @@ class ChunkIntake:
             return steps
 
     def summary(self) -> dict:
-        lags = self.lags[-1000:]
-        return {"rejected": dict(self.rejected), "steps_received": self.steps_received,
-                "actors": {a: vars(c).copy() for a, c in self.actors.items()},
-                "lag": {"mean": float(sum(lags) / len(lags)) if lags else 0.0, "max": max(lags) if lags else 0}}
+        with self._lock:  # the reader thread adds actors and counts while the main loop reports
+            lags = self.lags[-1000:]
+            return {"rejected": dict(self.rejected), "steps_received": self.steps_received,
+                    "pending_steps": sum(len(c.batch.obs) for c in self._pending),
+                    "actors": {a: vars(c).copy() for a, c in self.actors.items()},
+                    "lag": {"mean": float(sum(lags) / len(lags)) if lags else 0.0, "max": max(lags) if lags else 0}}

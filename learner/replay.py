@@ -10,7 +10,8 @@ from pathlib import Path
 from common.batch import concat_batches
 from common.recording.mcap_file import RecordingError, read_all
 from common.stack.observation import LAYOUT, LAYOUT_VERSION
-from common.wire.messages import WireError, decode, decode_chunk, weights_message
+from common.wire.messages import WireError, decode, decode_chunk
+from learner.service import learner_weights
 from learner.trainer import Trainer, TrainConfig
 
 
@@ -42,7 +43,7 @@ def replay(recording: Path, cfg: TrainConfig, progress=None) -> ReplayResult:
                 c = decode_chunk(msg.data, LAYOUT.size, LAYOUT_VERSION)
             except WireError:
                 continue  # the live learner rejected it too
-            chunks[(c.id.actor, c.id.incarnation, c.id.seq)] = msg.data
+            chunks.setdefault((c.id.actor, c.id.incarnation, c.id.seq), msg.data)  # the first, as the learner kept
     updates.sort(key=lambda u: u["version"])
     if updates and updates[0]["version"] != 1:
         raise RecordingError(f"{recording}: the recording starts at update {updates[0]['version']}; replay needs a run "
@@ -57,10 +58,8 @@ def replay(recording: Path, cfg: TrainConfig, progress=None) -> ReplayResult:
                 break
             decoded = [decode_chunk(chunks[k], LAYOUT.size, LAYOUT_VERSION) for k in keys]
             trainer.learn(concat_batches([c.batch for c in decoded]), [e for c in decoded for e in c.episodes])
-            lr = trainer.learner
-            w = weights_message("replay", lr.updates, lr.cfg.algo, lr.policy, lr.norm, lr.cfg.net, lr.obs_size,
-                                lr.head_sizes, LAYOUT_VERSION)
-            if w["checksum"] == u["checksum"]:
+            checksum, _ = learner_weights(trainer.learner, "replay", u["version"])
+            if checksum == u["checksum"]:
                 matched += 1
             elif first_bad is None:
                 first_bad = u["version"]

@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import dataclasses
 import logging
-import signal
 import threading
 import time
 from dataclasses import dataclass, field
@@ -27,6 +26,7 @@ from common.stack.observation import LAYOUT, LAYOUT_VERSION
 from common.wire.keys import Keys
 from common.wire.messages import WireError, decode, encode, message, now, weights_message
 from common.wire.session import SessionConfig, open_session
+from common.wire.signals import exit_on_signals, stop_on_signals
 from learner.intake import ChunkIntake, IntakeConfig
 from learner.trainer import Trainer, TrainConfig
 
@@ -67,9 +67,8 @@ class LearnerService:
 
     # ---- messages -----------------------------------------------------------------------------
     def _weights(self) -> bytes:
-        lr = self.trainer.learner
-        return encode(weights_message(self.cfg.run, self.version, lr.cfg.algo, lr.policy, lr.norm, lr.cfg.net,
-                                      lr.obs_size, lr.head_sizes, LAYOUT_VERSION))
+        self.latest_checksum, payload = learner_weights(self.trainer.learner, self.cfg.run, self.version)
+        return payload
 
     def status(self) -> dict:
         t, steps = time.monotonic(), self.intake.steps_received
@@ -79,7 +78,7 @@ class LearnerService:
         last = self.trainer.history[-1] if self.trainer.history else {}
         return message("learner_status", self.cfg.run, state=self.state, version=self.version,
                        updates=self.trainer.iteration, env_steps=self.trainer.env_steps,
-                       pending_steps=self.intake.pending_steps, steps_per_s=self.steps_per_s,
+                       steps_per_s=self.steps_per_s,
                        target_steps=self.cfg.train.steps, time=now(),
                        last={k: v for k, v in last.items() if isinstance(v, (int, float))}, **self.intake.summary())
 
@@ -94,7 +93,11 @@ class LearnerService:
                 sample = sub.recv()
             except Exception:  # the subscriber was undeclared: we are shutting down
                 return
-            self.intake.offer(sample.payload.to_bytes(), self.version)
+            try:
+                self.intake.offer(sample.payload.to_bytes(), self.version)
+            except Exception:  # never let one message stop the intake: count it and go on
+                log.exception("chunk intake failed on a message")
+                self.intake.rejected["internal"] += 1
 
     def _on_alive(self, sample: zenoh.Sample) -> None:
         actor = self.keys.last_segment(sample.key_expr)
@@ -136,7 +139,7 @@ class LearnerService:
         sub = session.declare_subscriber(self.keys.heartbeat(), on_beat)
         time.sleep(self.cfg.resume_listen_s)
         sub.undeclare()
-        if seen and max(seen) >= self.version:
+        if seen and max(seen) > self.version:
             self._jump(max(seen))
 
     # ---- the loop -----------------------------------------------------------------------------
@@ -150,14 +153,14 @@ class LearnerService:
             weights_pub = s.declare_publisher(self.keys.weights, congestion_control=zenoh.CongestionControl.BLOCK)
             status_pub = s.declare_publisher(self.keys.status("learner"))
             updates_pub = s.declare_publisher(self.keys.updates, congestion_control=zenoh.CongestionControl.BLOCK)
+            traj_sub = s.declare_subscriber(self.keys.traj(), zenoh.handlers.FifoChannel(cfg.queue))
+            if self.resumed:  # before anything is published or served
+                self._skip_lost_versions(s)
             self.latest_weights, self.latest_status = self._weights(), encode(self.status())
             queryables = [s.declare_queryable(self.keys.weights, lambda q: q.reply(q.key_expr, self.latest_weights)),
                           s.declare_queryable(self.keys.status("learner"), lambda q: q.reply(q.key_expr, self.latest_status))]
-            traj_sub = s.declare_subscriber(self.keys.traj(), zenoh.handlers.FifoChannel(cfg.queue))
             others = [s.liveliness().declare_subscriber(self.keys.alive(), self._on_alive),
                       s.declare_subscriber(self.keys.control("learner"), self._on_command)]
-            if self.resumed:
-                self._skip_lost_versions(s)
             reader = threading.Thread(target=self._read_chunks, args=(traj_sub,), name="chunk-intake", daemon=True)
             reader.start()
             self._event("learner_resumed" if self.resumed else "learner_started",
@@ -165,6 +168,9 @@ class LearnerService:
             weights_pub.put(self.latest_weights)
             last_status = 0.0
             while tr.iteration < tr.iterations and not self.stop.is_set():
+                if self._checkpoint_now.is_set():
+                    self._checkpoint_now.clear()
+                    tr.checkpoint()
                 if self.intake.future_max >= self.version:  # actors hold weights of updates lost in a crash
                     self._jump(self.intake.future_max)
                     weights_pub.put(self.latest_weights)
@@ -174,9 +180,6 @@ class LearnerService:
                         self.latest_status = encode(self.status())
                         status_pub.put(self.latest_status)
                         last_status = time.monotonic()
-                    if self._checkpoint_now.is_set():
-                        self._checkpoint_now.clear()
-                        tr.checkpoint()
                     time.sleep(0.005)
                     continue
                 self.state = "training"
@@ -188,9 +191,8 @@ class LearnerService:
                 tr.record(row, writer, progress)       # checkpoints (every update by default) before we publish
                 self.latest_weights = self._weights()
                 weights_pub.put(self.latest_weights)
-                checksum = decode(self.latest_weights, "weights")["checksum"]
                 updates_pub.put(encode(message("update", cfg.run, version=self.version, steps=len(batch.obs),
-                                               chunks=[c.id.as_list() for c in chunks], checksum=checksum,
+                                               chunks=[c.id.as_list() for c in chunks], checksum=self.latest_checksum,
                                                stats={k: v for k, v in row.items() if isinstance(v, (int, float))},
                                                time=now())))
                 self.latest_status = encode(self.status())
@@ -217,8 +219,15 @@ class LearnerService:
         return 0
 
 
+def learner_weights(learner, run: str, version: int) -> tuple[str, bytes]:
+    """The learner's policy as a weights message: (its checksum, the encoded bytes)."""
+    msg = weights_message(run, version, learner.cfg.algo, learner.policy, learner.norm, learner.cfg.net,
+                          learner.obs_size, learner.head_sizes, LAYOUT_VERSION)
+    return msg["checksum"], encode(msg)
+
+
 def run_learner(cfg: LearnerServiceConfig, progress=None) -> int:
-    service = LearnerService(cfg)
-    for sig in (signal.SIGTERM, signal.SIGINT):
-        signal.signal(sig, lambda *_: service.stop.set())
+    with exit_on_signals():  # building the service may collect demonstrations for minutes: SIGTERM exits
+        service = LearnerService(cfg)
+    stop_on_signals(service.stop)
     return service.run(progress)

@@ -141,7 +141,9 @@ def launch_single_host(launch: Launch) -> int:
                 if learner.poll() is not None:
                     code = learner.returncode
                     break
-                dead = [n for n in ("router", "watchdog", "recorder") if n in procs.procs and procs.procs[n].poll() is not None]
+                # the watchdog ends cleanly (0) once training is done and its actors stopped: that is no failure
+                dead = [n for n in ("router", "watchdog", "recorder") if n in procs.procs
+                        and procs.procs[n].poll() not in (None, 0)]
                 if dead:
                     click.echo(f"{', '.join(dead)} exited unexpectedly (see {out / 'logs'}); stopping", err=True)
                     break

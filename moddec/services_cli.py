@@ -9,6 +9,7 @@ import functools
 import logging
 import os
 import socket
+import secrets
 import time
 import zlib
 from pathlib import Path
@@ -118,7 +119,9 @@ def learner(run_id, session, max_lag, checkpoint_every, no_resume, **opts) -> No
               help="Default: the container's id inside Docker, else this host's name.")
 @click.option("--index", type=int, envvar="MODDEC_ACTOR_INDEX", default=None,
               help="Which scenario of the mix this actor drives; part of its episode seeds.")
-@click.option("--restart", type=int, default=0, show_default=True, help="Restart count (the watchdog sets it).")
+@click.option("--restart", type=int, default=None,
+              help="Restart count, part of the episode seeds (the local watchdog sets it; default: a random one, so "
+                   "that a container restarted by Docker never replays its episodes).")
 @click.option("--scenario", "-s", "scenarios", multiple=True, default=("single_lane_following",), show_default=True)
 @click.option("--seed", type=int, default=0, show_default=True)
 @click.option("--chunk-steps", type=int, default=128, show_default=True)
@@ -138,6 +141,9 @@ def actor(run_id, session, actor_id, index, restart, scenarios, seed, chunk_step
     actor_id = actor_id or process_name()
     if index is None:  # compose replicas are alike: a stable index from the container's name
         index = zlib.crc32(actor_id.encode()) % 1000
+    if restart is None:
+        restart = 1 + secrets.randbelow(10 ** 6)
+        logging.getLogger("moddec.actor").info("no --restart given: seeds from restart number %d", restart)
     try:
         cfg = ActorConfig(run=run_id, actor_id=actor_id, index=index, restart=restart, scenarios=tuple(scenarios),
                           seed=seed, chunk_steps=chunk_steps, max_chunks=max_chunks, health_file=health_file,
@@ -175,12 +181,15 @@ def watchdog(run_id, session, backend, actors, hang_timeout, start_grace, max_re
             be = DockerBackend(project=os.environ.get("MODDEC_COMPOSE_PROJECT"))
         except Exception as e:
             raise ModdecError(f"cannot reach the Docker engine (is /var/run/docker.sock mounted?): {e}") from None
+        from common.wire.signals import exit_on_signals
+
         slots = []
-        for _ in range(30):  # compose may start the actors a little after us
-            slots = be.discover()
-            if slots:
-                break
-            time.sleep(1)
+        with exit_on_signals():
+            for _ in range(30):  # compose may start the actors a little after us
+                slots = be.discover()
+                if slots:
+                    break
+                time.sleep(1)
         if not slots:
             raise ModdecError("no actor containers found (label com.docker.compose.service=actor)")
     raise SystemExit(run_watchdog(Watchdog(cfg, be, slots)))

@@ -109,12 +109,14 @@ def test_watchdog_restarts_a_frozen_actor_container(stack):
     m = stack["monitor"]
     victim = containers("actor")[0]
     hostname = victim["ID"][:12]   # the actor's id: its container's
+    wait_for(lambda: m.heartbeats.get(hostname, {}).get("state") == "running", 60, "the victim running")
+    before = m.heartbeats[hostname]["incarnation"]
     sh("docker", "pause", victim["ID"])
     t0 = time.monotonic()
     wait_for(lambda: m.event("actor_hung", hostname, after=t0), HANG_TIMEOUT + 30, "the watchdog to see the frozen actor")
     wait_for(lambda: m.event("actor_restarted", hostname, after=t0), 30, "the watchdog's restart")
-    wait_for(lambda: m.heartbeats.get(hostname, {}).get("state") == "running"
-             and m.heartbeats[hostname]["incarnation"] != "", 120, "the restarted actor running again")
+    wait_for(lambda: m.heartbeats[hostname]["state"] == "running" and m.heartbeats[hostname]["incarnation"] != before,
+             120, "the restarted actor running again, a new process")
     state = sh("docker", "inspect", victim["ID"], "--format", "{{.State.Status}}").stdout.strip()
     assert state == "running"
 
@@ -127,6 +129,7 @@ def test_stack_survives_a_learner_restart(stack):
     wait_for(lambda: m.event("learner_resumed", after=t0), 180, "the learner resuming from its checkpoint")
     wait_for(lambda: m.version() >= v + 3, 180, "updates after the restart")
     assert all(x >= v for t, x in m.versions if t > t0)
+    assert m.event("version_jump", after=t0) is None  # a clean stop loses no update: nothing to jump over
 
 
 def test_down_finishes_the_recordings(stack):

@@ -179,6 +179,18 @@ def _orphans(marker: str) -> list[str]:
     return out
 
 
+def test_single_host_mode_runs_to_completion(tmp_path):
+    dataset = tmp_path / "demos"
+    collect([get_scenario(LABEL)], dataset, CollectConfig(episodes=3, keep=2))
+    out = tmp_path / "run"
+    r = subprocess.run([sys.executable, "-m", "moddec", "train", "--actors", "2", "-s", LABEL, "--steps", "1024",
+                        "--batch", "256", "--chunk-steps", "64", "--dataset", str(dataset), "--out", str(out),
+                        "--port", str(free_port()), "--run", "complete"], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0 and "done:" in r.stdout, r.stdout + r.stderr
+    assert len((out / "metrics.csv").read_text().splitlines()) == 1 + 4 and (out / "learning_curve.png").exists()
+    assert _orphans(str(out)) == []
+
+
 def test_single_host_mode_stops_cleanly_on_ctrl_c_and_its_recording_replays(tmp_path):
     dataset = tmp_path / "demos"
     collect([get_scenario(LABEL)], dataset, CollectConfig(episodes=3, keep=2))

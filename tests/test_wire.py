@@ -187,3 +187,21 @@ def test_keys_refuse_names_that_would_break_key_expressions():
     assert Keys("run-1").traj("actor-0") == "moddec/run-1/traj/actor-0"
     with pytest.raises(ValueError, match="may contain only"):
         Keys("a/b")
+
+
+def test_crafted_shapes_and_fields_are_refused_not_raised(segments):
+    algo, segs = segments
+    good = msgpack.unpackb(encode_chunk(_chunk(algo, segs[0], 0)), raw=False)
+    wrap = dict(good, head_sizes=[1, 2 ** 62 - 1], masks={"dtype": "|u1", "shape": [4, 2 ** 62], "data": b""})
+    huge = dict(good, policy_version=2 ** 64 - 1)
+    odd = dict(good, episodes="nope", reasons=[[10 ** 9, "x"]])
+    for msg in (wrap, huge, odd):
+        with pytest.raises(WireError):
+            decode_chunk(msgpack.packb(msg, use_bin_type=True), LAYOUT.size, LAYOUT_VERSION)
+
+
+def test_weights_with_malformed_fields_are_refused_not_raised():
+    for change in ({"head_sizes": 5}, {"norm": {}}, {"net": {"hidden": "x"}}, {"tensors": []}, {"obs_size": -3}):
+        msg = dict(_weights(_learner()), **change)
+        with pytest.raises(WireError):
+            policy_from_weights(decode(encode(msg), "weights"), LAYOUT_VERSION)

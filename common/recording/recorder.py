@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import json
 import logging
+import math
 import queue
 import threading
 import time
@@ -34,6 +35,17 @@ STREAMS = [
     ("events", "/events", "json", "moddec.Event", "event.v1.schema.json", True),
     ("heartbeat", "/heartbeat", "json", "moddec.Heartbeat", "heartbeat.v1.schema.json", True),
 ]
+
+
+def _json_safe(x):
+    """NaN and infinities become null: JSON has no such numbers and Foxglove refuses them."""
+    if isinstance(x, float):
+        return x if math.isfinite(x) else None
+    if isinstance(x, dict):
+        return {k: _json_safe(v) for k, v in x.items()}
+    if isinstance(x, list):
+        return [_json_safe(v) for v in x]
+    return x
 
 
 def _key(keys: Keys, attr: str) -> str:
@@ -80,7 +92,7 @@ class Recorder:
             self._open()
         if as_json:
             try:
-                payload = json.dumps(msgpack.unpackb(payload, raw=False)).encode()
+                payload = json.dumps(_json_safe(msgpack.unpackb(payload, raw=False)), allow_nan=False).encode()
             except Exception:  # not ours to judge: garbage is recorded as such on the raw channels only
                 return
         self._writer.write(topic, t_ns, payload)
@@ -88,13 +100,8 @@ class Recorder:
         self.counts[topic] += 1
 
     def _drain(self) -> None:
-        while True:
-            try:
-                item = self.queue.get(timeout=0.2)
-            except queue.Empty:
-                if self.stop.is_set():
-                    return
-                continue
+        while True:  # until the end marker, which run() enqueues after the subscribers are gone
+            item = self.queue.get()
             if item is None:
                 return
             try:

@@ -8,6 +8,7 @@ wrong_version, invalid, non_finite, checksum). No pickle anywhere.
 from __future__ import annotations
 
 import hashlib
+import math
 import time
 from dataclasses import dataclass
 from functools import lru_cache
@@ -24,6 +25,7 @@ from common.proto import schema
 
 WIRE_VERSION = 1
 MAX_MESSAGE_BYTES = 16 * 1024 * 1024
+MAX_INT = 2 ** 53           # counters and versions above this are refused (no overflow anywhere downstream)
 TYPES = ("traj_chunk", "weights", "heartbeat", "learner_status", "watchdog_status", "command", "event", "update")
 ALLOWED_DTYPES = ("<f4", "<f8", "<i4", "<i8", "|u1")
 
@@ -57,7 +59,7 @@ def unpack_array(d, name: str, dtype: str, shape: tuple[int | None, ...]) -> np.
     for axis, (n, want) in enumerate(zip(got, shape)):
         if want is not None and n != want:
             raise WireError("invalid", f"field {name!r} has {n} entries on axis {axis}, expected {want}")
-    if not isinstance(d["data"], bytes) or len(d["data"]) != int(np.prod(got)) * np.dtype(dtype).itemsize:
+    if not isinstance(d["data"], bytes) or len(d["data"]) != math.prod(got) * np.dtype(dtype).itemsize:
         raise WireError("invalid", f"field {name!r}: {len(d['data']) if isinstance(d['data'], bytes) else 'no'} bytes "
                                    f"for shape {got} of {dtype}")
     a = np.frombuffer(d["data"], dtype=np.dtype(dtype)).reshape(got)
@@ -102,8 +104,8 @@ def decode(payload: bytes, kind: str, max_bytes: int = MAX_MESSAGE_BYTES) -> dic
 
 def _int(msg: dict, name: str, minimum: int = 0) -> int:
     x = msg[name]
-    if not isinstance(x, int) or isinstance(x, bool) or x < minimum:
-        raise WireError("invalid", f"field {name!r} must be an integer >= {minimum}, got {x!r}")
+    if not isinstance(x, int) or isinstance(x, bool) or not minimum <= x <= MAX_INT:
+        raise WireError("invalid", f"field {name!r} must be an integer in [{minimum}, 2**53], got {x!r}")
     return x
 
 
@@ -157,6 +159,16 @@ def encode_chunk(chunk: TrajChunk) -> bytes:
 
 
 def decode_chunk(payload: bytes, obs_size: int, layout_version: str, max_bytes: int = MAX_MESSAGE_BYTES) -> TrajChunk:
+    """A validated chunk; anything wrong with it, however unforeseen, is a WireError."""
+    try:
+        return _decode_chunk(payload, obs_size, layout_version, max_bytes)
+    except WireError:
+        raise
+    except Exception as e:  # a message crafted past the checks above must not kill a reader
+        raise WireError("invalid", f"chunk rejected ({type(e).__name__}: {str(e)[:80]})") from None
+
+
+def _decode_chunk(payload: bytes, obs_size: int, layout_version: str, max_bytes: int) -> TrajChunk:
     msg = decode(payload, "traj_chunk", max_bytes)
     if msg["layout_version"] != layout_version:
         raise WireError("wrong_version", f"chunk observation layout {msg['layout_version']!r}, the learner uses {layout_version!r}")
@@ -182,6 +194,8 @@ def decode_chunk(payload: bytes, obs_size: int, layout_version: str, max_bytes: 
             raise WireError("invalid", "a chunk step took a masked decision")
         lp_cols = len(sizes)
     else:
+        if msg["masks"] is not None or msg["head_sizes"] is not None:
+            raise WireError("invalid", "an e2e chunk carries no decision masks or head sizes")
         actions = unpack_array(msg["actions"], "actions", "<f4", (n, 2))
         masks, lp_cols = None, 2
     log_prob = unpack_array(msg["log_prob"], "log_prob", "<f4", (n, lp_cols))
@@ -242,7 +256,17 @@ def weights_message(run: str, version: int, algo: str, policy: torch.nn.Module, 
 
 
 def policy_from_weights(msg: dict, layout_version: str, seed: int = 0) -> ActingPolicy:
-    """An acting policy from a decoded weights message; refuses a checksum mismatch or another layout."""
+    """An acting policy from a decoded weights message; refuses a checksum mismatch or another
+    layout, and turns anything else wrong with it into a WireError."""
+    try:
+        return _policy_from_weights(msg, layout_version, seed)
+    except WireError:
+        raise
+    except Exception as e:
+        raise WireError("invalid", f"weights rejected ({type(e).__name__}: {str(e)[:80]})") from None
+
+
+def _policy_from_weights(msg: dict, layout_version: str, seed: int) -> ActingPolicy:
     if msg["layout_version"] != layout_version:
         raise WireError("wrong_version", f"weights for observation layout {msg['layout_version']!r}, this actor uses {layout_version!r}")
     obs_size, sizes = _int(msg, "obs_size", 1), tuple(msg["head_sizes"])

@@ -19,6 +19,7 @@ from common.models.networks import Discriminator, NetConfig, ValueNet
 from common.models.normalizer import RunningNorm
 from learner.gail import GAILConfig, control_windows, discriminator_rewards, discriminator_update
 from learner.ppo import PPOBatch, PPOConfig, compute_gae, ppo_update
+from learner.trpo import TRPOConfig, trpo_update
 
 
 ALGOS = ("lbm", "e2e", "bc")
@@ -30,6 +31,8 @@ class LearnerConfig:
     net: NetConfig = field(default_factory=NetConfig)
     ppo: PPOConfig = field(default_factory=PPOConfig)
     gail: GAILConfig = field(default_factory=GAILConfig)
+    optimizer: str = "ppo"         # ppo | trpo (the paper's): how the policy steps; GAE and rewards are shared
+    trpo: TRPOConfig = field(default_factory=TRPOConfig)
 
 
 class Learner:
@@ -38,6 +41,8 @@ class Learner:
     def __init__(self, obs_size: int, head_sizes: tuple[int, ...], cfg: LearnerConfig, seed: int = 0) -> None:
         if cfg.algo not in ALGOS:
             raise ValueError(f"unknown algorithm {cfg.algo!r}; valid: {', '.join(ALGOS)}")
+        if cfg.optimizer not in ("ppo", "trpo"):
+            raise ValueError(f"unknown policy optimizer {cfg.optimizer!r}; valid: ppo, trpo")
         self.cfg, self.obs_size, self.head_sizes = cfg, obs_size, tuple(head_sizes)
         with torch.random.fork_rng(devices=[]):  # seeded initial weights without touching the caller's RNG
             torch.manual_seed(seed)
@@ -99,7 +104,12 @@ class Learner:
         else:
             actions = self._t(batch.actions)
             evaluate = lambda idx: self.policy.evaluate(p_obs[idx], actions[idx])  # noqa: E731
-        stats.update(ppo_update(evaluate, self.value, self.pv_opt, self.pv_params, ppo_batch, self.cfg.ppo, self.generator))
+        if self.cfg.optimizer == "trpo":  # the value net's parameters are the only ones the loss reaches in pv_opt
+            stats.update(trpo_update(evaluate, list(self.policy.parameters()), self.value, self.pv_opt, ppo_batch,
+                                     self.cfg.ppo, self.cfg.trpo, self.generator))
+        else:
+            stats.update(ppo_update(evaluate, self.value, self.pv_opt, self.pv_params, ppo_batch, self.cfg.ppo,
+                                    self.generator))
         stats["reward_mean"] = float(rewards.mean())
         stats["reward_std"] = float(rewards.std())
         self.updates += 1

@@ -40,7 +40,10 @@ def config_from_dict(d: dict) -> LearnerConfig:
     from learner.ppo import PPOConfig
 
     net = NetConfig(**{**d["net"], "hidden": tuple(d["net"]["hidden"])})
-    return LearnerConfig(algo=d["algo"], net=net, ppo=PPOConfig(**d["ppo"]), gail=GAILConfig(**d["gail"]))
+    from learner.trpo import TRPOConfig
+
+    return LearnerConfig(algo=d["algo"], net=net, ppo=PPOConfig(**d["ppo"]), gail=GAILConfig(**d["gail"]),
+                         optimizer=d.get("optimizer", "ppo"), trpo=TRPOConfig(**d.get("trpo", {})))
 
 
 def save_checkpoint(path: Path, learner: Learner, extra: dict) -> Path:

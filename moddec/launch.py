@@ -42,7 +42,7 @@ def train_args(cfg: TrainConfig) -> list[str]:
     """The command-line form of a TrainConfig, for the learner process."""
     args = [a for s in cfg.scenarios for a in ("-s", s)]
     args += ["--algo", cfg.algo, "--steps", str(cfg.steps), "--batch", str(cfg.batch), "--seed", str(cfg.seed),
-             "--out", cfg.out, "--window", str(cfg.learner.gail.window)]
+             "--out", cfg.out, "--window", str(cfg.learner.gail.window), "--optimizer", cfg.learner.optimizer]
     args += ["--demos-dir", cfg.demos_dir, "--demo-keep", str(cfg.demo_keep), "--eval-every", str(cfg.eval_every),
              "--eval-episodes", str(cfg.eval_episodes)]
     return args + (["--dataset", cfg.dataset] if cfg.dataset else [])

@@ -27,6 +27,8 @@ TRAIN_OPTIONS = [
                  help="Run folder (default outputs/train/ALGO_SCENARIOS)."),
     click.option("--window", type=int, default=1, show_default=True,
                  help="Controls the discriminator sees (the last N); > 1 helps it tell goal distances apart."),
+    click.option("--optimizer", type=click.Choice(["ppo", "trpo"]), default="ppo", show_default=True,
+                 help="Policy step: PPO (clipped, default) or TRPO (the paper's; KL limit 0.01)."),
     click.option("--eval-every", type=int, default=0, show_default=True,
                  help="Updates between held-out evaluations (success, collisions, jerk in metrics.csv; 0: none)."),
     click.option("--eval-episodes", type=int, default=5, show_default=True, help="Episodes per sub-environment per evaluation."),
@@ -40,7 +42,7 @@ def train_options(f):
     return f
 
 
-def train_config(scenarios, algo, steps, batch, seed, dataset, demos_dir, demo_keep, out, window, eval_every,
+def train_config(scenarios, algo, steps, batch, seed, dataset, demos_dir, demo_keep, out, window, optimizer, eval_every,
                  eval_episodes, **rest):
     """One TrainConfig from the shared options; ValueError names what is wrong."""
     from learner.algo import LearnerConfig
@@ -52,7 +54,7 @@ def train_config(scenarios, algo, steps, batch, seed, dataset, demos_dir, demo_k
     out = out or Path("outputs/train") / f"{algo}_{'+'.join(s.replace('@', '_') for s in scenarios)}"
     return TrainConfig(scenarios=tuple(scenarios), algo=algo, steps=steps, batch=batch, seed=seed, dataset=dataset or None,
                        demos_dir=demos_dir, demo_keep=demo_keep, eval_every=eval_every, eval_episodes=eval_episodes,
-                       out=str(out), learner=LearnerConfig(gail=GAILConfig(window=window)), **rest)
+                       out=str(out), learner=LearnerConfig(gail=GAILConfig(window=window), optimizer=optimizer), **rest)
 
 
 @main.command()

@@ -12,6 +12,7 @@ from common.batch import Batch
 from learner.algo import Learner, LearnerConfig
 from learner.gail import GAILConfig, control_windows, discriminator_update
 from learner.ppo import PPOBatch, PPOConfig, compute_gae, ppo_update
+from learner.trpo import TRPOConfig, trpo_update
 
 HEADS = (3, 4)
 STEER = np.array([0.6, 0.0, -0.6])          # lateral class -> steer
@@ -68,6 +69,33 @@ def test_ppo_learns_a_multi_head_identity_task():
     greedy = policy.act(torch.as_tensor(test), deterministic=True).actions.numpy()
     accuracy = (greedy == planted(test)).mean(axis=0)
     assert accuracy[0] > 0.9 and accuracy[1] > 0.85, accuracy
+
+
+def test_trpo_learns_a_multi_head_identity_task_within_its_kl_limit():
+    torch.manual_seed(0)
+    rng = np.random.default_rng(0)
+    policy, value = DecisionPolicy(6, HEADS), ValueNet(6)
+    value_opt = torch.optim.Adam(value.parameters(), lr=3e-3)
+    gen = torch.Generator().manual_seed(0)
+    ppo, cfg = PPOConfig(entropy_coef=0.001, epochs=2), TRPOConfig(max_kl=0.05)
+    kls, accepted = [], []
+    for _ in range(40):
+        obs = rng.standard_normal((512, 6)).astype(np.float32)
+        o = torch.as_tensor(obs)
+        out = policy.act(o, generator=gen)
+        reward = (out.actions.numpy() == planted(obs)).mean(axis=1)
+        adv, ret = compute_gae(reward, value(o).detach().numpy(), np.zeros(512), np.ones(512, bool), 0.99, 0.95)
+        batch = PPOBatch(out.log_prob, torch.as_tensor(adv), torch.as_tensor(ret), o)
+        acts = out.actions
+        stats = trpo_update(lambda idx: policy.evaluate(o[idx], acts[idx]), list(policy.parameters()), value,
+                            value_opt, batch, ppo, cfg, gen)
+        kls.append(stats["kl"])
+        accepted.append(stats["trpo_accepted"])
+    test = rng.standard_normal((2000, 6)).astype(np.float32)
+    greedy = policy.act(torch.as_tensor(test), deterministic=True).actions.numpy()
+    accuracy = (greedy == planted(test)).mean(axis=0)
+    assert accuracy[0] > 0.85 and accuracy[1] > 0.8, accuracy
+    assert max(kls) <= cfg.max_kl and np.mean(accepted) > 0.8   # every accepted step stayed inside the trust region
 
 
 def test_masked_decisions_are_never_sampled_and_carry_no_probability():

@@ -22,6 +22,7 @@ class Batch:
     reasons: list[str]         # (T,) termination reason at terminated steps, "" elsewhere
     final_obs: np.ndarray      # (T, obs) the observation after the step, used where done & ~terminated
     masks: list[np.ndarray] | None = None  # per head (T, size) bool, LBM only
+    decided: np.ndarray | None = None      # (T,) bool, LBM with a hold period: a decision was sampled here
 
     def __post_init__(self) -> None:
         t = len(self.obs)
@@ -46,4 +47,5 @@ def concat_batches(batches: list[Batch]) -> Batch:
                  np.concatenate([b.log_prob for b in batches]), np.concatenate([b.controls for b in batches]),
                  np.concatenate(starts), np.concatenate([b.dones for b in batches]),
                  np.concatenate([b.terminated for b in batches]), [r for b in batches for r in b.reasons],
-                 np.concatenate([b.final_obs for b in batches]), masks)
+                 np.concatenate([b.final_obs for b in batches]), masks,
+                 np.concatenate([b.decided for b in batches]) if batches[0].decided is not None else None)

@@ -51,11 +51,12 @@ class Segment:
 
 
 class Collector:
-    def __init__(self, scenario: ScenarioConfig, learner: Policy, seed: int, stride: int = 1_000_003) -> None:
+    def __init__(self, scenario: ScenarioConfig, learner: Policy, seed: int, stride: int = 1_000_003, hold: int = 1) -> None:
         self.scene = Scene(scenario, visuals=False)
         self.learner = learner
         self.observer = LocalMapObserver()
-        self.stack = StackDriver(PolicyAgent(learner), observer=self.observer) if learner.algo == "lbm" else None
+        self.hold = hold
+        self.stack = StackDriver(PolicyAgent(learner), observer=self.observer, hold=hold) if learner.algo == "lbm" else None
         self.seed, self.stride = seed, stride
         self.episode = 0
         self._start_episode()
@@ -70,6 +71,7 @@ class Collector:
     def _act(self, obs: np.ndarray):
         if self.stack is not None:
             r = self.stack.tick(self.scene, obs)
+            self._decided = r.decided
             return np.array(r.decision.as_tuple()), np.array(r.output.log_prob), [m.copy() for m in r.masks.heads()], r.control
         actions, log_prob = self.learner.act(obs)
         a = actions[0]
@@ -79,6 +81,7 @@ class Collector:
         """``steps`` consecutive steps; ``on_tick()`` is called after every one (an actor's heartbeat)."""
         rec = {k: [] for k in ("obs", "act", "lp", "u", "done", "term", "reason", "final")}
         masks: list[list[np.ndarray]] = []
+        decided: list[bool] = []
         starts, episodes = [0], []
         for t in range(steps):
             obs = self.obs
@@ -93,6 +96,7 @@ class Collector:
             rec["final"].append(nxt)
             if mask is not None:
                 masks.append(mask)
+                decided.append(self._decided)
             if on_tick is not None:
                 on_tick()
             last = t == steps - 1
@@ -109,7 +113,8 @@ class Collector:
         heads = [np.array([m[k] for m in masks]) for k in range(len(masks[0]))] if masks else None
         batch = Batch(np.array(rec["obs"], np.float32), np.array(rec["act"]), np.array(rec["lp"], np.float32),
                       np.array(rec["u"], np.float32), np.array(starts), np.array(rec["done"]), np.array(rec["term"]),
-                      rec["reason"], np.array(rec["final"], np.float32), heads)
+                      rec["reason"], np.array(rec["final"], np.float32), heads,
+                      np.array(decided) if heads is not None and self.hold > 1 else None)
         return Segment(batch, episodes)
 
     def close(self) -> None:

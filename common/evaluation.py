@@ -64,7 +64,7 @@ def _expert(checkpoint: str | None = None, greedy: bool = False) -> EpisodeRunne
     return run
 
 
-def policy_runner(policy, greedy: bool = False) -> EpisodeRunner:
+def policy_runner(policy, greedy: bool = False, hold: int = 1) -> EpisodeRunner:
     """Episodes driven by a learned policy (anything with ``algo``, ``act`` and a ``generator``):
     LBM through the modular stack, E2E and BC on the controls directly. It samples its actions as
     in training, seeded by the episode seed so that episodes repeat, or takes the most likely
@@ -78,7 +78,7 @@ def policy_runner(policy, greedy: bool = False) -> EpisodeRunner:
 
         def run(scene: Scene, seed: int, on_tick=None, progress=None):
             policy.generator.manual_seed(seed)
-            r = generate_traj(scene, agent, seed, driver=driver, on_tick=on_tick, progress=progress)
+            r = generate_traj(scene, agent, seed, driver=driver, hold=hold, on_tick=on_tick, progress=progress)
             return r.metrics, r.path
         return run
     from common.sim.episode import drive_episode
@@ -103,10 +103,10 @@ def _learned(algo: str):
 
         if checkpoint is None:
             raise ValueError(f"agent {algo} needs --checkpoint")
-        learner, _ = load_checkpoint(checkpoint)
+        learner, extra = load_checkpoint(checkpoint)
         if learner.cfg.algo != algo:
             raise ValueError(f"{checkpoint} holds a {learner.cfg.algo} policy, not {algo}")
-        return policy_runner(learner, greedy)
+        return policy_runner(learner, greedy, hold=extra.get("hold", 1))  # decide as often as in training
     return factory
 
 

@@ -95,7 +95,8 @@ class Learner:
         inner = ~batch.dones
         next_values[:-1][inner[:-1]] = values[1:][inner[:-1]]
         adv, ret = compute_gae(rewards, values, next_values, batch.dones, self.cfg.ppo.gamma, self.cfg.ppo.gae_lambda)
-        ppo_batch = PPOBatch(self._t(batch.log_prob), self._t(adv), self._t(ret), p_obs)
+        weight = self._t(batch.decided) if batch.decided is not None else None
+        ppo_batch = PPOBatch(self._t(batch.log_prob), self._t(adv), self._t(ret), p_obs, weight)
         if self.cfg.algo == "lbm":
             actions = self._t(batch.actions, torch.long)
             masks = [self._t(m, torch.bool) for m in batch.masks] if batch.masks is not None else None

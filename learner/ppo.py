@@ -52,6 +52,7 @@ class PPOBatch:
     advantages: torch.Tensor     # (B,)
     returns: torch.Tensor        # (B,)
     obs: torch.Tensor            # (B, obs) normalised
+    policy_weight: torch.Tensor | None = None  # (B,) 1 where the action was sampled, 0 where a decision was held
 
 
 def ppo_update(evaluate: Callable[[torch.Tensor], HeadOutput], value: nn.Module, optimizer: torch.optim.Optimizer,
@@ -61,6 +62,10 @@ def ppo_update(evaluate: Callable[[torch.Tensor], HeadOutput], value: nn.Module,
     n = len(batch.advantages)
     adv = batch.advantages
     adv = (adv - adv.mean()) / (adv.std() + 1e-8)
+    weight = batch.policy_weight if batch.policy_weight is not None else torch.ones(n)
+
+    def wmean(x, w):  # the policy terms count only where an action was sampled
+        return (x * w).sum() / w.sum().clamp(min=1.0)
     stats = {"policy_loss": [], "value_loss": [], "kl": [], "clip_frac": []}
     entropy_sum = None
     steps = 0
@@ -73,9 +78,10 @@ def ppo_update(evaluate: Callable[[torch.Tensor], HeadOutput], value: nn.Module,
             log_ratio = (out.log_prob - batch.old_log_prob[idx]).sum(dim=-1)
             ratio = log_ratio.exp()
             surrogate = torch.min(ratio * adv[idx], torch.clamp(ratio, 1 - cfg.clip, 1 + cfg.clip) * adv[idx])
-            policy_loss = -surrogate.mean()
+            w = weight[idx]
+            policy_loss = -wmean(surrogate, w)
             value_loss = 0.5 * ((value(batch.obs[idx]) - batch.returns[idx]) ** 2).mean()
-            entropy = out.entropy.mean(dim=0)  # per head
+            entropy = (out.entropy * w[:, None]).sum(dim=0) / w.sum().clamp(min=1.0)  # per head
             loss = policy_loss + cfg.value_coef * value_loss - cfg.entropy_coef * entropy.sum()
             if not torch.isfinite(loss):
                 raise FloatingPointError(f"PPO loss is {loss.item()} (policy {policy_loss.item()}, value {value_loss.item()})")
@@ -84,12 +90,12 @@ def ppo_update(evaluate: Callable[[torch.Tensor], HeadOutput], value: nn.Module,
             nn.utils.clip_grad_norm_(params, cfg.max_grad_norm)
             optimizer.step()
             with torch.no_grad():
-                kl = ((ratio - 1) - log_ratio).mean().item()
+                kl = wmean((ratio - 1) - log_ratio, w).item()
             kls.append(kl)
             stats["policy_loss"].append(policy_loss.item())
             stats["value_loss"].append(value_loss.item())
             stats["kl"].append(kl)
-            stats["clip_frac"].append(((ratio - 1).abs() > cfg.clip).float().mean().item())
+            stats["clip_frac"].append(wmean(((ratio - 1).abs() > cfg.clip).float(), w).item())
             entropy_sum = entropy.detach() if entropy_sum is None else entropy_sum + entropy.detach()
             steps += 1
         if cfg.target_kl is not None and np.mean(kls) > cfg.target_kl:

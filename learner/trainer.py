@@ -41,6 +41,8 @@ class TrainConfig:
     steps: int = 50_000            # environment steps in total
     batch: int = 512               # steps per update (the paper's batch)
     envs: int = 2                  # environment copies in this process (0: experience comes from remote actors)
+    hold: int = 1                  # LBM: a new decision every `hold` ticks (re-planned every tick); held ticks train
+                                   # the value only, the policy learns from the ticks where it decided
     seed: int = 0
     dataset: str | None = None     # an existing dataset; None: the one in demos_dir, collected on first use
     demos_dir: str = "outputs/demos/expert"
@@ -113,7 +115,7 @@ class Trainer:
         self.collectors = []
         if cfg.algo != "bc":
             for i in range(cfg.envs):
-                c = Collector(scenarios[i % len(scenarios)], self.learner, seed=cfg.seed * 7919 + i)
+                c = Collector(scenarios[i % len(scenarios)], self.learner, seed=cfg.seed * 7919 + i, hold=cfg.hold)
                 if i < len(episode_counts):  # resume: continue with the next unused seeds
                     c.episode = episode_counts[i]
                     c._start_episode()
@@ -126,6 +128,7 @@ class Trainer:
     def checkpoint(self, name: str = "checkpoint.pt") -> Path:
         extra = {"iteration": self.iteration, "env_steps": self.env_steps, "dataset_hash": self.dataset.content_hash,
                  "scenarios": list(self.cfg.scenarios), "algo": self.cfg.algo, "history": self.history,
+                 "hold": self.cfg.hold,
                  "collector_episodes": [c.episode for c in self.collectors], "caller": self.checkpoint_extra}
         return save_checkpoint(self.out / name, self.learner, extra)
 
@@ -176,7 +179,7 @@ class Trainer:
         from common.sim.scene import Scene
 
         lr = self.learner
-        runner = policy_runner(ActingPolicy(lr.algo, lr.policy, lr.norm))
+        runner = policy_runner(ActingPolicy(lr.algo, lr.policy, lr.norm), hold=self.cfg.hold)
         metrics = []
         for variant in scenario_labels(self.cfg):
             scene = Scene(variant, visuals=False)

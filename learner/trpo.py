@@ -67,13 +67,15 @@ def trpo_update(evaluate: Callable[[torch.Tensor], HeadOutput], policy_params: l
     everything = torch.arange(n)
     adv = (batch.advantages - batch.advantages.mean()) / (batch.advantages.std() + 1e-8)
     old_lp = batch.old_log_prob.sum(dim=-1)
+    w = batch.policy_weight if batch.policy_weight is not None else torch.ones(n)
+    w = w / w.sum().clamp(min=1.0)  # the policy terms count only where an action was sampled
 
     def surrogate() -> tuple[torch.Tensor, torch.Tensor, HeadOutput]:
         out = evaluate(everything)
         log_ratio = out.log_prob.sum(dim=-1) - old_lp
         ratio = log_ratio.exp()
-        objective = (ratio * adv).mean() + ppo.entropy_coef * out.entropy.sum(dim=-1).mean()
-        kl = ((ratio - 1) - log_ratio).mean()
+        objective = (ratio * adv * w).sum() + ppo.entropy_coef * (out.entropy.sum(dim=-1) * w).sum()
+        kl = (((ratio - 1) - log_ratio) * w).sum()
         return objective, kl, out
 
     objective, _, out = surrogate()

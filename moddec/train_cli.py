@@ -60,6 +60,8 @@ def train_config(scenarios, algo, steps, batch, seed, dataset, demos_dir, demo_k
 @main.command()
 @train_options
 @click.option("--envs", type=int, default=2, show_default=True, help="Environment copies in this process.")
+@click.option("--hold", type=int, default=1, show_default=True,
+              help="LBM: a new decision every N ticks (re-planned every tick in between); single process only.")
 @click.option("--epochs", type=int, default=50, show_default=True, help="bc: passes over the demonstrations.")
 @click.option("--resume", type=click.Path(dir_okay=False, path_type=Path), default=None, help="Checkpoint to continue from.")
 @click.option("--checkpoint-every", type=int, default=10, show_default=True, help="Iterations between checkpoints.")
@@ -68,7 +70,7 @@ def train_config(scenarios, algo, steps, batch, seed, dataset, demos_dir, demo_k
 @click.option("--run", "run_id", default="default", show_default=True, help="Run id (distributed: part of every key).")
 @click.option("--port", type=int, default=7447, show_default=True, help="Distributed: the router's port on 127.0.0.1.")
 @click.option("--chunk-steps", type=int, default=128, show_default=True, help="Distributed: steps per published chunk.")
-def train(envs, epochs, resume, checkpoint_every, actors, run_id, port, chunk_steps, **opts) -> None:
+def train(envs, hold, epochs, resume, checkpoint_every, actors, run_id, port, chunk_steps, **opts) -> None:
     """Train a policy from demonstrations; checkpoints, metrics.csv, TensorBoard and a learning curve.
 
     With --actors N the same training runs as a distributed system on this host (the learner
@@ -82,7 +84,9 @@ def train(envs, epochs, resume, checkpoint_every, actors, run_id, port, chunk_st
 
     torch.set_num_threads(1)  # small networks: the simulation, not torch, is the cost
     try:
-        cfg = train_config(envs=envs, bc_epochs=epochs, checkpoint_every=checkpoint_every, **opts)
+        cfg = train_config(envs=envs, hold=hold, bc_epochs=epochs, checkpoint_every=checkpoint_every, **opts)
+        if actors and hold != 1:
+            raise ValueError("--hold is for the single-process trainer for now (chunks carry no decision ticks yet)")
         if actors:
             from moddec.launch import Launch, launch_single_host
 

@@ -176,3 +176,16 @@ def test_held_out_evaluation_is_logged_and_leaves_training_untouched(dataset, tm
         assert a["reward_mean"] == b["reward_mean"] and a["disc_loss"] == b["disc_loss"]
     header = (tmp_path / "eval1" / "lbm" / "metrics.csv").read_text().splitlines()[0]
     assert "eval_success_rate" in header
+
+
+def test_a_hold_period_trains_the_policy_on_decision_ticks_only(dataset, tmp_path):
+    t = _trainer(dataset, tmp_path, hold=5)
+    try:
+        seg = t.collectors[0].collect(50)
+        decided = seg.batch.decided
+        assert decided is not None and decided[0] and 10 <= decided.sum() <= 15  # every 5th tick (+ forced by masks)
+        assert np.isfinite(t.step()["policy_loss"])
+        _, extra = load_checkpoint(t.checkpoint())
+        assert extra["hold"] == 5  # evaluation decides as often as training did
+    finally:
+        t.close()

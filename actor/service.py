@@ -25,8 +25,8 @@ from common.models.acting import ActingPolicy
 from common.scenarios import expand_scenarios
 from common.stack.observation import LAYOUT_VERSION
 from common.wire.keys import Keys, check_name
-from common.wire.messages import (ChunkId, TrajChunk, WireError, decode, encode, encode_chunk, message, now,
-                                  policy_from_weights)
+from common.wire.messages import (ChunkId, TrajChunk, WireError, command_callback, decode, encode, encode_chunk,
+                                  message, now, policy_from_weights)
 from common.wire.session import SessionConfig, open_session
 from common.wire.signals import stop_on_signals
 
@@ -105,16 +105,6 @@ class Actor:
         if newest is not None:
             self.policy.adopt(newest)
 
-    def _on_command(self, sample: zenoh.Sample) -> None:
-        try:
-            cmd = decode(sample.payload.to_bytes(), "command")
-        except WireError as e:
-            log.warning("ignoring command: %s", e)
-            return
-        if cmd["command"] == "stop":
-            log.info("stop command received")
-            self.stop.set()
-
     # ---- the loop -----------------------------------------------------------------------------
     def run(self) -> int:
         cfg = self.cfg
@@ -128,7 +118,8 @@ class Actor:
                                                       congestion_control=zenoh.CongestionControl.BLOCK)
             # only the newest push matters: a ring of one never blocks Zenoh's thread
             self.weights_sub = self.session.declare_subscriber(self.keys.weights, zenoh.handlers.RingChannel(1))
-            subs = [self.session.declare_subscriber(self.keys.control(t), self._on_command)
+            on_command = command_callback({"stop": self.stop.set}, log)
+            subs = [self.session.declare_subscriber(self.keys.control(t), on_command)
                     for t in ("actors", cfg.actor_id)]
             self.policy = self._fetch_weights()
             collector = Collector(scenario, self.policy, seed=cfg.episode_seed)

@@ -24,7 +24,7 @@ import zenoh
 from common.batch import concat_batches
 from common.stack.observation import LAYOUT, LAYOUT_VERSION
 from common.wire.keys import Keys
-from common.wire.messages import WireError, decode, encode, message, now, weights_message
+from common.wire.messages import WireError, command_callback, decode, encode, message, now, weights_message
 from common.wire.session import SessionConfig, open_session
 from common.wire.signals import exit_on_signals, stop_on_signals
 from learner.intake import ChunkIntake, IntakeConfig
@@ -106,17 +106,6 @@ class LearnerService:
             if dropped:
                 self._event("partial_discarded", f"{dropped} pending steps of a dead actor", actor)
 
-    def _on_command(self, sample: zenoh.Sample) -> None:
-        try:
-            cmd = decode(sample.payload.to_bytes(), "command")
-        except WireError as e:
-            log.warning("ignoring command: %s", e)
-            return
-        if cmd["command"] == "stop":
-            self.stop.set()
-        elif cmd["command"] == "checkpoint":
-            self._checkpoint_now.set()
-
     def _jump(self, lost: int) -> None:
         """Version past ``lost`` (a version published before a crash, not in the checkpoint); data
         collected with anything older is stale."""
@@ -160,7 +149,8 @@ class LearnerService:
             queryables = [s.declare_queryable(self.keys.weights, lambda q: q.reply(q.key_expr, self.latest_weights)),
                           s.declare_queryable(self.keys.status("learner"), lambda q: q.reply(q.key_expr, self.latest_status))]
             others = [s.liveliness().declare_subscriber(self.keys.alive(), self._on_alive),
-                      s.declare_subscriber(self.keys.control("learner"), self._on_command)]
+                      s.declare_subscriber(self.keys.control("learner"), command_callback(
+                          {"stop": self.stop.set, "checkpoint": self._checkpoint_now.set}, log))]
             reader = threading.Thread(target=self._read_chunks, args=(traj_sub,), name="chunk-intake", daemon=True)
             reader.start()
             self._event("learner_resumed" if self.resumed else "learner_started",

@@ -48,15 +48,15 @@ def test_gae_bootstraps_truncation_but_not_termination():
     assert np.allclose(adv, ret - v)
 
 
-def test_ppo_learns_a_multi_head_identity_task():
-    torch.manual_seed(0)
-    rng = np.random.default_rng(0)
+def _identity_task(update, iterations: int = 40, seed: int = 0):
+    """Train a two-head policy to name which planted class each observation belongs to, with
+    ``update(policy, value, evaluate, batch, generator)`` as the policy step; greedy held-out accuracy per head."""
+    torch.manual_seed(seed)
+    rng = np.random.default_rng(seed)
     policy, value = DecisionPolicy(6, HEADS), ValueNet(6)
-    params = list(policy.parameters()) + list(value.parameters())
-    opt = torch.optim.Adam(params, lr=3e-3)
-    gen = torch.Generator().manual_seed(0)
-    cfg = PPOConfig(entropy_coef=0.001, minibatch=128, epochs=4)
-    for _ in range(40):
+    gen = torch.Generator().manual_seed(seed)
+    results = []
+    for _ in range(iterations):
         obs = rng.standard_normal((512, 6)).astype(np.float32)
         o = torch.as_tensor(obs)
         out = policy.act(o, generator=gen)
@@ -64,38 +64,38 @@ def test_ppo_learns_a_multi_head_identity_task():
         adv, ret = compute_gae(reward, value(o).detach().numpy(), np.zeros(512), np.ones(512, bool), 0.99, 0.95)
         batch = PPOBatch(out.log_prob, torch.as_tensor(adv), torch.as_tensor(ret), o)
         acts = out.actions
-        ppo_update(lambda idx: policy.evaluate(o[idx], acts[idx]), value, opt, params, batch, cfg, gen)
+        results.append(update(policy, value, lambda idx: policy.evaluate(o[idx], acts[idx]), batch, gen))
     test = rng.standard_normal((2000, 6)).astype(np.float32)
     greedy = policy.act(torch.as_tensor(test), deterministic=True).actions.numpy()
-    accuracy = (greedy == planted(test)).mean(axis=0)
+    return (greedy == planted(test)).mean(axis=0), results
+
+
+def test_ppo_learns_a_multi_head_identity_task():
+    cfg = PPOConfig(entropy_coef=0.001, minibatch=128, epochs=4)
+    state = {}
+
+    def update(policy, value, evaluate, batch, gen):
+        if "opt" not in state:
+            state["params"] = list(policy.parameters()) + list(value.parameters())
+            state["opt"] = torch.optim.Adam(state["params"], lr=3e-3)
+        return ppo_update(evaluate, value, state["opt"], state["params"], batch, cfg, gen)
+
+    accuracy, _ = _identity_task(update)
     assert accuracy[0] > 0.9 and accuracy[1] > 0.85, accuracy
 
 
 def test_trpo_learns_a_multi_head_identity_task_within_its_kl_limit():
-    torch.manual_seed(0)
-    rng = np.random.default_rng(0)
-    policy, value = DecisionPolicy(6, HEADS), ValueNet(6)
-    value_opt = torch.optim.Adam(value.parameters(), lr=3e-3)
-    gen = torch.Generator().manual_seed(0)
     ppo, cfg = PPOConfig(entropy_coef=0.001, epochs=2), TRPOConfig(max_kl=0.05)
-    kls, accepted = [], []
-    for _ in range(40):
-        obs = rng.standard_normal((512, 6)).astype(np.float32)
-        o = torch.as_tensor(obs)
-        out = policy.act(o, generator=gen)
-        reward = (out.actions.numpy() == planted(obs)).mean(axis=1)
-        adv, ret = compute_gae(reward, value(o).detach().numpy(), np.zeros(512), np.ones(512, bool), 0.99, 0.95)
-        batch = PPOBatch(out.log_prob, torch.as_tensor(adv), torch.as_tensor(ret), o)
-        acts = out.actions
-        stats = trpo_update(lambda idx: policy.evaluate(o[idx], acts[idx]), list(policy.parameters()), value,
-                            value_opt, batch, ppo, cfg, gen)
-        kls.append(stats["kl"])
-        accepted.append(stats["trpo_accepted"])
-    test = rng.standard_normal((2000, 6)).astype(np.float32)
-    greedy = policy.act(torch.as_tensor(test), deterministic=True).actions.numpy()
-    accuracy = (greedy == planted(test)).mean(axis=0)
+    state = {}
+
+    def update(policy, value, evaluate, batch, gen):
+        state.setdefault("opt", torch.optim.Adam(value.parameters(), lr=3e-3))
+        return trpo_update(evaluate, list(policy.parameters()), value, state["opt"], batch, ppo, cfg, gen)
+
+    accuracy, stats = _identity_task(update)
     assert accuracy[0] > 0.85 and accuracy[1] > 0.8, accuracy
-    assert max(kls) <= cfg.max_kl and np.mean(accepted) > 0.8   # every accepted step stayed inside the trust region
+    assert max(s["kl"] for s in stats) <= cfg.max_kl                # every accepted step stayed inside the trust region
+    assert np.mean([s["trpo_accepted"] for s in stats]) > 0.8
 
 
 def test_masked_decisions_are_never_sampled_and_carry_no_probability():

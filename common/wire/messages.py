@@ -10,6 +10,7 @@ from __future__ import annotations
 import hashlib
 import math
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from functools import lru_cache
 
@@ -295,6 +296,24 @@ def _policy_from_weights(msg: dict, layout_version: str, seed: int) -> ActingPol
     norm.mean = unpack_array(norm_msg["mean"], "norm.mean", "<f8", (obs_size,)).copy()
     norm.m2 = unpack_array(norm_msg["m2"], "norm.m2", "<f8", (obs_size,)).copy()
     return ActingPolicy(msg["algo"], policy, norm, seed=seed, version=_int(msg, "version"))
+
+
+def command_callback(handlers: dict[str, Callable[[], object]], log) -> Callable:
+    """A Zenoh callback for a control key: runs ``handlers[command]()`` for a valid command; a bad
+    message or an unknown command is logged and ignored."""
+    def callback(sample) -> None:
+        try:
+            cmd = decode(sample.payload.to_bytes(), "command")
+        except WireError as e:
+            log.warning("ignoring command: %s", e)
+            return
+        handler = handlers.get(cmd["command"])
+        if handler is None:
+            log.warning("ignoring command %r", cmd["command"])
+            return
+        log.info("command %s received", cmd["command"])
+        handler()
+    return callback
 
 
 def now() -> float:

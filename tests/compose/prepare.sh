@@ -31,7 +31,10 @@ if ! docker info >/dev/null 2>&1; then
 fi
 
 if ! docker image inspect moddec-base:bookworm >/dev/null 2>&1; then
-  command -v debootstrap >/dev/null || DEBIAN_FRONTEND=noninteractive apt-get install -y -q debootstrap >/dev/null
+  if ! command -v debootstrap >/dev/null; then
+    apt-get update -q >/dev/null
+    DEBIAN_FRONTEND=noninteractive apt-get install -y -q debootstrap >/dev/null
+  fi
   dir=$(mktemp -d)
   debootstrap --variant=minbase --include=python3,python3-venv,ca-certificates bookworm "$dir" "$MIRROR" >/tmp/moddec-debootstrap.log 2>&1 \
     || { tail -20 /tmp/moddec-debootstrap.log; exit 1; }

@@ -44,10 +44,6 @@ class LocalProcessBackend:
         if out is not subprocess.DEVNULL:
             out.close()
 
-    def pid(self, slot: Slot) -> int | None:
-        p = self.procs.get(slot.actor_id)
-        return p.pid if p else None
-
     def exit_code(self, slot: Slot) -> int | None:
         p = self.procs.get(slot.actor_id)
         return None if p is None else p.poll()

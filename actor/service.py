@@ -74,6 +74,7 @@ class Actor:
             "heartbeat", self.cfg.run, actor=self.cfg.actor_id, incarnation=self.incarnation, pid=os.getpid(),
             state=self.state, sim_steps=self.sim_steps, chunks_sent=self.chunks_sent, last_seq=self.chunks_sent - 1,
             episodes=self.episodes, policy_version=self.policy.version if self.policy else -1, time=now())))
+        self._last_beat = time.monotonic()
         if self.cfg.health_file:
             Path(self.cfg.health_file).touch()
 
@@ -96,14 +97,17 @@ class Actor:
         raise SystemExit(0)
 
     def _newest_pushed(self) -> None:
-        """Adopt the newest pushed weights, if newer than ours (between chunks only)."""
-        newest = None
-        while (sample := self.weights_sub.try_recv()) is not None:
-            p = self._policy_from(sample.payload.to_bytes())
-            if p is not None and p.version > self.policy.version and (newest is None or p.version > newest.version):
-                newest = p
-        if newest is not None:
-            self.policy.adopt(newest)
+        """Adopt the newest pushed weights (the ring keeps only the last push), if newer than ours."""
+        sample = self.weights_sub.try_recv()
+        if sample is not None and (p := self._policy_from(sample.payload.to_bytes())) is not None \
+                and p.version > self.policy.version:
+            self.policy.adopt(p)
+
+    def _tick(self) -> None:
+        """After every simulation step: count it, and beat about once a second even within a long chunk."""
+        self.sim_steps += 1
+        if time.monotonic() - self._last_beat > self.cfg.heartbeat_s:
+            self._heartbeat()
 
     # ---- the loop -----------------------------------------------------------------------------
     def run(self) -> int:
@@ -125,18 +129,11 @@ class Actor:
             collector = Collector(scenario, self.policy, seed=cfg.episode_seed)
             self.state = "running"
             self._heartbeat()
-            last_beat = [time.monotonic()]
-
-            def beat_now_and_then() -> None:  # progress even within a long chunk, about once a second
-                self.sim_steps += 1
-                if time.monotonic() - last_beat[0] > cfg.heartbeat_s:
-                    last_beat[0] = time.monotonic()
-                    self._heartbeat()
             log.info("%s (%s) driving %s with weights v%d", cfg.actor_id, self.incarnation, scenario.label, self.policy.version)
             while not self.stop.is_set() and (cfg.max_chunks is None or self.chunks_sent < cfg.max_chunks):
                 self._newest_pushed()
                 episode = collector.episode - 1
-                segment = collector.collect(cfg.chunk_steps, on_tick=beat_now_and_then)
+                segment = collector.collect(cfg.chunk_steps, on_tick=self._tick)
                 self.episodes += len(segment.episodes)
                 chunk = TrajChunk(cfg.run, ChunkId(cfg.actor_id, self.incarnation, self.chunks_sent), episode,
                                   self.policy.version, self.policy.algo, scenario.label, LAYOUT_VERSION,

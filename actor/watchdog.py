@@ -116,9 +116,8 @@ class Watchdog:
         if getattr(self, "session", None) is not None:
             self.session.put(self.keys.events("watchdog"), encode(msg))
 
-    def problem(self, slot: Slot, t: float) -> str | None:
-        """Why this actor needs a restart now, or None."""
-        code = self.backend.exit_code(slot)
+    def problem(self, slot: Slot, t: float, code: int | None) -> str | None:
+        """Why this actor needs a restart now (``code``: its exit status, None while it runs), or None."""
         if code is not None:
             return f"exited with status {code}"
         if slot.last_beat_at is None or slot.last_beat_at < slot.started_at:
@@ -144,10 +143,10 @@ class Watchdog:
                 self._start(slot, t)
                 self._event("actor_restarted", slot.actor_id, f"restart {slot.restarts}")
             return
-        why = self.problem(slot, t)
+        code = self.backend.exit_code(slot)
+        why = self.problem(slot, t, code)
         if why is None:
             return
-        code = self.backend.exit_code(slot)
         if code == 0:  # a clean exit is deliberate (stop command, SIGTERM): not restarted
             slot.finished = True
             self._event("actor_finished", slot.actor_id, "exited cleanly")

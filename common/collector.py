@@ -71,11 +71,11 @@ class Collector:
     def _act(self, obs: np.ndarray):
         if self.stack is not None:
             r = self.stack.tick(self.scene, obs)
-            self._decided = r.decided
-            return np.array(r.decision.as_tuple()), np.array(r.output.log_prob), [m.copy() for m in r.masks.heads()], r.control
+            return (np.array(r.decision.as_tuple()), np.array(r.output.log_prob), [m.copy() for m in r.masks.heads()],
+                    r.control, r.decided)
         actions, log_prob = self.learner.act(obs)
         a = actions[0]
-        return a, log_prob[0], None, (float(np.clip(a[0], -1, 1)), float(np.clip(a[1], -1, 1)))
+        return a, log_prob[0], None, (float(np.clip(a[0], -1, 1)), float(np.clip(a[1], -1, 1))), True
 
     def collect(self, steps: int, on_tick=None) -> Segment:
         """``steps`` consecutive steps; ``on_tick()`` is called after every one (an actor's heartbeat)."""
@@ -85,7 +85,7 @@ class Collector:
         starts, episodes = [0], []
         for t in range(steps):
             obs = self.obs
-            action, log_prob, mask, u = self._act(obs)
+            action, log_prob, mask, u, sampled = self._act(obs)
             report = self.scene.step(u)
             nxt = self.observer.observe(self.scene)
             end = report.termination
@@ -96,7 +96,7 @@ class Collector:
             rec["final"].append(nxt)
             if mask is not None:
                 masks.append(mask)
-                decided.append(self._decided)
+                decided.append(sampled)
             if on_tick is not None:
                 on_tick()
             last = t == steps - 1

@@ -50,7 +50,10 @@ class ChunkIntake:
     @property
     def pending_steps(self) -> int:
         with self._lock:
-            return sum(len(c.batch.obs) for c in self._pending)
+            return self._pending_steps()
+
+    def _pending_steps(self) -> int:
+        return sum(len(c.batch.obs) for c in self._pending)
 
     def _reject(self, reason: str) -> None:
         self.rejected[reason] += 1
@@ -137,6 +140,6 @@ class ChunkIntake:
         with self._lock:  # the reader thread adds actors and counts while the main loop reports
             lags = self.lags[-1000:]
             return {"rejected": dict(self.rejected), "steps_received": self.steps_received,
-                    "pending_steps": sum(len(c.batch.obs) for c in self._pending),
+                    "pending_steps": self._pending_steps(),
                     "actors": {a: vars(c).copy() for a, c in self.actors.items()},
                     "lag": {"mean": float(sum(lags) / len(lags)) if lags else 0.0, "max": max(lags) if lags else 0}}

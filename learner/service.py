@@ -82,6 +82,12 @@ class LearnerService:
                        target_steps=self.cfg.train.steps, time=now(),
                        last={k: v for k, v in last.items() if isinstance(v, (int, float))}, **self.intake.summary())
 
+    def _publish_status(self, pub) -> float:
+        """Put the status (and keep it for the queryable); returns when, for the pacing of idle puts."""
+        self.latest_status = encode(self.status())
+        pub.put(self.latest_status)
+        return time.monotonic()
+
     def _event(self, event: str, detail: str = "", actor: str | None = None) -> None:
         log.info("%s %s %s", event, actor or "", detail)
         self.session.put(self.keys.events("learner"), encode(message("event", self.cfg.run, source="learner", event=event,
@@ -167,9 +173,7 @@ class LearnerService:
                 chunks = self.intake.take(cfg.train.batch, self.version)
                 if chunks is None:
                     if time.monotonic() - last_status > 0.5:
-                        self.latest_status = encode(self.status())
-                        status_pub.put(self.latest_status)
-                        last_status = time.monotonic()
+                        last_status = self._publish_status(status_pub)
                     time.sleep(0.005)
                     continue
                 self.state = "training"
@@ -185,13 +189,10 @@ class LearnerService:
                                                chunks=[c.id.as_list() for c in chunks], checksum=self.latest_checksum,
                                                stats={k: v for k, v in row.items() if isinstance(v, (int, float))},
                                                time=now())))
-                self.latest_status = encode(self.status())
-                status_pub.put(self.latest_status)
-                last_status = time.monotonic()
+                last_status = self._publish_status(status_pub)
             tr.checkpoint()
             self.state = "done" if tr.iteration >= tr.iterations else "stopping"
-            self.latest_status = encode(self.status())
-            status_pub.put(self.latest_status)
+            self._publish_status(status_pub)
             self._event("learner_" + self.state, f"version {self.version}, {tr.env_steps} steps")
             if self.state == "done" and cfg.stop_actors_when_done:
                 s.put(self.keys.control("actors"), encode(message("command", cfg.run, command="stop", target="actors",

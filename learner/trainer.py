@@ -65,12 +65,8 @@ class TrainConfig:
             get_scenario(name)  # unknown names fail here, listing the valid ones
 
 
-def scenario_labels(cfg: TrainConfig) -> list:
-    return expand_scenarios(cfg.scenarios)
-
-
 def load_expert(cfg: TrainConfig, progress=None) -> Dataset:
-    variants = scenario_labels(cfg)
+    variants = expand_scenarios(cfg.scenarios)
     if cfg.dataset:
         root = Path(cfg.dataset)
         if not root.exists():
@@ -91,7 +87,7 @@ class Trainer:
         self.out = Path(cfg.out)
         self.out.mkdir(parents=True, exist_ok=True)
         self.dataset = dataset or load_expert(cfg)
-        labels = [v.label for v in scenario_labels(cfg)]
+        labels = [v.label for v in expand_scenarios(cfg.scenarios)]
         expert = self.dataset.arrays(labels)
         self.expert_obs, self.expert_u, self.expert_starts = expert.obs, expert.control, expert.episode_start
         self.expert_windows = control_windows(self.expert_u, self.expert_starts, cfg.learner.gail.window)
@@ -111,7 +107,7 @@ class Trainer:
                                    seed=cfg.seed)
             self.learner.norm.update(self.expert_obs)
             episode_counts = []
-        scenarios = scenario_labels(cfg)
+        scenarios = expand_scenarios(cfg.scenarios)
         self.collectors = []
         if cfg.algo != "bc":
             for i in range(cfg.envs):
@@ -181,7 +177,7 @@ class Trainer:
         lr = self.learner
         runner = policy_runner(ActingPolicy(lr.algo, lr.policy, lr.norm), hold=self.cfg.hold)
         metrics = []
-        for variant in scenario_labels(self.cfg):
+        for variant in expand_scenarios(self.cfg.scenarios):
             scene = Scene(variant, visuals=False)
             try:
                 metrics += [runner(scene, self.cfg.eval_seed + i)[0].as_dict() for i in range(self.cfg.eval_episodes)]

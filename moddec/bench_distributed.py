@@ -37,7 +37,7 @@ def distributed(cfg: TrainConfig, actors: int, chunk_steps: int, port: int, logs
     from common.wire.keys import Keys
     from common.wire.messages import decode
     from common.wire.session import SessionConfig, open_session
-    from moddec.launch import Processes, _wait_for_port, train_args
+    from moddec.launch import Processes, wait_for_port, train_args
 
     endpoint = f"tcp/127.0.0.1:{port}"
     common = ["--run", "bench", "--router", endpoint]
@@ -45,7 +45,7 @@ def distributed(cfg: TrainConfig, actors: int, chunk_steps: int, port: int, logs
     history, status = [], {}
     try:
         router = procs.start("router", ["router", "--listen", endpoint])
-        _wait_for_port(port, router)
+        wait_for_port(port, router)
         session = open_session(SessionConfig(connect=(endpoint,)))
 
         def on_update(sample) -> None:
@@ -81,7 +81,7 @@ def broadcast_latency(port: int, logs: Path, repeats: int = 200) -> dict:
     from common.wire.messages import encode, weights_message
     from common.wire.session import SessionConfig, open_session
     from learner.algo import Learner, LearnerConfig
-    from moddec.launch import Processes, _wait_for_port
+    from moddec.launch import Processes, wait_for_port
 
     lr = Learner(LAYOUT.size, DecisionSpace().sizes, LearnerConfig())
     payload = encode(weights_message("bench", 0, "lbm", lr.policy, lr.norm, lr.cfg.net, lr.obs_size, lr.head_sizes,
@@ -89,7 +89,7 @@ def broadcast_latency(port: int, logs: Path, repeats: int = 200) -> dict:
     endpoint = f"tcp/127.0.0.1:{port}"
     procs = Processes(logs)
     try:
-        _wait_for_port(port, procs.start("router", ["router", "--listen", endpoint]))
+        wait_for_port(port, procs.start("router", ["router", "--listen", endpoint]))
         a, b = (open_session(SessionConfig(connect=(endpoint,))) for _ in range(2))
         got = threading.Event()
         arrived = []

@@ -48,7 +48,7 @@ def train_args(cfg: TrainConfig) -> list[str]:
     return args + (["--dataset", cfg.dataset] if cfg.dataset else [])
 
 
-def _wait_for_port(port: int, proc: subprocess.Popen, timeout: float = 20.0) -> None:
+def wait_for_port(port: int, proc: subprocess.Popen, timeout: float = 20.0) -> None:
     end = time.monotonic() + timeout
     while time.monotonic() < end:
         if proc.poll() is not None:
@@ -96,12 +96,13 @@ def launch_single_host(launch: Launch) -> int:
     from common.wire.messages import WireError, decode
     from common.wire.session import SessionConfig, open_session
 
-    from learner.trainer import scenario_labels, load_expert
+    from common.scenarios import expand_scenarios
+    from learner.trainer import load_expert
 
     cfg = launch.train
     out = Path(cfg.out)
     # demonstrations first, in this process with a progress bar (every service then finds them)
-    with tqdm(total=cfg.demo_keep * len(scenario_labels(cfg)), desc="demonstrations", unit="episode", disable=None) as bar:
+    with tqdm(total=cfg.demo_keep * len(expand_scenarios(cfg.scenarios)), desc="demonstrations", unit="episode", disable=None) as bar:
         cfg = dataclasses.replace(cfg, dataset=str(load_expert(cfg, progress=bar).root))
     procs = Processes(out / "logs")
     common = ["--run", launch.run, "--router", launch.endpoint]
@@ -112,7 +113,7 @@ def launch_single_host(launch: Launch) -> int:
     code = 1
     try:
         router = procs.start("router", ["router", "--listen", launch.endpoint])
-        _wait_for_port(launch.port, router)
+        wait_for_port(launch.port, router)
         learner = procs.start("learner", ["learner", *train_args(cfg), *common, "--max-lag", str(launch.max_lag)])
         if launch.record:
             procs.start("recorder", ["recorder", *common, "--out", str(out / "recordings")])

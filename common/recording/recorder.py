@@ -26,14 +26,14 @@ from common.wire.session import SessionConfig, open_session
 
 log = logging.getLogger("moddec.recorder")
 
-# (key attribute, topic, file encoding, schema name, schema file, as JSON for Foxglove)
+# (the key it comes from, topic, file encoding, schema name, schema file, as JSON for Foxglove)
 STREAMS = [
-    ("traj", "/traj/chunk", "msgpack", "moddec.TrajChunk", "traj_chunk.v1.schema.json", False),
-    ("weights", "/weights", "msgpack", "moddec.Weights", "weights.v1.schema.json", False),
-    ("updates", "/updates", "msgpack", "moddec.Update", "update.v1.schema.json", False),
-    ("status", "/learner/status", "json", "moddec.LearnerStatus", "learner_status.v1.schema.json", True),
-    ("events", "/events", "json", "moddec.Event", "event.v1.schema.json", True),
-    ("heartbeat", "/heartbeat", "json", "moddec.Heartbeat", "heartbeat.v1.schema.json", True),
+    (lambda k: k.traj(), "/traj/chunk", "msgpack", "moddec.TrajChunk", "traj_chunk.v1.schema.json", False),
+    (lambda k: k.weights, "/weights", "msgpack", "moddec.Weights", "weights.v1.schema.json", False),
+    (lambda k: k.updates, "/updates", "msgpack", "moddec.Update", "update.v1.schema.json", False),
+    (lambda k: k.status("learner"), "/learner/status", "json", "moddec.LearnerStatus", "learner_status.v1.schema.json", True),
+    (lambda k: k.events(), "/events", "json", "moddec.Event", "event.v1.schema.json", True),
+    (lambda k: k.heartbeat(), "/heartbeat", "json", "moddec.Heartbeat", "heartbeat.v1.schema.json", True),
 ]
 
 
@@ -46,11 +46,6 @@ def _json_safe(x):
     if isinstance(x, list):
         return [_json_safe(v) for v in x]
     return x
-
-
-def _key(keys: Keys, attr: str) -> str:
-    return {"traj": keys.traj(), "weights": keys.weights, "updates": keys.updates, "status": keys.status("learner"),
-            "events": keys.events(), "heartbeat": keys.heartbeat()}[attr]
 
 
 @dataclass(frozen=True)
@@ -120,10 +115,10 @@ class Recorder:
         session = open_session(self.cfg.session)
         try:
             subs = []
-            for attr, topic, _, _, _, as_json in STREAMS:
+            for key_of, topic, _, _, _, as_json in STREAMS:
                 def enqueue(sample, topic=topic, as_json=as_json):
                     self.queue.put((topic, as_json, time.time_ns(), sample.payload.to_bytes()))
-                subs.append(session.declare_subscriber(_key(self.keys, attr), enqueue))
+                subs.append(session.declare_subscriber(key_of(self.keys), enqueue))
             writer = threading.Thread(target=self._drain, name="mcap-writer")
             writer.start()
             log.info("recording run %s into %s", self.cfg.run, self.cfg.out)

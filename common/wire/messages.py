@@ -28,7 +28,6 @@ WIRE_VERSION = 1
 MAX_MESSAGE_BYTES = 16 * 1024 * 1024
 MAX_INT = 2 ** 53           # counters and versions above this are refused (no overflow anywhere downstream)
 TYPES = ("traj_chunk", "weights", "heartbeat", "learner_status", "watchdog_status", "command", "event", "update")
-ALLOWED_DTYPES = ("<f4", "<f8", "<i4", "<i8", "|u1")
 
 
 class WireError(ValueError):
@@ -52,7 +51,7 @@ def unpack_array(d, name: str, dtype: str, shape: tuple[int | None, ...]) -> np.
     """The array in ``d``, which must have this dtype and shape (None: any length on that axis)."""
     if not isinstance(d, dict) or set(d) != {"dtype", "shape", "data"}:
         raise WireError("invalid", f"field {name!r} is not an array map {{dtype, shape, data}}")
-    if d["dtype"] not in ALLOWED_DTYPES or d["dtype"] != dtype:
+    if d["dtype"] != dtype:
         raise WireError("invalid", f"field {name!r} has dtype {d['dtype']!r}, expected {dtype!r}")
     got = d["shape"]
     if not isinstance(got, list) or len(got) != len(shape) or not all(isinstance(n, int) and n >= 0 for n in got):

@@ -35,6 +35,15 @@ class LearnerConfig:
     trpo: TRPOConfig = field(default_factory=TRPOConfig)
 
 
+def absorbing_steps(batch: Batch, cfg: GAILConfig) -> np.ndarray:
+    """Steps after which nothing follows (value 0): terminations, except reaching the goal when
+    ``cfg.bootstrap_success`` (see learner/gail.py)."""
+    ends = np.asarray(batch.terminated, dtype=bool)
+    if cfg.bootstrap_success:
+        ends = ends & (np.asarray(batch.reasons) != "success")
+    return ends
+
+
 class Learner:
     """Policy, value, discriminator, shared normaliser and their optimisers."""
 
@@ -90,7 +99,7 @@ class Learner:
         with torch.no_grad():
             values = self.value(p_obs).numpy()
             next_v = self.value(self._t(self.norm(batch.final_obs))).numpy()
-        next_values = np.where(batch.terminated, 0.0, next_v)
+        next_values = np.where(absorbing_steps(batch, g), 0.0, next_v)
         # within a segment, the next state's value is the next row's value
         inner = ~batch.dones
         next_values[:-1][inner[:-1]] = values[1:][inner[:-1]]
@@ -137,6 +146,48 @@ class Learner:
             mse = ((self.policy.distribution(obs).mean - u) ** 2).mean().item()
         self.updates += 1
         return {"bc_nll": float(np.mean(losses)), "bc_mse": mse}
+
+    def pretrain_decisions(self, obs: np.ndarray, decisions: np.ndarray, masks: list[np.ndarray], epochs: int,
+                           minibatch: int = 256) -> dict:
+        """Warm start: maximum likelihood of decisions inferred from the demonstrations (each step
+        labelled with the decision whose control fits the driver's best), under the masks the label
+        was chosen from; returns the final loss and the greedy agreement with the labels per head."""
+        o, a, m = self._decision_labels(obs, decisions, masks)
+        opt = torch.optim.Adam(self.policy.parameters(), lr=self.cfg.ppo.lr)
+        losses = []
+        for _ in range(epochs):
+            perm = torch.randperm(len(o), generator=self.generator)
+            for start in range(0, len(o), minibatch):
+                losses.append(self._decision_nll_step(o, a, m, perm[start:start + minibatch], opt, 1.0))
+        with torch.no_grad():
+            greedy = self.policy.act(o, m, deterministic=True).actions
+        agree = (greedy == a).float().mean(dim=0).tolist()
+        return {"pretrain_nll": float(np.mean(losses[-max(1, len(losses) // max(epochs, 1)):])),
+                "pretrain_agreement": agree}
+
+    def anchor_decisions(self, obs: np.ndarray, decisions: np.ndarray, masks: list[np.ndarray], weight: float,
+                         steps: int = 4, minibatch: int = 256) -> float:
+        """A few weighted likelihood steps on the inferred decisions after a GAIL update, with the
+        policy's own optimiser: keeps the policy near the drivers' decisions while the
+        discriminator's reward is still uninformative (behaviour cloning as a regulariser)."""
+        o, a, m = self._decision_labels(obs, decisions, masks)
+        losses = [self._decision_nll_step(o, a, m, torch.randint(len(o), (minibatch,), generator=self.generator),
+                                          self.pv_opt, weight) for _ in range(steps)]
+        return float(np.mean(losses))
+
+    def _decision_labels(self, obs, decisions, masks):
+        if self.cfg.algo != "lbm":
+            raise ValueError("decision labels are for the lbm algorithm")
+        return (self._t(self.norm(obs)), self._t(decisions, torch.long), [self._t(x, torch.bool) for x in masks])
+
+    def _decision_nll_step(self, o, a, m, idx, optimizer, weight: float) -> float:
+        loss = -self.policy.evaluate(o[idx], a[idx], [x[idx] for x in m]).log_prob.sum(dim=-1).mean()
+        if not torch.isfinite(loss):
+            raise FloatingPointError(f"decision likelihood loss is {loss.item()}")
+        optimizer.zero_grad()
+        (weight * loss).backward()
+        optimizer.step()
+        return loss.item()
 
     # ---- acting -------------------------------------------------------------------------------
     @property

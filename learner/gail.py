@@ -6,7 +6,10 @@ the current discriminator whenever a batch is trained on, never stored with the 
 to [0, ``reward_clip``]. Both the discriminator and the reward use the same pair (s_t, u_t) —
 the released code trained on one pair and rewarded another. Terminal outcomes are explicit:
 ``terminal_penalty`` maps a termination reason (collision, off-road, ...) to a reward added at
-that episode's last step; success and time limits add nothing.
+that episode's last step; success and time limits add nothing. Reaching the goal bootstraps
+from the final state's value like a time limit (``bootstrap_success``): the reward is positive,
+so an episode that really ended there would pay the policy to stay short of the goal (measured:
+with it off, a warm-started LBM learned to dawdle until the time limit).
 """
 
 from __future__ import annotations
@@ -29,6 +32,7 @@ class GAILConfig:
     entropy_bonus: float = 1e-3      # Bernoulli entropy of D's outputs, keeps D from saturating
     reward_clip: float = 10.0
     window: int = 1                  # controls the discriminator sees (the last `window`)
+    bootstrap_success: bool = True   # the goal is not the end of the driving: V(final state), as at a time limit
     terminal_penalty: dict[str, float] = field(default_factory=lambda: {
         "collision": -5.0, "off_road": -5.0, "wrong_way": -5.0, "route_violation": -3.0,
         "legal_violation": -3.0, "stall": -1.0})

@@ -23,6 +23,7 @@ from common.batch import Batch, concat_batches
 from common.collector import Collector
 from common.demos.collect import CollectConfig, ensure_dataset
 from common.demos.dataset import Dataset
+from common.demos.inference import InferenceConfig
 from common.scenarios import expand_scenarios, get_scenario
 from common.stack.decision import DecisionSpace
 from common.stack.observation import LAYOUT
@@ -49,6 +50,11 @@ class TrainConfig:
     demo_keep: int = 100           # demonstrations per sub-environment when building the dataset
     demo_attempts: int = 1000
     bc_epochs: int = 50
+    warm_start: int = 20           # LBM: epochs of pre-training on decisions inferred from the demonstrations (0: none)
+    infer: InferenceConfig = field(default_factory=InferenceConfig)  # which demonstration steps get labelled, how
+    anchor: float = 1.0            # LBM with warm start: weight of the inferred decisions' likelihood after each
+                                   # update (behaviour cloning as a regulariser; 0: none) ...
+    anchor_halflife: int = 25      # ... halved every this many updates
     checkpoint_every: int = 10
     eval_every: int = 0            # updates between held-out evaluations (0: none); they cost simulation time
     eval_episodes: int = 5         # per sub-environment, seeds eval_seed, eval_seed + 1, ... (the same each time)
@@ -56,13 +62,36 @@ class TrainConfig:
     out: str = "outputs/train/run"
     learner: LearnerConfig = field(default_factory=LearnerConfig)
 
+    def summary(self) -> dict:
+        """What defines the run (config.json; ``moddec compare`` reuses a finished run whose summary matches)."""
+        return {"scenarios": list(self.scenarios), "algo": self.algo, "steps": self.steps, "batch": self.batch,
+                "envs": self.envs, "seed": self.seed, "hold": self.hold,
+                "warm_start": self.warm_start if self.algo == "lbm" else 0,
+                "dataset": self.dataset or self.demos_dir, "eval_every": self.eval_every,
+                "eval_episodes": self.eval_episodes, "window": self.learner.gail.window,
+                "grad_penalty": self.learner.gail.grad_penalty, "optimizer": self.learner.optimizer,
+                "anchor": self.anchor, "anchor_halflife": self.anchor_halflife}
+
     def __post_init__(self) -> None:
         if self.envs and self.batch % self.envs:
             raise ValueError(f"batch ({self.batch}) must be a multiple of envs ({self.envs})")
+        if self.warm_start < 0 or self.anchor < 0 or self.anchor_halflife < 1:
+            raise ValueError(f"warm_start ({self.warm_start}) and anchor ({self.anchor}) must be >= 0, "
+                             f"anchor_halflife ({self.anchor_halflife}) >= 1")
         if self.steps < self.batch:
             raise ValueError(f"steps ({self.steps}) must be at least one batch ({self.batch})")
         for name in self.scenarios:
             get_scenario(name)  # unknown names fail here, listing the valid ones
+
+
+def sample_efficiency(metrics_csv: Path, target: float, key: str = "eval_success_rate") -> int | None:
+    """Environment steps at the first held-out evaluation that reached ``target`` (None: never)."""
+    with open(metrics_csv) as fh:
+        for row in csv.DictReader(fh):
+            v = row.get(key)
+            if v not in (None, "") and math.isfinite(float(v)) and float(v) >= target - 1e-9:
+                return int(row["env_steps"])
+    return None
 
 
 def load_expert(cfg: TrainConfig, progress=None) -> Dataset:
@@ -81,6 +110,19 @@ def load_expert(cfg: TrainConfig, progress=None) -> Dataset:
                           CollectConfig(episodes=cfg.demo_attempts, keep=cfg.demo_keep, workers=2), progress=progress)
 
 
+def inferred_decisions(cfg: TrainConfig, dataset: Dataset):
+    """The warm start's labels for this run's sub-environments, inferred once (with a progress bar)
+    and then read from the dataset's cache."""
+    from tqdm import tqdm
+
+    from common.demos.inference import episode_count, infer_dataset
+
+    labels = [v.label for v in expand_scenarios(cfg.scenarios)]
+    with tqdm(total=episode_count(dataset, labels, cfg.infer), desc="inferring decisions", unit="episode",
+              disable=None) as bar:
+        return infer_dataset(dataset, labels, cfg.infer, progress=bar)
+
+
 class Trainer:
     def __init__(self, cfg: TrainConfig, resume: Path | None = None, dataset: Dataset | None = None) -> None:
         self.cfg = cfg
@@ -93,6 +135,7 @@ class Trainer:
         self.expert_windows = control_windows(self.expert_u, self.expert_starts, cfg.learner.gail.window)
         self.iteration, self.env_steps, self.history = 0, 0, []
         self.checkpoint_extra: dict = {}   # what a caller wants kept with every checkpoint (the service's version)
+        self.anchor_labels = None          # the inferred decisions of the warm start, for the anchor
         if resume is not None:
             self.learner, extra = load_checkpoint(resume)
             self.checkpoint_extra = extra.get("caller", {})
@@ -101,12 +144,16 @@ class Trainer:
                                  f"this run has {self.dataset.content_hash[:12]}")
             self.iteration, self.env_steps = extra["iteration"], extra["env_steps"]
             self.history = extra.get("history", [])
+            if cfg.anchor > 0 and cfg.warm_start and cfg.algo == "lbm":  # the anchor's labels, from the cache
+                self.anchor_labels = inferred_decisions(cfg, self.dataset)
             episode_counts = extra.get("collector_episodes", [])
         else:
             self.learner = Learner(LAYOUT.size, DecisionSpace().sizes, dataclasses.replace(cfg.learner, algo=cfg.algo),
                                    seed=cfg.seed)
             self.learner.norm.update(self.expert_obs)
             episode_counts = []
+            if cfg.warm_start and cfg.algo == "lbm":
+                self.warm_start()
         scenarios = expand_scenarios(cfg.scenarios)
         self.collectors = []
         if cfg.algo != "bc":
@@ -116,6 +163,18 @@ class Trainer:
                     c.episode = episode_counts[i]
                     c._start_episode()
                 self.collectors.append(c)
+
+    def warm_start(self) -> dict:
+        """Pre-train the decision policy on decisions inferred from the demonstrations (cached with
+        the dataset); what it reached is kept in warm_start.json."""
+        inferred = inferred_decisions(self.cfg, self.dataset)
+        self.anchor_labels = inferred
+        stats = self.learner.pretrain_decisions(inferred.obs, inferred.decision, inferred.masks, self.cfg.warm_start)
+        stats.update(labels=len(inferred), epochs=self.cfg.warm_start,
+                     label_distribution=[np.bincount(inferred.decision[:, k], minlength=n).tolist()
+                                         for k, n in enumerate(self.learner.head_sizes)])
+        (self.out / "warm_start.json").write_text(json.dumps(stats, indent=1))
+        return stats
 
     @property
     def iterations(self) -> int:
@@ -147,6 +206,10 @@ class Trainer:
             self.env_steps += len(batch.obs)
             t1 = time.perf_counter()
             stats = self.learner.update(batch, self.expert_obs, self.expert_u, self.expert_starts, self.expert_windows)
+            if self.anchor_labels is not None and self.cfg.anchor > 0:
+                w = self.cfg.anchor * 0.5 ** (self.iteration / self.cfg.anchor_halflife)
+                lab = self.anchor_labels
+                stats["anchor_nll"] = self.learner.anchor_decisions(lab.obs, lab.decision, lab.masks, w)
             stats["update_s"] = time.perf_counter() - t1
         for k, v in list(stats.items()):
             if isinstance(v, float) and not math.isfinite(v):
@@ -221,9 +284,7 @@ class Trainer:
     def finish(self) -> None:
         """The learning curve and the run's configuration, at the end of a run."""
         plot_learning_curve(self.history, self.out / "learning_curve.png", self.cfg)
-        (self.out / "config.json").write_text(json.dumps({"scenarios": self.cfg.scenarios, "algo": self.cfg.algo,
-                                                           "steps": self.cfg.steps, "batch": self.cfg.batch,
-                                                           "envs": self.cfg.envs, "seed": self.cfg.seed}, indent=1))
+        (self.out / "config.json").write_text(json.dumps(self.cfg.summary(), indent=1))
 
     def _log_csv(self, row: dict) -> None:
         path = self.out / "metrics.csv"
@@ -263,8 +324,9 @@ CURVE_KEYS = ("eval_success_rate", "eval_collision_rate", "reward_mean", "disc_a
               "success_rate", "collision_rate")
 
 
-def plot_runs(runs: dict[str, Path], out: Path, window: int = 9) -> Path:
-    """Several runs' metrics.csv on shared axes (running means over ``window`` updates)."""
+def plot_runs(runs: dict[str, Path], out: Path, window: int = 9, target: dict[str, float] | None = None) -> Path:
+    """Several runs' metrics.csv on shared axes (running means over ``window`` updates); ``target``
+    draws a reference level on the named panels (e.g. the expert's success rate)."""
     from common.sim.plots import plt, save_figure
 
     fig, axes = plt.subplots(1, len(CURVE_KEYS), figsize=(3.6 * len(CURVE_KEYS), 3.2), squeeze=False)
@@ -281,5 +343,52 @@ def plot_runs(runs: dict[str, Path], out: Path, window: int = 9) -> Path:
                 ax.plot(x[ok], y[ok], lw=1.0, label=label)
             ax.set_title(k, fontsize=9)
             ax.set_xlabel("environment steps", fontsize=8)
+    for ax, k in zip(axes[0], CURVE_KEYS):
+        if target and k in target:
+            ax.axhline(target[k], color="k", ls="--", lw=0.8, label="expert")
     axes[0][0].legend(fontsize=7)
     return save_figure(fig, out)
+
+
+def _train_run(cfg) -> int:
+    """One training run in a worker process (one core each)."""
+    import torch
+
+    torch.set_num_threads(1)
+    trainer = Trainer(cfg)
+    try:
+        trainer.train()
+    finally:
+        trainer.close()
+    return trainer.iteration
+
+
+def train_runs(cfgs, parallel: int = 2) -> None:
+    """Train several runs, ``parallel`` at a time in worker processes, with one progress bar over
+    all their updates (read from each run's metrics.csv)."""
+    import time
+    from concurrent.futures import ProcessPoolExecutor
+    from multiprocessing import get_context
+
+    from tqdm import tqdm
+
+    def done_updates() -> int:
+        n = 0
+        for c in cfgs:
+            path = Path(c.out) / "metrics.csv"
+            if path.exists():
+                n += max(0, sum(1 for _ in open(path)) - 1)
+        return n
+
+    for c in cfgs:  # a run trained again starts afresh
+        (Path(c.out) / "metrics.csv").unlink(missing_ok=True)
+    total = sum(c.steps // c.batch for c in cfgs)
+    with ProcessPoolExecutor(max_workers=max(1, parallel), mp_context=get_context("spawn")) as pool, \
+            tqdm(total=total, desc=f"training {len(cfgs)} runs", unit="update", disable=None) as bar:
+        futures = [pool.submit(_train_run, c) for c in cfgs]
+        while not all(f.done() for f in futures):
+            time.sleep(2.0)
+            bar.update(done_updates() - bar.n)
+        for f in futures:
+            f.result()  # a failed run raises here
+        bar.update(done_updates() - bar.n)

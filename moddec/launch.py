@@ -42,9 +42,11 @@ def train_args(cfg: TrainConfig) -> list[str]:
     """The command-line form of a TrainConfig, for the learner process."""
     args = [a for s in cfg.scenarios for a in ("-s", s)]
     args += ["--algo", cfg.algo, "--steps", str(cfg.steps), "--batch", str(cfg.batch), "--seed", str(cfg.seed),
-             "--out", cfg.out, "--window", str(cfg.learner.gail.window), "--optimizer", cfg.learner.optimizer]
+             "--out", cfg.out, "--window", str(cfg.learner.gail.window),
+             "--grad-penalty", str(cfg.learner.gail.grad_penalty), "--optimizer", cfg.learner.optimizer]
     args += ["--demos-dir", cfg.demos_dir, "--demo-keep", str(cfg.demo_keep), "--eval-every", str(cfg.eval_every),
-             "--eval-episodes", str(cfg.eval_episodes)]
+             "--eval-episodes", str(cfg.eval_episodes), "--warm-start", str(cfg.warm_start), "--anchor", str(cfg.anchor),
+             "--infer-episodes", str(cfg.infer.max_episodes)]
     return args + (["--dataset", cfg.dataset] if cfg.dataset else [])
 
 
@@ -97,13 +99,16 @@ def launch_single_host(launch: Launch) -> int:
     from common.wire.session import SessionConfig, open_session
 
     from common.scenarios import expand_scenarios
-    from learner.trainer import load_expert
+    from learner.trainer import inferred_decisions, load_expert
 
     cfg = launch.train
     out = Path(cfg.out)
     # demonstrations first, in this process with a progress bar (every service then finds them)
     with tqdm(total=cfg.demo_keep * len(expand_scenarios(cfg.scenarios)), desc="demonstrations", unit="episode", disable=None) as bar:
-        cfg = dataclasses.replace(cfg, dataset=str(load_expert(cfg, progress=bar).root))
+        dataset = load_expert(cfg, progress=bar)
+    cfg = dataclasses.replace(cfg, dataset=str(dataset.root))
+    if cfg.algo == "lbm" and cfg.warm_start:
+        inferred_decisions(cfg, dataset)  # here, with a progress bar; the learner then reads the cache
     procs = Processes(out / "logs")
     common = ["--run", launch.run, "--router", launch.endpoint]
     stop = threading.Event()

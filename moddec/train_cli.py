@@ -27,11 +27,22 @@ TRAIN_OPTIONS = [
                  help="Run folder (default outputs/train/ALGO_SCENARIOS)."),
     click.option("--window", type=int, default=1, show_default=True,
                  help="Controls the discriminator sees (the last N); > 1 helps it tell goal distances apart."),
+    click.option("--grad-penalty", type=float, default=None,
+                 help="Weight of the discriminator's zero-centred gradient penalty (default: GAILConfig's, 0.05; "
+                      "larger: a smoother, weaker D)."),
     click.option("--optimizer", type=click.Choice(["ppo", "trpo"]), default="ppo", show_default=True,
                  help="Policy step: PPO (clipped, default) or TRPO (the paper's; KL limit 0.01)."),
     click.option("--eval-every", type=int, default=0, show_default=True,
                  help="Updates between held-out evaluations (success, collisions, jerk in metrics.csv; 0: none)."),
     click.option("--eval-episodes", type=int, default=5, show_default=True, help="Episodes per sub-environment per evaluation."),
+    click.option("--warm-start", type=int, default=None,
+                 help="LBM: epochs of pre-training on decisions inferred from the demonstrations before GAIL "
+                      "(default: TrainConfig's, 20; 0: none)."),
+    click.option("--anchor", type=float, default=None,
+                 help="LBM with warm start: weight of the inferred decisions' likelihood after each update, "
+                      "halved every 25 updates (behaviour cloning as a regulariser; default: TrainConfig's, 1.0; 0: none)."),
+    click.option("--infer-episodes", type=int, default=30, show_default=True,
+                 help="Warm start: demonstrations per sub-environment to infer decisions from (0: all; cached)."),
 ]
 
 
@@ -42,19 +53,30 @@ def train_options(f):
     return f
 
 
-def train_config(scenarios, algo, steps, batch, seed, dataset, demos_dir, demo_keep, out, window, optimizer, eval_every,
-                 eval_episodes, **rest):
+def train_config(scenarios, algo, steps, batch, seed, dataset, demos_dir, demo_keep, out, window, grad_penalty, optimizer,
+                 eval_every, eval_episodes, warm_start, anchor, infer_episodes, **rest):
     """One TrainConfig from the shared options; ValueError names what is wrong."""
+    from common.demos.inference import InferenceConfig
     from learner.algo import LearnerConfig
     from learner.gail import GAILConfig
     from learner.trainer import TrainConfig
 
     if window < 1:
         raise ValueError(f"--window must be at least 1, got {window}")
+    if grad_penalty is not None and grad_penalty < 0:
+        raise ValueError(f"--grad-penalty must be >= 0, got {grad_penalty}")
+    if anchor is not None and anchor < 0:
+        raise ValueError(f"--anchor must be >= 0, got {anchor}")
+    if warm_start is not None and warm_start < 0:
+        raise ValueError(f"--warm-start must be >= 0 epochs, got {warm_start}")
     out = out or Path("outputs/train") / f"{algo}_{'+'.join(s.replace('@', '_') for s in scenarios)}"
+    gail = GAILConfig(window=window) if grad_penalty is None else GAILConfig(window=window, grad_penalty=grad_penalty)
     return TrainConfig(scenarios=tuple(scenarios), algo=algo, steps=steps, batch=batch, seed=seed, dataset=dataset or None,
                        demos_dir=demos_dir, demo_keep=demo_keep, eval_every=eval_every, eval_episodes=eval_episodes,
-                       out=str(out), learner=LearnerConfig(gail=GAILConfig(window=window), optimizer=optimizer), **rest)
+                       infer=InferenceConfig(max_episodes=infer_episodes),
+                       **({} if anchor is None else {"anchor": anchor}),
+                       **({} if warm_start is None else {"warm_start": warm_start}),
+                       out=str(out), learner=LearnerConfig(gail=gail, optimizer=optimizer), **rest)
 
 
 @main.command()
@@ -181,27 +203,36 @@ def bench_update(batch: int, repeats: int) -> None:
 def report(scenarios, lbm, e2e, bc, episodes, seed, workers, out, greedy) -> None:
     """The paper's comparison table (LBM, E2E, BC, rule-based, expert) as Markdown and PNG, with
     trajectory figures per scenario."""
-    from tqdm import tqdm
-
-    from common.evaluation import AGENTS
-    from common.report import comparison_markdown, plot_comparison, plot_trajectories, run_agents
-    from learner.checkpoint import CheckpointError
-    from moddec.cli import _scenario_list
-
-    from common.report import checkpoint_for
-
-    configs = [c for name in scenarios for c in _scenario_list(name, None)]
+    configs = _configs(scenarios)
     agents: dict[str, dict[str, str] | None] = {}
     for algo, given in (("lbm", lbm), ("e2e", e2e), ("bc", bc)):
         if given:
             agents[algo] = dict(g.split("=", 1) if "=" in g else ("*", g) for g in given)
+    write_report(configs, agents, episodes, seed, workers, out, greedy)
+
+
+def _configs(scenarios):
+    from moddec.cli import _scenario_list
+
+    return [c for name in scenarios for c in _scenario_list(name, None)]
+
+
+def write_report(configs, agents: dict, episodes: int, seed: int, workers: int, out: Path, greedy: bool = False) -> dict:
+    """Evaluate the given learned agents with the rule-based module and the expert on the same
+    seeds; comparison.md, comparison.png and trajectory figures in ``out``."""
+    from tqdm import tqdm
+
+    from common.evaluation import AGENTS
+    from common.report import checkpoint_for, comparison_markdown, plot_comparison, plot_trajectories, run_agents
+    from learner.checkpoint import CheckpointError
+
     for a, ckpts in agents.items():
         try:
             for cfg in configs:
                 AGENTS[a](checkpoint_for(ckpts, cfg))  # fail here, once, rather than in every worker
         except (CheckpointError, ValueError, KeyError) as e:
             raise ModdecError(str(e).strip('"')) from None
-    agents.update({"rule-based": None, "expert": None})
+    agents = {**agents, "rule-based": None, "expert": None}
     with tqdm(total=len(agents) * len(configs) * episodes, desc="report", unit="episode", disable=None) as bar:
         runs = run_agents(agents, configs, episodes, seed, workers, progress=bar, greedy=greedy)
     table = (f"Learned policies {'take their most likely action' if greedy else 'sample their actions (seeded per episode)'}; "
@@ -213,6 +244,7 @@ def report(scenarios, lbm, e2e, bc, episodes, seed, workers, out, greedy) -> Non
         plot_trajectories(runs, cfg, out / f"trajectories_{cfg.label.replace('@', '_')}.png", seed)
     click.echo(table)
     click.echo(f"wrote comparison.md, comparison.png and trajectory figures to {out}/")
+    return runs
 
 
 @main.command()
@@ -241,3 +273,81 @@ def recovery(checkpoint, dataset, labels) -> None:
         click.echo(f"{head:9s} agreement {100 * r['agreement']:5.1f} %  (always-the-most-frequent: {100 * r['majority_baseline']:5.1f} %)"
                    f"  balanced {100 * r['balanced_agreement']:5.1f} %  recall per class [{recall}] %")
     (Path(checkpoint).parent / "recovery.json").write_text(json.dumps(result, indent=1))
+
+
+@main.command()
+@click.option("--scenario", "-s", "scenarios", multiple=True, default=("single_lane_following", "crossroad_merge"),
+              show_default=True, help="Scenario name (repeatable); each is trained on all its speed sub-environments.")
+@click.option("--steps", type=int, default=50_000, show_default=True, help="Environment steps per training run.")
+@click.option("--warm-start", type=int, default=20, show_default=True,
+              help="LBM's decision-inference warm start, in epochs (0: GAIL from scratch).")
+@click.option("--seed", type=int, default=0, show_default=True, help="Training seed.")
+@click.option("--episodes", "-n", type=int, default=50, show_default=True, help="Evaluation episodes per sub-environment.")
+@click.option("--eval-seed", type=int, default=1000, show_default=True, help="Evaluation episode i uses eval-seed + i.")
+@click.option("--eval-every", type=int, default=10, show_default=True,
+              help="Updates between held-out evaluations during training (the sample-efficiency curves).")
+@click.option("--eval-episodes", type=int, default=5, show_default=True, help="Episodes per sub-environment per evaluation.")
+@click.option("--dataset", type=click.Path(file_okay=False), default=None, envvar="MODDEC_DATASET",
+              help="An existing demonstration dataset (default: the one in --demos-dir, collected on first use).")
+@click.option("--demos-dir", type=click.Path(file_okay=False), default="outputs/demos/expert", show_default=True,
+              envvar="MODDEC_DEMOS_DIR")
+@click.option("--workers", "-j", type=int, default=2, show_default=True)
+@click.option("--out", type=click.Path(file_okay=False, path_type=Path), default=Path("outputs/compare"), show_default=True)
+def compare(scenarios, steps, warm_start, seed, episodes, eval_seed, eval_every, eval_episodes, dataset, demos_dir, workers,
+            out) -> None:
+    """LBM against end-to-end GAIL with the same budget, per scenario, then the comparison table
+    with the rule-based module and the expert, and sample-efficiency curves.
+
+    Trains whatever is not trained yet in OUT (a finished run with the same settings is reused),
+    then evaluates everything on the same held-out seeds."""
+    import dataclasses
+    import json
+
+    from common.recording.mcap_file import RecordingError
+    from learner.checkpoint import CheckpointError
+    from learner.trainer import TrainConfig, load_expert, sample_efficiency, train_runs
+
+    runs: dict[str, dict[str, Path]] = {}
+    todo = []
+    try:
+        for name in scenarios:
+            for algo in ("lbm", "e2e"):
+                cfg = TrainConfig(scenarios=(name,), algo=algo, steps=steps, seed=seed, dataset=dataset,
+                                  demos_dir=demos_dir, warm_start=warm_start if algo == "lbm" else 0,
+                                  eval_every=eval_every, eval_episodes=eval_episodes,
+                                  out=str(out / f"{algo}_{name.replace('@', '_')}"))
+                folder = Path(cfg.out)
+                runs.setdefault(name, {})[algo] = folder
+                if (folder / "config.json").exists() and json.loads((folder / "config.json").read_text()) == cfg.summary():
+                    click.echo(f"{algo} on {name}: trained already ({folder}), reused")
+                else:
+                    todo.append(cfg)
+        if todo:
+            load_expert(dataclasses.replace(todo[0], scenarios=tuple(scenarios)))  # collect once, before the runs share it
+            train_runs(todo, parallel=workers)
+    except (KeyError, ValueError, RecordingError, CheckpointError, FloatingPointError) as e:
+        raise ModdecError(str(e).strip('"')) from None
+    configs = _configs(scenarios)
+    agents = {algo: {name: str(runs[name][algo] / "checkpoint.pt") for name in scenarios} for algo in ("lbm", "e2e")}
+    results = write_report(configs, agents, episodes, eval_seed, workers, out)
+    expert = {s.scenario: s.success_rate for s in results["expert"][0]}
+    lines = ["| scenario | expert success % | " + " | ".join(f"{a}: steps to reach it" for a in ("lbm", "e2e")) + " |",
+             "|---|---:|---:|---:|"]
+    for name in scenarios:
+        labels = [c.label for c in _configs([name])]
+        target = min(expert[lb] for lb in labels)  # the expert's rate on the hardest sub-environment
+        reached = [sample_efficiency(runs[name][a] / "metrics.csv", target) for a in ("lbm", "e2e")]
+        lines.append(f"| {name} | {100 * target:.0f} | " + " | ".join("not reached" if r is None else f"{r:,}" for r in reached) + " |")
+        plot_runs_with_target(runs[name], target, out / f"sample_efficiency_{name}.png")
+    text = ("Sample efficiency: environment steps until the held-out evaluation during training (every "
+            f"{eval_every} updates) first reaches the expert's success rate.\n\n" + "\n".join(lines) + "\n")
+    (out / "sample_efficiency.md").write_text(text)
+    click.echo(text)
+    click.echo(f"wrote sample_efficiency.md and sample_efficiency_*.png to {out}/")
+
+
+def plot_runs_with_target(runs: dict[str, Path], target: float, out: Path) -> Path:
+    from learner.trainer import plot_runs
+
+    return plot_runs(runs, out, window=1, target={"eval_success_rate": target})
+

@@ -285,3 +285,18 @@ def test_ensure_dataset_collects_once_then_reuses_and_rebuilds_when_tampered(tmp
     rebuilt = ensure_dataset(variants, tmp_path, cfg)
     assert (tmp_path / INDEX).stat().st_mtime_ns != stamp
     rebuilt.verify()
+
+
+def test_a_new_sub_environment_is_added_to_the_dataset_without_dropping_the_others(tmp_path):
+    from common.demos.collect import ensure_dataset
+
+    cfg = CollectConfig(episodes=2, keep=1)
+    first = ensure_dataset([_short("crossroad_merge@25", 40.0)], tmp_path, cfg)
+    kept = {f: f.stat().st_mtime_ns for f in first.files()}
+    both = ensure_dataset([_short("crossroad_merge@25", 40.0), _short("crossroad_merge@21", 40.0)], tmp_path, cfg)
+    assert set(both.labels) == {"crossroad_merge@25", "crossroad_merge@21"}
+    assert set(kept) <= set(both.files())
+    assert all(f.stat().st_mtime_ns == t for f, t in kept.items())  # the first one was not collected again
+    both.verify()
+    other = CollectConfig(episodes=2, keep=1, seed=50)  # collected another way: nothing is kept
+    assert ensure_dataset([_short("crossroad_merge@21", 40.0)], tmp_path, other).labels == ["crossroad_merge@21"]

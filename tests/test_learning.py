@@ -183,3 +183,16 @@ def test_a_batch_with_nan_is_refused_with_the_field_named():
     obs[2, 1] = np.nan
     with pytest.raises(ValueError, match="obs contains NaN"):
         one_step_batch(obs, np.zeros((4, 2), int), np.zeros((4, 2)), np.zeros((4, 2)))
+
+
+def test_reaching_the_goal_bootstraps_while_crashes_end_the_return():
+    from learner.algo import absorbing_steps
+    from learner.gail import GAILConfig
+
+    n = 4
+    obs = np.zeros((n, 6), np.float32)
+    batch = Batch(obs, np.zeros((n, 3), np.int64), np.zeros((n, 3), np.float32), np.zeros((n, 2), np.float32),
+                  np.array([0]), np.ones(n, bool), np.array([True, True, False, True]),
+                  ["success", "collision", "", "stall"], obs.copy())
+    assert absorbing_steps(batch, GAILConfig()).tolist() == [False, True, False, True]
+    assert absorbing_steps(batch, GAILConfig(bootstrap_success=False)).tolist() == [True, True, False, True]

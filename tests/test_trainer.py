@@ -189,3 +189,20 @@ def test_a_hold_period_trains_the_policy_on_decision_ticks_only(dataset, tmp_pat
         assert extra["hold"] == 5  # evaluation decides as often as training did
     finally:
         t.close()
+
+
+def test_compare_trains_both_learners_then_reports_and_reuses_finished_runs(dataset, tmp_path):
+    out = tmp_path / "compare"
+    args = ["compare", "-s", LABEL, "--steps", "512", "--warm-start", "2", "-n", "1", "--eval-every", "1",
+            "--eval-episodes", "1", "-j", "1", "--dataset", str(dataset), "--out", str(out)]
+    r = CliRunner().invoke(main, args)
+    assert r.exit_code == 0, r.output
+    for algo in ("lbm", "e2e"):
+        assert (out / f"{algo}_crossroad_merge_25" / "checkpoint.pt").exists()
+    assert (out / "lbm_crossroad_merge_25" / "warm_start.json").exists()
+    table = (out / "comparison.md").read_text()
+    assert "| lbm | e2e | rule-based | expert |" in table
+    assert "steps to reach it" in (out / "sample_efficiency.md").read_text()
+    assert (out / "sample_efficiency_crossroad_merge@25.png").exists() and (out / "comparison.png").exists()
+    again = CliRunner().invoke(main, args)
+    assert again.exit_code == 0 and again.output.count("trained already") == 2

@@ -182,11 +182,24 @@ def collect(variants: list[ScenarioConfig], out_dir: Path, cfg: CollectConfig, p
                 for fut in done:
                     absorb(running.pop(fut), fut.result())
     results = [_settle(v, cfg.keep, out_dir) for v in state]
-    index = write_index(out_dir, variants, results, {"driver": cfg.driver, "seed": cfg.seed,
-                                                     "episodes": cfg.episodes, "keep": cfg.keep})
+    protocol = {"driver": cfg.driver, "seed": cfg.seed, "episodes": cfg.episodes, "keep": cfg.keep}
+    index = write_index(out_dir, variants, results, protocol, previous=_same_protocol_variants(out_dir, protocol))
     index["wall_s"] = time.perf_counter() - t0
     (out_dir / "collect_report.json").write_text(json.dumps({"wall_s": index["wall_s"], "variants": results}, indent=1))
     return index
+
+
+def _same_protocol_variants(out_dir: Path, protocol: dict) -> dict:
+    """The sub-environments of a dataset already at ``out_dir`` collected the same way, intact; a
+    new collection adds to them instead of dropping them from the index."""
+    try:
+        ds = Dataset(out_dir)
+        if ds.index.get("protocol") != protocol:
+            return {}
+        ds.verify()
+        return ds.index["variants"]
+    except RecordingError:
+        return {}
 
 
 def ensure_dataset(variants: list[ScenarioConfig], root: Path, cfg: CollectConfig, progress=None):
@@ -194,12 +207,8 @@ def ensure_dataset(variants: list[ScenarioConfig], root: Path, cfg: CollectConfi
     with this observation layout; otherwise collect it first (a cache for jobs that need demos)."""
     root = Path(root)
     want = {"driver": cfg.driver, "seed": cfg.seed, "episodes": cfg.episodes, "keep": cfg.keep}
-    try:
-        ds = Dataset(root)
-        if ds.index.get("protocol") == want and {v.label for v in variants} <= set(ds.labels):
-            ds.verify()
-            return ds
-    except RecordingError:
-        pass  # missing, other layout, modified: rebuild
-    collect(variants, root, cfg, progress=progress)
+    have = set(_same_protocol_variants(root, want))  # missing, other layout, modified: nothing to keep
+    missing = [v for v in variants if v.label not in have]
+    if missing:
+        collect(missing, root, cfg, progress=progress)
     return Dataset(root)

@@ -35,11 +35,13 @@ def content_hash(variants: dict) -> str:
     return hashlib.sha256("\n".join(lines).encode()).hexdigest()
 
 
-def write_index(out_dir: Path, configs, results: list[dict], protocol: dict) -> dict:
+def write_index(out_dir: Path, configs, results: list[dict], protocol: dict, previous: dict | None = None) -> dict:
+    """The dataset's index over ``results``; ``previous`` (variants of an index collected the same
+    way) keeps the sub-environments this collection did not touch."""
     from common.demos.format import moddec_version
 
     by_label = {c.label: c for c in configs}
-    variants = {}
+    variants = {k: v for k, v in (previous or {}).items() if k not in {r["label"] for r in results}}
     for r in results:
         cfg = by_label[r["label"]]
         files = [{"name": k["file"], "seed": k["seed"], "ticks": k["ticks"],

@@ -2,8 +2,15 @@
 
 A decision is three indices (lateral, goal distance, target speed). Masks remove what is illegal
 at the current state (no lane on that side, a solid line, inside or close to a junction, a speed
-above the limit); ``check_decision`` refuses a masked or out-of-range decision, so a masked
-decision can never reach the planner.
+above the limit) and, with ``safety``, what is unsafe by RSS: while the gap to the car ahead is
+below the RSS distance only speeds up to the leader's stay allowed (below half of it only the
+lowest), and a lane change needs an RSS-safe gap in the lane it goes to. ``check_decision``
+refuses a masked or out-of-range decision, so a masked decision can never reach the planner.
+
+The safety masks are the modular pipeline's hard constraint (the paper's "strict enforcement of
+physical and logical constraints"): whatever the policy learned, the stack does not drive into a
+car it sees ahead. Their RSS parameters are a safety envelope, milder than the rule-based
+module's driving rules, so they rarely bind where the drivers drove.
 """
 
 from __future__ import annotations
@@ -15,6 +22,8 @@ from pydantic import Field, field_validator
 
 from common.config import Frozen
 from common.road.network import LineType
+from common.sim.perception import lane_neighbours
+from common.stack import rss
 
 LATERAL = ("left", "keep", "right")
 KEEP = 1
@@ -25,6 +34,9 @@ class DecisionSpace(Frozen):
                                               description="m along the target lane")
     target_speeds: tuple[float, ...] = Field((0.0, 10.0, 20.0, 30.0, 40.0), min_length=1, description="km/h")
     junction_clearance: float = Field(20.0, ge=0.0, description="no lane change this close to a junction, m")
+    safety: bool = Field(True, description="mask RSS-unsafe speeds and lane changes (see the module docstring)")
+    safety_response: float = Field(0.5, ge=0.0, description="s, RSS response time of the safety masks")
+    safety_accel: float = Field(2.0, ge=0.0, description="m/s^2, RSS acceleration during the response time")
 
     @field_validator("goal_distances")
     @classmethod
@@ -43,6 +55,10 @@ class DecisionSpace(Frozen):
     @property
     def sizes(self) -> tuple[int, int, int]:
         return len(LATERAL), len(self.goal_distances), len(self.target_speeds)
+
+    @property
+    def rss(self) -> rss.RSSParams:
+        return rss.RSSParams(rho=self.safety_response, rho_other=self.safety_response, accel_max=self.safety_accel)
 
 
 @dataclass(frozen=True)
@@ -79,11 +95,40 @@ def compute_masks(space: DecisionSpace, scene) -> DecisionMasks:
         left, right = net.left_neighbour(current.id), net.right_neighbour(current.id)
         lateral[0] = left is not None and current.left_line is LineType.DASHED
         lateral[2] = right is not None and current.right_line is LineType.DASHED
+        if space.safety:
+            _mask_unsafe_lane_changes(space, scene, lateral)
     limit_kmh = lane.speed_limit * 3.6 + 1e-6
-    speed = np.array([v <= limit_kmh for v in space.target_speeds])
+    speeds = np.asarray(space.target_speeds, dtype=float)
+    speed = speeds <= limit_kmh
+    if space.safety:
+        speed &= speeds <= _safe_speed_cap(space, scene) * 3.6 + 1e-6
     if not speed.any():
         speed[int(np.argmin(space.target_speeds))] = True
     return DecisionMasks(lateral, np.ones(len(space.goal_distances), dtype=bool), speed)
+
+
+def _safe_speed_cap(space: DecisionSpace, scene) -> float:
+    """m/s: no cap while the gap to the car ahead in the ego's lane is RSS-safe; the leader's speed
+    inside the RSS distance (brake to match it); 0 inside half of it."""
+    lane, offset = scene.route.lane_at(scene.route_pos)
+    leader, _ = lane_neighbours(scene, offset, lane.width)
+    if leader is None:
+        return float("inf")
+    d_min = rss.longitudinal_same_direction(max(scene.state.speed, 0.0), max(leader.speed, 0.0), space.rss)
+    if leader.gap >= d_min:
+        return float("inf")
+    return 0.0 if leader.gap < 0.5 * d_min else max(leader.speed, 0.0)
+
+
+def _mask_unsafe_lane_changes(space: DecisionSpace, scene, lateral: np.ndarray) -> None:
+    """A lane change stays allowed only into an RSS-safe gap (to the car ahead and behind there)."""
+    route, rp = scene.route, scene.route_pos
+    lane, _ = route.lane_at(rp)
+    section = route.section_offsets(rp.index)
+    i = next(k for k, (ln, _) in enumerate(section) if ln is lane)
+    for head, j in ((0, i - 1), (2, i + 1)):
+        if lateral[head] and 0 <= j < len(section):
+            lateral[head] = rss.side_is_safe(scene, section[j], max(scene.state.speed, 0.0), space.rss)
 
 
 def check_decision(space: DecisionSpace, decision, masks: DecisionMasks) -> Decision:

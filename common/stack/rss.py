@@ -8,6 +8,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+from common.sim.perception import lane_neighbours
+
 
 @dataclass(frozen=True)
 class RSSParams:
@@ -60,3 +62,10 @@ def lateral(v1: float, v2: float, p: RSSParams = RSSParams()) -> float:
     inner = ((v1 + v1r) / 2 * r + v1r ** 2 / (2 * p.lat_brake_min)
              - ((v2 + v2r) / 2 * r - v2r ** 2 / (2 * p.lat_brake_min)))
     return p.mu + max(inner, 0.0)
+
+
+def side_is_safe(scene, side, v_ego: float, p: RSSParams = RSSParams()) -> bool:
+    """RSS distances hold to the cars ahead and behind in the lane ``side`` = (lane, offset)."""
+    lane, offset = side
+    front, rear = lane_neighbours(scene, offset, lane.width)
+    return lane_gap_is_safe(v_ego, front and (front.gap, front.speed), rear and (-rear.gap, rear.speed), p)

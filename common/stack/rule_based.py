@@ -73,12 +73,6 @@ class RuleBasedAgent:
         front, _ = lane_neighbours(scene, offset, lane.width)
         return front is None or front.slot != self.overtaken
 
-    def _side_is_safe(self, scene: Scene, side, v_ego: float) -> bool:
-        """RSS distances hold to the cars ahead and behind in the lane ``side`` = (lane, offset)."""
-        lane, offset = side
-        front, rear = lane_neighbours(scene, offset, lane.width)
-        return rss.lane_gap_is_safe(v_ego, front and (front.gap, front.speed), rear and (-rear.gap, rear.speed), self.cfg.rss)
-
     # ---- rules --------------------------------------------------------------------------------
     def _follow_speed(self, v_ego: float, leader: Neighbour | None, desired: float) -> tuple[float, bool]:
         """Target speed and whether it must be rounded down (closer than the RSS distance).
@@ -153,7 +147,7 @@ class RuleBasedAgent:
         home = next(k for k, (ln, _) in enumerate(section) if ln is route.lanes[rp.index])
         if self.stage == "follow" and idx == home and leader is not None and masks.lateral[LEFT] \
                 and leader.gap < cfg.overtake_trigger_gap and leader.speed < desired - cfg.overtake_speed_deficit \
-                and self._side_is_safe(scene, section[idx - 1], st.speed) \
+                and rss.side_is_safe(scene, section[idx - 1], st.speed, cfg.rss) \
                 and self._side_is_faster(scene, section[idx - 1], leader):
             self.stage = "left"
             self.overtaken = leader.slot
@@ -169,7 +163,7 @@ class RuleBasedAgent:
             if idx >= home:
                 self.stage = "follow"
             elif masks.lateral[RIGHT] and self._passed(scene, section[idx + 1]) \
-                    and self._side_is_safe(scene, section[idx + 1], st.speed):
+                    and rss.side_is_safe(scene, section[idx + 1], st.speed, cfg.rss):
                 self.stage = "right"
         if self.stage == "right":
             if idx >= home:
@@ -193,5 +187,9 @@ class RuleBasedAgent:
             goal = max(stop_at, 1.0)
         if speed == 0.0 and leader is not None and stop_at is None:
             goal = max(leader.gap - 3.0, 1.0)
-        return AgentOutput((lateral, _nearest_basket(space.goal_distances, goal, below=True),
-                            _nearest_basket(space.target_speeds, speed * 3.6, below=round_down)))
+        k = _nearest_basket(space.target_speeds, speed * 3.6, below=round_down)
+        if not masks.speed[k]:  # the safety masks are stricter here: the fastest allowed speed below
+            allowed = np.flatnonzero(masks.speed)
+            k = int(allowed[allowed < k].max()) if (allowed < k).any() else int(allowed.min())
+        return AgentOutput((lateral if masks.lateral[lateral] else KEEP,
+                            _nearest_basket(space.goal_distances, goal, below=True), k))

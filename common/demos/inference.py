@@ -1,0 +1,198 @@
+"""Decision inference: invert g_s on demonstrations to label their steps with decisions.
+
+Drivers' decisions are never recorded, only their controls. The modular stack g_s is a known
+program, so a demonstration step can be labelled with the legal decision whose plan and control,
+from that step's state, come closest to the control the driver applied. The episode is re-created
+from its scenario and seed and replayed with the recorded controls (the simulator is deterministic,
+and the replay checks that it reproduces the recorded observations), so every candidate is planned
+from exactly the state the driver was in. The labels warm-start the decision policy before GAIL.
+
+The stack's controller keeps state (integrators, previous errors); along the replay it evolves as
+if the stack had driven the inferred decisions, which is the state the policy will later act from.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import itertools
+import json
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import asdict, dataclass
+from multiprocessing import get_context
+from pathlib import Path
+
+import numpy as np
+
+from common.demos.dataset import Dataset, content_hash
+from common.demos.format import Episode, read_episode
+from common.recording.mcap_file import RecordingError
+from common.scenarios import expand_scenarios
+from common.sim.scene import Scene
+from common.stack.decision import Decision, DecisionSpace, compute_masks
+from common.stack.modular import ModularDriver
+from common.stack.observation import LocalMapObserver
+
+
+@dataclass(frozen=True)
+class InferenceConfig:
+    stride: int = 4                 # label every stride-th tick; the held label is re-planned in between
+    max_episodes: int = 30          # per sub-environment (the first ones of the dataset); 0: all
+    steer_weight: float = 1.0       # squared-error weights of the two controls
+    throttle_weight: float = 1.0
+    replay_tolerance: float = 0.05  # largest observation difference a faithful replay may show; the recorded
+                                    # float32 controls drift the replay slowly (about 1e-3 after 1800 ticks)
+
+    def __post_init__(self) -> None:
+        if self.stride < 1 or self.max_episodes < 0:
+            raise ValueError("stride must be >= 1 and max_episodes >= 0")
+
+
+@dataclass
+class InferredLabels:
+    """Labelled demonstration steps: the observation, the inferred decision, the masks it was
+    chosen under and how far its control was from the driver's (the fit of the inversion)."""
+
+    obs: np.ndarray        # (N, obs) float32
+    decision: np.ndarray   # (N, 3) int64
+    masks: list[np.ndarray]  # per head (N, size) bool
+    error: np.ndarray      # (N,) squared control error of the best decision
+    planted: np.ndarray | None = None  # (N, 3) the oracle's decisions where the dataset has them
+
+    def __len__(self) -> int:
+        return len(self.decision)
+
+
+def candidate_decisions(masks) -> list[Decision]:
+    return [Decision(a, b, c) for a, b, c in itertools.product(*(np.flatnonzero(m) for m in masks.heads()))]
+
+
+def _allowed(d: Decision, masks) -> bool:
+    return all(m[i] for m, i in zip(masks.heads(), d.as_tuple()))
+
+
+def best_decision(driver: ModularDriver, scene: Scene, masks, control: np.ndarray, weights: np.ndarray):
+    """The legal decision whose control from this state comes closest to ``control``: (decision,
+    weighted squared error, the controller's output for it). The controller does not advance."""
+    best = (None, np.inf, None)
+    for d in candidate_decisions(masks):
+        out = driver.preview(driver.target(d, scene), scene)
+        err = float(np.sum(weights * (np.array(out.u) - control) ** 2))
+        if err < best[1]:
+            best = (d, err, out)
+    return best
+
+
+def infer_episode(ep: Episode, cfg: InferenceConfig) -> InferredLabels:
+    """Replay one demonstration and label every ``stride``-th tick with its best-fitting decision."""
+    label, seed = ep.meta.get("label"), ep.meta.get("seed")
+    if label is None or seed is None:
+        raise RecordingError(f"{ep.path}: no label/seed metadata; the episode cannot be re-created")
+    variant = {v.label: v for v in expand_scenarios([label])}[label]
+    scene = Scene(variant, visuals=False)
+    driver, observer = ModularDriver(), LocalMapObserver()
+    weights = np.array([cfg.steer_weight, cfg.throttle_weight])
+    rows: dict[str, list] = {k: [] for k in ("obs", "decision", "masks", "error", "planted")}
+    try:
+        scene.reset(int(seed))
+        held = None
+        for t in range(len(ep)):
+            drift = float(np.abs(observer.observe(scene) - ep.obs[t]).max())
+            if drift > cfg.replay_tolerance:
+                if t < 20:
+                    raise RecordingError(f"{ep.path}: the replay diverged from the recording at tick {t} (observation "
+                                         f"differs by {drift:.3g}); the simulator or scenario changed since it was recorded")
+                break  # late drift: label the faithful part only
+            masks = compute_masks(driver.space, scene)
+            if t % cfg.stride == 0 or held is None or not _allowed(held, masks):
+                held, err, out = best_decision(driver, scene, masks, ep.control[t], weights)
+                rows["obs"].append(ep.obs[t])
+                rows["decision"].append(held.as_tuple())
+                rows["masks"].append(masks.heads())
+                rows["error"].append(err)
+                if ep.oracle is not None:
+                    rows["planted"].append(ep.oracle[t])
+            else:
+                out = driver.preview(driver.target(held, scene), scene)
+            driver.commit(out)  # the stack's controller follows the inferred decisions
+            scene.step(tuple(float(x) for x in ep.control[t]))
+    finally:
+        scene.close()
+    sizes = driver.space.sizes
+    return InferredLabels(np.array(rows["obs"], dtype=np.float32).reshape(-1, ep.obs.shape[1]),
+                          np.array(rows["decision"], dtype=np.int64).reshape(-1, 3),
+                          [np.array([m[k] for m in rows["masks"]], dtype=bool).reshape(-1, n) for k, n in enumerate(sizes)],
+                          np.array(rows["error"], dtype=np.float64),
+                          np.array(rows["planted"], dtype=np.int64).reshape(-1, 3) if ep.oracle is not None else None)
+
+
+def _infer_files(paths: list[str], cfg: InferenceConfig, oracle: bool) -> InferredLabels:
+    return concat_labels([infer_episode(read_episode(Path(p), oracle=oracle), cfg) for p in paths])
+
+
+def concat_labels(parts: list[InferredLabels]) -> InferredLabels:
+    planted = [p.planted for p in parts]
+    return InferredLabels(np.concatenate([p.obs for p in parts]), np.concatenate([p.decision for p in parts]),
+                          [np.concatenate([p.masks[k] for p in parts]) for k in range(3)],
+                          np.concatenate([p.error for p in parts]),
+                          np.concatenate(planted) if all(x is not None for x in planted) else None)
+
+
+def _cache_path(ds: Dataset, labels: list[str], cfg: InferenceConfig) -> Path:
+    subset = content_hash({lb: ds.index["variants"][lb] for lb in labels})  # other sub-environments do not matter
+    key = {"dataset": subset, "labels": sorted(labels), "space": DecisionSpace().model_dump(), **asdict(cfg)}
+    digest = hashlib.sha256(json.dumps(key, sort_keys=True).encode()).hexdigest()[:16]
+    return ds.root / "inferred" / f"decisions-{digest}.npz"
+
+
+def infer_dataset(ds: Dataset, labels: list[str] | None = None, cfg: InferenceConfig = InferenceConfig(),
+                  workers: int = 2, progress=None, cache: bool = True) -> InferredLabels:
+    """Labels for the chosen sub-environments, from ``cfg.max_episodes`` episodes of each; cached
+    next to the dataset under a key of its content hash and the inference settings."""
+    labels = labels or ds.labels
+    path = _cache_path(ds, labels, cfg)
+    oracle = ds.index.get("protocol", {}).get("driver") == "oracle"
+    if cache and path.is_file():
+        with np.load(path) as z:
+            planted = z["planted"] if "planted" in z.files else None
+            return InferredLabels(z["obs"], z["decision"], [z["mask_0"], z["mask_1"], z["mask_2"]], z["error"], planted)
+    files = []
+    for lb in labels:
+        f = ds.files([lb])
+        files += f[:cfg.max_episodes] if cfg.max_episodes else f
+    tasks = [[str(p)] for p in files]
+    parts: list[InferredLabels] = []
+    if workers <= 1:
+        for t in tasks:
+            parts.append(_infer_files(t, cfg, oracle))
+            if progress is not None:
+                progress.update(1)
+    else:
+        with ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn")) as pool:
+            for part in pool.map(_infer_files, tasks, itertools.repeat(cfg), itertools.repeat(oracle)):
+                parts.append(part)
+                if progress is not None:
+                    progress.update(1)
+    out = concat_labels(parts)
+    if cache:
+        path.parent.mkdir(exist_ok=True)
+        arrays = {"obs": out.obs, "decision": out.decision, "error": out.error,
+                  **{f"mask_{k}": m for k, m in enumerate(out.masks)}}
+        if out.planted is not None:
+            arrays["planted"] = out.planted
+        tmp = path.with_suffix(".partial.npz")
+        np.savez_compressed(tmp, **arrays)
+        tmp.replace(path)
+    return out
+
+
+def episode_count(ds: Dataset, labels: list[str] | None, cfg: InferenceConfig) -> int:
+    n = [len(ds.files([lb])) for lb in labels or ds.labels]
+    return sum(min(k, cfg.max_episodes) if cfg.max_episodes else k for k in n)
+
+
+def agreement_with_planted(inferred: InferredLabels) -> dict:
+    """Per head: how often the inferred decision is the planted one (oracle datasets only)."""
+    if inferred.planted is None:
+        raise ValueError("these demonstrations have no planted decisions (not an oracle dataset)")
+    heads = ("lateral", "distance", "speed")
+    return {h: float((inferred.decision[:, k] == inferred.planted[:, k]).mean()) for k, h in enumerate(heads)}

@@ -1,0 +1,130 @@
+"""Decision inference (inverting g_s on demonstrations), the warm start built on it, and the
+safety masks: real episodes, real planner and controller."""
+
+import json
+
+import numpy as np
+import pytest
+
+from common.demos.collect import record_episode
+from common.demos.dataset import Dataset, write_index
+from common.demos.drivers import make_driver
+from common.demos.format import read_episode
+from common.demos.inference import InferenceConfig, agreement_with_planted, infer_dataset, infer_episode
+from common.recording.mcap_file import RecordingError
+from common.scenarios import get_scenario
+from common.sim.perception import lane_neighbours
+from common.sim.scene import Scene
+from common.stack.decision import DecisionSpace, compute_masks
+from common.stack.modular import ModularDriver
+from common.stack.rollout import AgentOutput, generate_traj
+from learner.trainer import Trainer, TrainConfig
+
+LABEL = "two_lane_following"
+
+
+@pytest.fixture(scope="module")
+def oracle_dataset(tmp_path_factory):
+    """One 10 s oracle episode: the rule-based stack drove it, its decisions are the planted ones."""
+    root = tmp_path_factory.mktemp("oracle")
+    cfg = get_scenario(LABEL).model_copy(update={"time_limit": 10.0})
+    scene = Scene(cfg, visuals=False)
+    try:
+        metrics, path = record_episode(scene, make_driver("oracle"), 3, root / LABEL / "ep_000003.mcap",
+                                       keep_only_success=False)
+    finally:
+        scene.close()
+    write_index(root, [cfg], [{"label": LABEL, "attempted": 1, "rejected": [], "rejected_by_reason": {},
+                               "kept": [{"file": path.name, "seed": 3, "ticks": metrics.ticks}]}], {"driver": "oracle"})
+    return root
+
+
+def test_inference_recovers_the_planted_lateral_and_speed_decisions(oracle_dataset):
+    ep = read_episode(next((oracle_dataset / LABEL).glob("*.mcap")), oracle=True)
+    labels = infer_episode(ep, InferenceConfig(stride=1))
+    assert len(labels) == len(ep)
+    agree = agreement_with_planted(labels)
+    # the goal distance barely shows in the controls (see original-system.md); lane and speed do
+    assert agree["lateral"] == 1.0 and agree["speed"] >= 0.95, agree
+    assert (labels.error < 1e-2).mean() > 0.95  # the best decision reproduces the driver's control
+    assert all(labels.masks[k][np.arange(len(labels)), labels.decision[:, k]].all() for k in range(3))
+
+
+def test_a_replay_that_diverges_from_the_recording_is_refused(oracle_dataset):
+    ep = read_episode(next((oracle_dataset / LABEL).glob("*.mcap")), oracle=True)
+    ep.meta["seed"] = "4"  # another episode's traffic: the observations differ at once
+    with pytest.raises(RecordingError, match=r"replay diverged from the recording at tick [01] "):
+        infer_episode(ep, InferenceConfig(stride=1))
+
+
+def test_inferred_labels_are_cached_with_the_dataset(oracle_dataset):
+    ds = Dataset(oracle_dataset)
+    cfg = InferenceConfig(stride=5)
+    first = infer_dataset(ds, cfg=cfg, workers=1)
+    cached = list((oracle_dataset / "inferred").glob("*.npz"))
+    assert len(cached) == 1
+    again = infer_dataset(ds, cfg=cfg, workers=1)
+    assert np.array_equal(first.decision, again.decision) and np.array_equal(first.planted, again.planted)
+    infer_dataset(ds, cfg=InferenceConfig(stride=7), workers=1)  # other settings: another cache entry
+    assert len(list((oracle_dataset / "inferred").glob("*.npz"))) == 2
+
+
+def test_warm_start_pretrains_the_policy_towards_the_inferred_decisions(oracle_dataset, tmp_path):
+    cfg = TrainConfig(scenarios=(LABEL,), steps=512, batch=256, envs=2, dataset=str(oracle_dataset),
+                      out=str(tmp_path / "ws"), warm_start=300, infer=InferenceConfig(stride=1))
+    trainer = Trainer(cfg)
+    try:
+        stats = json.loads((tmp_path / "ws" / "warm_start.json").read_text())
+        labels = infer_dataset(trainer.dataset, cfg=cfg.infer, workers=1)
+        greedy, _ = trainer.learner.act(labels.obs, labels.masks, deterministic=True)
+    finally:
+        trainer.close()
+    assert stats["labels"] == len(labels)
+    speed_agreement = (greedy[:, 2] == labels.decision[:, 2]).mean()
+    majority = np.bincount(labels.decision[:, 2]).max() / len(labels)
+    assert speed_agreement == pytest.approx(stats["pretrain_agreement"][2])
+    assert speed_agreement > majority  # it learned more than the most frequent class
+
+
+def test_the_anchor_keeps_fitting_the_inferred_decisions_during_gail(oracle_dataset, tmp_path):
+    cfg = TrainConfig(scenarios=(LABEL,), steps=768, batch=256, envs=2, dataset=str(oracle_dataset),
+                      out=str(tmp_path / "anchor"), warm_start=1, anchor=1.0, anchor_halflife=1,
+                      infer=InferenceConfig(stride=2))
+    trainer = Trainer(cfg)
+    try:
+        history = trainer.train(tensorboard=False)
+    finally:
+        trainer.close()
+    nll = [row["anchor_nll"] for row in history]
+    assert len(nll) == 3 and all(np.isfinite(nll))
+    assert nll[-1] < nll[0]  # still pulled towards the labels (one warm-start epoch left plenty to fit)
+
+
+class Fastest:
+    """Always the fastest allowed speed: what a policy that learned nothing about gaps might do."""
+
+    def reset(self, scene):
+        pass
+
+    def act(self, obs, masks, scene):
+        return AgentOutput((1, 1, int(np.flatnonzero(masks.speed).max())))
+
+
+def test_safety_masks_keep_even_a_reckless_policy_off_the_car_ahead():
+    cfg = get_scenario("single_lane_following").model_copy(update={"time_limit": 40.0})
+    capped = []
+
+    def watch(scene):
+        if not compute_masks(DecisionSpace(), scene).speed[-1]:
+            lane, offset = scene.route.lane_at(scene.route_pos)
+            capped.append(lane_neighbours(scene, offset, lane.width)[0])
+
+    scene = Scene(cfg, visuals=False)
+    try:
+        safe = generate_traj(scene, Fastest(), seed=1, on_tick=watch)
+        reckless = generate_traj(scene, Fastest(), seed=1, driver=ModularDriver(space=DecisionSpace(safety=False)))
+    finally:
+        scene.close()
+    assert reckless.metrics.as_dict()["collision"]  # without the masks this policy crashes ...
+    assert not safe.metrics.as_dict()["collision"], safe.metrics  # ... with them it does not
+    assert capped and all(leader is not None for leader in capped)  # capped only behind a car

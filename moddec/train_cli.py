@@ -330,7 +330,7 @@ def compare(scenarios, steps, warm_start, seed, episodes, eval_seed, eval_every,
     configs = _configs(scenarios)
     agents = {algo: {name: str(runs[name][algo] / "checkpoint.pt") for name in scenarios} for algo in ("lbm", "e2e")}
     results = write_report(configs, agents, episodes, eval_seed, workers, out)
-    expert = {s.scenario: s.success_rate for s in results["expert"][0]}
+    expert = {s.scenario: s.success_rate / 100.0 for s in results["expert"][0]}  # summaries are in %; curves in [0, 1]
     lines = ["| scenario | expert success % | " + " | ".join(f"{a}: steps to reach it" for a in ("lbm", "e2e")) + " |",
              "|---|---:|---:|---:|"]
     for name in scenarios:

@@ -202,7 +202,20 @@ def test_compare_trains_both_learners_then_reports_and_reuses_finished_runs(data
     assert (out / "lbm_crossroad_merge_25" / "warm_start.json").exists()
     table = (out / "comparison.md").read_text()
     assert "| lbm | e2e | rule-based | expert |" in table
-    assert "steps to reach it" in (out / "sample_efficiency.md").read_text()
+    efficiency = (out / "sample_efficiency.md").read_text()
+    assert "steps to reach it" in efficiency and "| crossroad_merge@25 | 100 |" in efficiency  # the expert succeeds
     assert (out / "sample_efficiency_crossroad_merge@25.png").exists() and (out / "comparison.png").exists()
     again = CliRunner().invoke(main, args)
     assert again.exit_code == 0 and again.output.count("trained already") == 2
+
+
+def test_sample_efficiency_is_the_first_evaluation_at_the_target(tmp_path):
+    from learner.trainer import sample_efficiency
+
+    csv = tmp_path / "metrics.csv"
+    csv.write_text("iteration,env_steps,eval_success_rate\n1,512,nan\n2,1024,0.5\n3,1536,\n4,2048,1.0\n5,2560,0.8\n")
+    assert sample_efficiency(csv, 1.0) == 2048
+    assert sample_efficiency(csv, 0.5) == 1024
+    assert sample_efficiency(csv, 0.99) == 2048
+    csv.write_text("iteration,env_steps,eval_success_rate\n1,512,0.2\n")
+    assert sample_efficiency(csv, 1.0) is None

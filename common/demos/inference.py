@@ -146,19 +146,23 @@ def _cache_path(ds: Dataset, labels: list[str], cfg: InferenceConfig) -> Path:
 
 def infer_dataset(ds: Dataset, labels: list[str] | None = None, cfg: InferenceConfig = InferenceConfig(),
                   workers: int = 2, progress=None, cache: bool = True) -> InferredLabels:
-    """Labels for the chosen sub-environments, from ``cfg.max_episodes`` episodes of each; cached
-    next to the dataset under a key of its content hash and the inference settings."""
-    labels = labels or ds.labels
-    path = _cache_path(ds, labels, cfg)
-    oracle = ds.index.get("protocol", {}).get("driver") == "oracle"
+    """Labels for the chosen sub-environments, from ``cfg.max_episodes`` episodes of each; each
+    sub-environment's are cached next to the dataset under a key of its files' hashes and the
+    inference settings, so a run that mixes sub-environments reuses what single runs inferred."""
+    return concat_labels([_infer_label(ds, lb, cfg, workers, progress, cache) for lb in labels or ds.labels])
+
+
+def _infer_label(ds: Dataset, label: str, cfg: InferenceConfig, workers: int, progress, cache: bool) -> InferredLabels:
+    path = _cache_path(ds, [label], cfg)
+    files = ds.files([label])
+    files = files[:cfg.max_episodes] if cfg.max_episodes else files
     if cache and path.is_file():
+        if progress is not None:
+            progress.update(len(files))
         with np.load(path) as z:
             planted = z["planted"] if "planted" in z.files else None
             return InferredLabels(z["obs"], z["decision"], [z["mask_0"], z["mask_1"], z["mask_2"]], z["error"], planted)
-    files = []
-    for lb in labels:
-        f = ds.files([lb])
-        files += f[:cfg.max_episodes] if cfg.max_episodes else f
+    oracle = ds.index.get("protocol", {}).get("driver") == "oracle"
     tasks = [[str(p)] for p in files]
     parts: list[InferredLabels] = []
     if workers <= 1:

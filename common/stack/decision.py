@@ -85,7 +85,8 @@ class DecisionMasks:
 
 def compute_masks(space: DecisionSpace, scene) -> DecisionMasks:
     """What may be decided now: lane changes need a same-direction lane on that side behind a
-    dashed line and no junction within ``junction_clearance``; speeds may not exceed the limit."""
+    dashed line and no junction within ``junction_clearance``; speeds may not exceed the limit;
+    with ``space.safety`` also the RSS masks of the module docstring. The lowest speed is always allowed."""
     route, rp, net = scene.route, scene.route_pos, scene.network
     lane = route.lanes[rp.index]
     lateral = np.array([False, True, False])

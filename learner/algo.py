@@ -151,28 +151,30 @@ class Learner:
                            minibatch: int = 256) -> dict:
         """Warm start: maximum likelihood of decisions inferred from the demonstrations (each step
         labelled with the decision whose control fits the driver's best), under the masks the label
-        was chosen from; returns the final loss and the greedy agreement with the labels per head."""
+        was chosen from; returns the last epoch's loss and the greedy agreement with the labels per head."""
         o, a, m = self._decision_labels(obs, decisions, masks)
         opt = torch.optim.Adam(self.policy.parameters(), lr=self.cfg.ppo.lr)
-        losses = []
+        epoch_losses = []
         for _ in range(epochs):
             perm = torch.randperm(len(o), generator=self.generator)
-            for start in range(0, len(o), minibatch):
-                losses.append(self._decision_nll_step(o, a, m, perm[start:start + minibatch], opt, 1.0))
+            epoch_losses = [self._decision_nll_step(o[idx], a[idx], [x[idx] for x in m], opt, 1.0)
+                            for idx in torch.split(perm, minibatch)]
         with torch.no_grad():
             greedy = self.policy.act(o, m, deterministic=True).actions
-        agree = (greedy == a).float().mean(dim=0).tolist()
-        return {"pretrain_nll": float(np.mean(losses[-max(1, len(losses) // max(epochs, 1)):])),
-                "pretrain_agreement": agree}
+        return {"pretrain_nll": float(np.mean(epoch_losses)) if epoch_losses else float("nan"),
+                "pretrain_agreement": (greedy == a).float().mean(dim=0).tolist()}
 
     def anchor_decisions(self, obs: np.ndarray, decisions: np.ndarray, masks: list[np.ndarray], weight: float,
                          steps: int = 4, minibatch: int = 256) -> float:
         """A few weighted likelihood steps on the inferred decisions after a GAIL update, with the
         policy's own optimiser: keeps the policy near the drivers' decisions while the
-        discriminator's reward is still uninformative (behaviour cloning as a regulariser)."""
-        o, a, m = self._decision_labels(obs, decisions, masks)
-        losses = [self._decision_nll_step(o, a, m, torch.randint(len(o), (minibatch,), generator=self.generator),
-                                          self.pv_opt, weight) for _ in range(steps)]
+        discriminator's reward is still uninformative (behaviour cloning as a regulariser). Only
+        the sampled rows are normalised (the normaliser moves, the labels do not)."""
+        losses = []
+        for _ in range(steps):
+            idx = torch.randint(len(obs), (minibatch,), generator=self.generator).numpy()
+            o, a, m = self._decision_labels(obs[idx], decisions[idx], [x[idx] for x in masks])
+            losses.append(self._decision_nll_step(o, a, m, self.pv_opt, weight))
         return float(np.mean(losses))
 
     def _decision_labels(self, obs, decisions, masks):
@@ -180,8 +182,8 @@ class Learner:
             raise ValueError("decision labels are for the lbm algorithm")
         return (self._t(self.norm(obs)), self._t(decisions, torch.long), [self._t(x, torch.bool) for x in masks])
 
-    def _decision_nll_step(self, o, a, m, idx, optimizer, weight: float) -> float:
-        loss = -self.policy.evaluate(o[idx], a[idx], [x[idx] for x in m]).log_prob.sum(dim=-1).mean()
+    def _decision_nll_step(self, o, a, m, optimizer, weight: float) -> float:
+        loss = -self.policy.evaluate(o, a, m).log_prob.sum(dim=-1).mean()
         if not torch.isfinite(loss):
             raise FloatingPointError(f"decision likelihood loss is {loss.item()}")
         optimizer.zero_grad()

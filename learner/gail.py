@@ -37,6 +37,11 @@ class GAILConfig:
         "collision": -5.0, "off_road": -5.0, "wrong_way": -5.0, "route_violation": -3.0,
         "legal_violation": -3.0, "stall": -1.0})
 
+    def __post_init__(self) -> None:
+        if self.window < 1 or self.grad_penalty < 0 or self.reward_clip <= 0:
+            raise ValueError(f"GAILConfig: window ({self.window}) must be >= 1, grad_penalty ({self.grad_penalty}) >= 0 "
+                             f"and reward_clip ({self.reward_clip}) > 0")
+
 
 def control_windows(controls: np.ndarray, episode_start: np.ndarray, window: int) -> np.ndarray:
     """(T, window * 2): at each step the last ``window`` controls of its own episode, newest last;

@@ -70,7 +70,7 @@ class TrainConfig:
                 "dataset": self.dataset or self.demos_dir, "eval_every": self.eval_every,
                 "eval_episodes": self.eval_episodes, "window": self.learner.gail.window,
                 "grad_penalty": self.learner.gail.grad_penalty, "optimizer": self.learner.optimizer,
-                "anchor": self.anchor, "anchor_halflife": self.anchor_halflife}
+                "anchor": self.anchor if self.algo == "lbm" else 0.0, "anchor_halflife": self.anchor_halflife}
 
     def __post_init__(self) -> None:
         if self.envs and self.batch % self.envs:
@@ -372,12 +372,13 @@ def train_runs(cfgs, parallel: int = 2) -> None:
 
     from tqdm import tqdm
 
-    def done_updates() -> int:
+    def done_updates() -> int:  # rows of every run's metrics.csv so far
         n = 0
         for c in cfgs:
             path = Path(c.out) / "metrics.csv"
             if path.exists():
-                n += max(0, sum(1 for _ in open(path)) - 1)
+                with open(path) as fh:
+                    n += max(0, sum(1 for _ in fh) - 1)
         return n
 
     for c in cfgs:  # a run trained again starts afresh

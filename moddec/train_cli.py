@@ -41,8 +41,9 @@ TRAIN_OPTIONS = [
     click.option("--anchor", type=float, default=None,
                  help="LBM with warm start: weight of the inferred decisions' likelihood after each update, "
                       "halved every 25 updates (behaviour cloning as a regulariser; default: TrainConfig's, 1.0; 0: none)."),
-    click.option("--infer-episodes", type=int, default=30, show_default=True,
-                 help="Warm start: demonstrations per sub-environment to infer decisions from (0: all; cached)."),
+    click.option("--infer-episodes", type=int, default=None,
+                 help="Warm start: demonstrations per sub-environment to infer decisions from "
+                      "(default: InferenceConfig's, 30; 0: all; cached)."),
 ]
 
 
@@ -63,20 +64,18 @@ def train_config(scenarios, algo, steps, batch, seed, dataset, demos_dir, demo_k
 
     if window < 1:
         raise ValueError(f"--window must be at least 1, got {window}")
-    if grad_penalty is not None and grad_penalty < 0:
-        raise ValueError(f"--grad-penalty must be >= 0, got {grad_penalty}")
-    if anchor is not None and anchor < 0:
-        raise ValueError(f"--anchor must be >= 0, got {anchor}")
-    if warm_start is not None and warm_start < 0:
-        raise ValueError(f"--warm-start must be >= 0 epochs, got {warm_start}")
     out = out or Path("outputs/train") / f"{algo}_{'+'.join(s.replace('@', '_') for s in scenarios)}"
-    gail = GAILConfig(window=window) if grad_penalty is None else GAILConfig(window=window, grad_penalty=grad_penalty)
+    gail = GAILConfig(window=window, **_given(grad_penalty=grad_penalty))  # the configs validate the values
     return TrainConfig(scenarios=tuple(scenarios), algo=algo, steps=steps, batch=batch, seed=seed, dataset=dataset or None,
                        demos_dir=demos_dir, demo_keep=demo_keep, eval_every=eval_every, eval_episodes=eval_episodes,
-                       infer=InferenceConfig(max_episodes=infer_episodes),
-                       **({} if anchor is None else {"anchor": anchor}),
-                       **({} if warm_start is None else {"warm_start": warm_start}),
+                       infer=InferenceConfig(**_given(max_episodes=infer_episodes)),
+                       **_given(anchor=anchor, warm_start=warm_start),
                        out=str(out), learner=LearnerConfig(gail=gail, optimizer=optimizer), **rest)
+
+
+def _given(**options) -> dict:
+    """The options given on the command line; the others keep their config's default."""
+    return {k: v for k, v in options.items() if v is not None}
 
 
 @main.command()
@@ -279,8 +278,8 @@ def recovery(checkpoint, dataset, labels) -> None:
 @click.option("--scenario", "-s", "scenarios", multiple=True, default=("single_lane_following", "crossroad_merge"),
               show_default=True, help="Scenario name (repeatable); each is trained on all its speed sub-environments.")
 @click.option("--steps", type=int, default=50_000, show_default=True, help="Environment steps per training run.")
-@click.option("--warm-start", type=int, default=20, show_default=True,
-              help="LBM's decision-inference warm start, in epochs (0: GAIL from scratch).")
+@click.option("--warm-start", type=int, default=None,
+              help="LBM's decision-inference warm start, in epochs (default: TrainConfig's, 20; 0: GAIL from scratch).")
 @click.option("--seed", type=int, default=0, show_default=True, help="Training seed.")
 @click.option("--episodes", "-n", type=int, default=50, show_default=True, help="Evaluation episodes per sub-environment.")
 @click.option("--eval-seed", type=int, default=1000, show_default=True, help="Evaluation episode i uses eval-seed + i.")
@@ -313,7 +312,7 @@ def compare(scenarios, steps, warm_start, seed, episodes, eval_seed, eval_every,
         for name in scenarios:
             for algo in ("lbm", "e2e"):
                 cfg = TrainConfig(scenarios=(name,), algo=algo, steps=steps, seed=seed, dataset=dataset,
-                                  demos_dir=demos_dir, warm_start=warm_start if algo == "lbm" else 0,
+                                  demos_dir=demos_dir, **_given(warm_start=warm_start),
                                   eval_every=eval_every, eval_episodes=eval_episodes,
                                   out=str(out / f"{algo}_{name.replace('@', '_')}"))
                 folder = Path(cfg.out)

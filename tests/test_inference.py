@@ -2,6 +2,7 @@
 safety masks: real episodes, real planner and controller."""
 
 import json
+import shutil
 
 import numpy as np
 import pytest
@@ -57,16 +58,26 @@ def test_a_replay_that_diverges_from_the_recording_is_refused(oracle_dataset):
         infer_episode(ep, InferenceConfig(stride=1))
 
 
-def test_inferred_labels_are_cached_with_the_dataset(oracle_dataset):
-    ds = Dataset(oracle_dataset)
+def test_inferred_labels_are_cached_with_the_dataset(oracle_dataset, tmp_path):
+    root = tmp_path / "copy"
+    shutil.copytree(oracle_dataset, root)
+    ds = Dataset(root)
     cfg = InferenceConfig(stride=5)
     first = infer_dataset(ds, cfg=cfg, workers=1)
-    cached = list((oracle_dataset / "inferred").glob("*.npz"))
+    cached = list((root / "inferred").glob("*.npz"))
     assert len(cached) == 1
+    episodes = ds.files()
+    saved = {p: p.read_bytes() for p in episodes}
+    for p in episodes:
+        p.unlink()  # inferring again would need them: the cache is what answers
     again = infer_dataset(ds, cfg=cfg, workers=1)
     assert np.array_equal(first.decision, again.decision) and np.array_equal(first.planted, again.planted)
+    for p, data in saved.items():
+        p.write_bytes(data)
+    cached[0].write_bytes(b"not an npz")  # an unreadable cache is inferred again, not an error
+    assert np.array_equal(infer_dataset(ds, cfg=cfg, workers=1).decision, first.decision)
     infer_dataset(ds, cfg=InferenceConfig(stride=7), workers=1)  # other settings: another cache entry
-    assert len(list((oracle_dataset / "inferred").glob("*.npz"))) == 2
+    assert len(list((root / "inferred").glob("*.npz"))) == 2
 
 
 def test_warm_start_pretrains_the_policy_towards_the_inferred_decisions(oracle_dataset, tmp_path):

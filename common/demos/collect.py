@@ -44,6 +44,10 @@ class CollectConfig:
         if self.workers < 1:
             raise ValueError(f"workers must be >= 1, got {self.workers}")
 
+    def protocol(self) -> dict:
+        """How the dataset was collected (its index keeps it; datasets collected alike can be extended)."""
+        return {"driver": self.driver, "seed": self.seed, "episodes": self.episodes, "keep": self.keep}
+
 
 def rejection(metrics: EpisodeMetrics) -> str | None:
     """Why an episode is not a demonstration (None: it is one)."""
@@ -182,7 +186,7 @@ def collect(variants: list[ScenarioConfig], out_dir: Path, cfg: CollectConfig, p
                 for fut in done:
                     absorb(running.pop(fut), fut.result())
     results = [_settle(v, cfg.keep, out_dir) for v in state]
-    protocol = {"driver": cfg.driver, "seed": cfg.seed, "episodes": cfg.episodes, "keep": cfg.keep}
+    protocol = cfg.protocol()
     index = write_index(out_dir, variants, results, protocol, previous=_same_protocol_variants(out_dir, protocol))
     index["wall_s"] = time.perf_counter() - t0
     (out_dir / "collect_report.json").write_text(json.dumps({"wall_s": index["wall_s"], "variants": results}, indent=1))
@@ -206,8 +210,7 @@ def ensure_dataset(variants: list[ScenarioConfig], root: Path, cfg: CollectConfi
     """The dataset at ``root`` if it already holds these sub-environments, collected the same way
     with this observation layout; otherwise collect it first (a cache for jobs that need demos)."""
     root = Path(root)
-    want = {"driver": cfg.driver, "seed": cfg.seed, "episodes": cfg.episodes, "keep": cfg.keep}
-    have = set(_same_protocol_variants(root, want))  # missing, other layout, modified: nothing to keep
+    have = set(_same_protocol_variants(root, cfg.protocol()))  # missing, other layout, modified: nothing to keep
     missing = [v for v in variants if v.label not in have]
     if missing:
         collect(missing, root, cfg, progress=progress)

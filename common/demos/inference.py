@@ -13,9 +13,11 @@ if the stack had driven the inferred decisions, which is the state the policy wi
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import itertools
 import json
+import zipfile
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass
 from multiprocessing import get_context
@@ -125,8 +127,8 @@ def infer_episode(ep: Episode, cfg: InferenceConfig) -> InferredLabels:
                           np.array(rows["planted"], dtype=np.int64).reshape(-1, 3) if ep.oracle is not None else None)
 
 
-def _infer_files(paths: list[str], cfg: InferenceConfig, oracle: bool) -> InferredLabels:
-    return concat_labels([infer_episode(read_episode(Path(p), oracle=oracle), cfg) for p in paths])
+def _infer_file(path: str, cfg: InferenceConfig, oracle: bool) -> InferredLabels:
+    return infer_episode(read_episode(Path(path), oracle=oracle), cfg)
 
 
 def concat_labels(parts: list[InferredLabels]) -> InferredLabels:
@@ -137,11 +139,16 @@ def concat_labels(parts: list[InferredLabels]) -> InferredLabels:
                           np.concatenate(planted) if all(x is not None for x in planted) else None)
 
 
-def _cache_path(ds: Dataset, labels: list[str], cfg: InferenceConfig) -> Path:
-    subset = content_hash({lb: ds.index["variants"][lb] for lb in labels})  # other sub-environments do not matter
-    key = {"dataset": subset, "labels": sorted(labels), "space": DecisionSpace().model_dump(), **asdict(cfg)}
+def _cache_path(ds: Dataset, label: str, cfg: InferenceConfig) -> Path:
+    subset = content_hash({label: ds.index["variants"][label]})  # other sub-environments do not matter
+    key = {"dataset": subset, "labels": [label], "space": DecisionSpace().model_dump(), **asdict(cfg)}
     digest = hashlib.sha256(json.dumps(key, sort_keys=True).encode()).hexdigest()[:16]
     return ds.root / "inferred" / f"decisions-{digest}.npz"
+
+
+def _episode_files(ds: Dataset, label: str, cfg: InferenceConfig) -> list[Path]:
+    files = ds.files([label])
+    return files[:cfg.max_episodes] if cfg.max_episodes else files
 
 
 def infer_dataset(ds: Dataset, labels: list[str] | None = None, cfg: InferenceConfig = InferenceConfig(),
@@ -152,30 +159,32 @@ def infer_dataset(ds: Dataset, labels: list[str] | None = None, cfg: InferenceCo
     return concat_labels([_infer_label(ds, lb, cfg, workers, progress, cache) for lb in labels or ds.labels])
 
 
-def _infer_label(ds: Dataset, label: str, cfg: InferenceConfig, workers: int, progress, cache: bool) -> InferredLabels:
-    path = _cache_path(ds, [label], cfg)
-    files = ds.files([label])
-    files = files[:cfg.max_episodes] if cfg.max_episodes else files
-    if cache and path.is_file():
-        if progress is not None:
-            progress.update(len(files))
+def _read_cache(path: Path) -> InferredLabels | None:
+    """The cached labels, or None when there are none or the file is unreadable (then they are inferred again)."""
+    try:
         with np.load(path) as z:
             planted = z["planted"] if "planted" in z.files else None
             return InferredLabels(z["obs"], z["decision"], [z["mask_0"], z["mask_1"], z["mask_2"]], z["error"], planted)
+    except (OSError, ValueError, KeyError, zipfile.BadZipFile):
+        return None
+
+
+def _infer_label(ds: Dataset, label: str, cfg: InferenceConfig, workers: int, progress, cache: bool) -> InferredLabels:
+    path = _cache_path(ds, label, cfg)
+    files = [str(p) for p in _episode_files(ds, label, cfg)]
+    if cache and (cached := _read_cache(path)) is not None:
+        if progress is not None:
+            progress.update(len(files))
+        return cached
     oracle = ds.index.get("protocol", {}).get("driver") == "oracle"
-    tasks = [[str(p)] for p in files]
     parts: list[InferredLabels] = []
-    if workers <= 1:
-        for t in tasks:
-            parts.append(_infer_files(t, cfg, oracle))
+    with contextlib.ExitStack() as stack:
+        pool = stack.enter_context(ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn"))) \
+            if workers > 1 else None
+        for part in (pool.map if pool else map)(_infer_file, files, itertools.repeat(cfg), itertools.repeat(oracle)):
+            parts.append(part)
             if progress is not None:
                 progress.update(1)
-    else:
-        with ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn")) as pool:
-            for part in pool.map(_infer_files, tasks, itertools.repeat(cfg), itertools.repeat(oracle)):
-                parts.append(part)
-                if progress is not None:
-                    progress.update(1)
     out = concat_labels(parts)
     if cache:
         path.parent.mkdir(exist_ok=True)
@@ -190,8 +199,7 @@ def _infer_label(ds: Dataset, label: str, cfg: InferenceConfig, workers: int, pr
 
 
 def episode_count(ds: Dataset, labels: list[str] | None, cfg: InferenceConfig) -> int:
-    n = [len(ds.files([lb])) for lb in labels or ds.labels]
-    return sum(min(k, cfg.max_episodes) if cfg.max_episodes else k for k in n)
+    return sum(len(_episode_files(ds, lb, cfg)) for lb in labels or ds.labels)
 
 
 def agreement_with_planted(inferred: InferredLabels) -> dict:

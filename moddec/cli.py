@@ -228,13 +228,15 @@ def bench_sim(ticks: int, zombies: str, name: str) -> None:
 
 @bench.command("plan")
 @click.option("--calls", type=int, default=2000, show_default=True, help="Warm-started planning calls.")
-def bench_plan(calls: int) -> None:
+@click.option("--repeats", type=click.IntRange(min=1), default=5, show_default=True,
+              help="Times the warm plans are timed; the quietest repeat is reported.")
+def bench_plan(calls: int, repeats: int) -> None:
     """Planning time (Bezier path + OSQP speed QP): median and p95, warm and cold."""
     from common.planning.bench import bench_planner, format_bench
     from common.sim.bench import pin_to_one_core
 
     click.echo(f"pinned to core {pin_to_one_core()}")
-    click.echo(format_bench(bench_planner(calls)))
+    click.echo(format_bench(bench_planner(calls, repeats=repeats)))
 
 
 @bench.command("loop")

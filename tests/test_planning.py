@@ -41,10 +41,14 @@ def _bernstein_rows(D: float, order: int) -> np.ndarray:
 
 def reference_timing(cfg: SpeedQPConfig, v0, vg, length):
     """The documented rule: goal time 2 l / (v0 + vg); the horizon that time, stretched to
-    |dv| / (accel_usage * limit) when the speed change needs longer, clipped to [t_min, t_max]."""
+    |dv| / (accel_usage * limit) when the speed change needs longer, clipped to [t_min, t_max] after
+    rounding up to a multiple of t_quantum."""
     t_goal = math.inf if v0 + vg == 0 else 2 * length / (v0 + vg)
     limit = cfg.a_max if vg > v0 else -cfg.a_min
-    return t_goal, float(np.clip(max(t_goal, abs(vg - v0) / (cfg.accel_usage * limit)), cfg.t_min, cfg.t_max))
+    T = max(t_goal, abs(vg - v0) / (cfg.accel_usage * limit), cfg.t_min)
+    if cfg.t_quantum and T < cfg.t_max:
+        T = cfg.t_quantum * math.ceil(round(T / cfg.t_quantum, 9))
+    return t_goal, float(min(T, cfg.t_max))
 
 
 def reference_problem(cfg: SpeedQPConfig, v0, a0, vg, vlim, s_ref):
@@ -167,9 +171,10 @@ def _random_sref(rng, length, n):
 
 
 # ---- the QP -------------------------------------------------------------------------------------
-def test_qp_matches_dense_kkt_when_bounds_are_inactive():
+@pytest.mark.parametrize("quantum", [0.1, 0.0])  # the default rounded horizon, and the exact one
+def test_qp_matches_dense_kkt_when_bounds_are_inactive(quantum):
     rng = np.random.default_rng(0)
-    cfg = SpeedQPConfig(a_min=-50.0, a_max=50.0)
+    cfg = SpeedQPConfig(a_min=-50.0, a_max=50.0, t_quantum=quantum)
     qp = SpeedQP(cfg)
     for _ in range(6):
         v0, vg = rng.uniform(3.0, 15.0, 2)
@@ -181,6 +186,8 @@ def test_qp_matches_dense_kkt_when_bounds_are_inactive():
         assert np.all(prob["G"] @ x.ravel() > prob["lo"] + 1e-3), "instance meant to have inactive bounds"
         assert prof.status == "solved" and not prof.used_fallback
         assert prof.T == pytest.approx(prob["T"])
+        if quantum:
+            assert prof.T == pytest.approx(quantum * round(prof.T / quantum))
         to_m = prob["D"] ** np.arange(5)   # coefficients in normalised time: all in metres
         np.testing.assert_allclose(prof.coefficients * to_m, x * to_m, atol=1e-4)
         t = prof.t[prof.t < prof.T]

@@ -25,7 +25,9 @@ from pathlib import Path
 
 import numpy as np
 
+from common.control.pid import ControllerConfig
 from common.demos.dataset import Dataset, content_hash
+from common.planning.planner import PlannerConfig
 from common.demos.format import Episode, read_episode
 from common.recording.mcap_file import RecordingError
 from common.scenarios import expand_scenarios
@@ -141,7 +143,9 @@ def concat_labels(parts: list[InferredLabels]) -> InferredLabels:
 
 def _cache_path(ds: Dataset, label: str, cfg: InferenceConfig) -> Path:
     subset = content_hash({label: ds.index["variants"][label]})  # other sub-environments do not matter
-    key = {"dataset": subset, "labels": [label], "space": DecisionSpace().model_dump(), **asdict(cfg)}
+    # the labels are what this planner and controller needed to reproduce the driver: they key the cache too
+    key = {"dataset": subset, "labels": [label], "space": DecisionSpace().model_dump(), **asdict(cfg),
+           "planner": asdict(PlannerConfig()), "controller": asdict(ControllerConfig())}
     digest = hashlib.sha256(json.dumps(key, sort_keys=True).encode()).hexdigest()[:16]
     return ds.root / "inferred" / f"decisions-{digest}.npz"
 

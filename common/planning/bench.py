@@ -62,10 +62,30 @@ def _closed_loop_calls(n_calls: int, seed: int, cfg: PlannerConfig) -> tuple[lis
     return calls, times, fallbacks
 
 
-def bench_planner(n_calls: int = 2000, seed: int = 0, cfg: PlannerConfig = PlannerConfig()) -> dict:
+def _replay_plans(calls: list[dict], cfg: PlannerConfig) -> list[float]:
+    """Milliseconds of each plan when a fresh planner replays the same inputs (same warm starts)."""
+    planner, ms = Planner(cfg), []
+    for args in calls:
+        t0 = time.perf_counter()
+        planner.plan(**args)
+        ms.append((time.perf_counter() - t0) * 1e3)
+    return ms
+
+
+def bench_planner(n_calls: int = 2000, seed: int = 0, cfg: PlannerConfig = PlannerConfig(),
+                  repeats: int = 5) -> dict:
     """Median / p95 / max milliseconds of warm full plans, their path and QP parts (replayed on the
-    same inputs), and the cold costs; plus QP iteration counts and how many plans fell back."""
+    same inputs), and the cold costs; plus QP iteration counts and how many plans fell back.
+
+    The warm plans are timed ``repeats`` times over the same inputs and the quietest repeat (lowest
+    median) is reported with every repeat's median beside it: on a shared machine, other load
+    only ever adds time, and the spread shows how much it did."""
+    if repeats < 1:
+        raise ValueError(f"repeats must be >= 1, got {repeats}")
     calls, plan_ms, fallbacks = _closed_loop_calls(n_calls, seed, cfg)
+    runs = [plan_ms] + [_replay_plans(calls, cfg) for _ in range(repeats - 1)]
+    medians = [float(np.median(r)) for r in runs]
+    plan_ms = runs[int(np.argmin(medians))]
 
     # replay the same inputs through the two parts separately (same warm-start sequence)
     replay = Planner(cfg)
@@ -103,6 +123,7 @@ def bench_planner(n_calls: int = 2000, seed: int = 0, cfg: PlannerConfig = Plann
 
     return {
         "plan_warm": _stats(plan_ms),
+        "plan_warm_medians": medians,
         f"path_{cfg.frame}": _stats(path_ms),
         "qp_warm": _stats(qp_ms),
         "qp_matrix_build": _stats(build_qp),
@@ -121,6 +142,8 @@ def format_bench(result: dict) -> str:
     for key in ("plan_warm", path_key, "qp_warm", "qp_matrix_build", "qp_cold_setup_solve", "plan_cold"):
         r = result[key]
         lines.append(f"{key:24s}{r['median_ms']:10.3f}{r['p95_ms']:10.3f}{r['max_ms']:10.3f}{r['n']:7d}")
+    lines.append("plan_warm median per repeat: " + " ".join(f"{m:.3f}" for m in result["plan_warm_medians"])
+                 + " ms (the quietest is the row above)")
     lines.append(f"QP iterations median {result['qp_iterations_median']:.0f}, p95 {result['qp_iterations_p95']:.0f};"
                  f" fallbacks {result['fallbacks']} of {result['n_calls']}")
     return "\n".join(lines)

@@ -243,6 +243,10 @@ class BezierPathBuilder:
 
 FRENET_SAMPLES = 32          # Bezier parameter intervals of a Frenet-frame path
 MAX_FRENET_ANGLE = math.radians(60.0)  # start tangent clipped so s stays monotone along the Bezier
+_FRENET_U = np.linspace(0.0, 1.0, FRENET_SAMPLES + 1)
+_FRENET_U.flags.writeable = False          # shared by every Frenet path (its bezier_u)
+_FRENET_BASIS = np.stack([(1 - _FRENET_U) ** 3, 3 * (1 - _FRENET_U) ** 2 * _FRENET_U,
+                          3 * (1 - _FRENET_U) * _FRENET_U ** 2, _FRENET_U ** 3], axis=1)  # Bernstein, (33, 4)
 
 
 def frenet_bezier_path(route: Route, s_ego: float, d_ego: float, heading_rel: float, lane: LaneLine,
@@ -264,9 +268,8 @@ def frenet_bezier_path(route: Route, s_ego: float, d_ego: float, heading_rel: fl
     ell, d_t = float(goal_distance), lane.offset
     hl = ell / 3.0
     ctrl = np.array([[0.0, d_ego], [hl * math.cos(a), d_ego + hl * math.sin(a)], [ell - hl, d_t], [ell, d_t]])
-    u = np.linspace(0.0, 1.0, FRENET_SAMPLES + 1)
-    basis = np.stack([(1 - u) ** 3, 3 * (1 - u) ** 2 * u, 3 * (1 - u) * u ** 2, u ** 3], axis=1)
-    sd = basis @ ctrl
+    u = _FRENET_U
+    sd = _FRENET_BASIS @ ctrl
     lane.ensure(s_ego, s_ego + ell + extension + lane.step)
     sl = lane.after(s_ego + ell, extension, 0.5 * lane.step)
     xy = np.concatenate([route.position(s_ego + sd[:, 0], sd[:, 1]), np.column_stack([lane.x[sl], lane.y[sl]])])

@@ -48,8 +48,8 @@ The Bezier parameter u acts as normalised time. The goal (the Bezier's arc lengt
 reached at t_goal = 2 l / (v_now + v_goal), the time a linear speed change from v_now to v_goal
 needs to cover l. The QP horizon is T = t_goal clipped to [t_min, t_max] = [1 s, 8 s] by default,
 but first stretched to |v_goal - v_now| / (accel_usage * limit) when the speed change needs longer
-(otherwise v(T) = v_goal would force the acceleration bound to be broken). The target at knot time
-t_k = kT/n is
+(otherwise v(T) = v_goal would force the acceleration bound to be broken), and finally rounded up
+to a multiple of ``t_quantum`` (0.1 s; see "Time handling"). The target at knot time t_k = kT/n is
 
     s_fit_k = arc length at Bezier parameter u = t_k / t_goal       (t_k <= t_goal)
             = l + v_goal (t_k - t_goal)                              (after the goal: onward at v_goal)
@@ -71,6 +71,8 @@ So A is built once and never changes. P depends on D (D^-3 acceleration, D^-5 je
 quadratic slack weights) but its sparsity does not: its values are a fixed combination of
 precomputed component vectors on one pattern, pushed with ``update(Px=...)`` when D changed (OSQP
 then refactors its KKT matrix, tens of microseconds; a new workspace costs about a millisecond).
+T is rounded up to a multiple of ``t_quantum`` so that consecutive plans usually share D: in the
+planning benchmark's closed loop, P then changes in about a quarter of the cycles instead of all.
 Warm starting also works across different T because the normalised coefficients of consecutive
 plans are similar (~25 ADMM iterations per replanning cycle, then polishing).
 
@@ -94,6 +96,7 @@ import scipy.sparse as sp
 
 _SOLVED = osqp.SolverStatus.OSQP_SOLVED
 _SOLVED_INACCURATE = osqp.SolverStatus.OSQP_SOLVED_INACCURATE
+_POLISHED = 1                                  # info.status_polish of a successful polish
 _D1 = np.array([0.0, 1.0, 2.0, 3.0, 4.0])      # s'(1) row
 _D2 = np.array([0.0, 0.0, 2.0, 6.0, 12.0])     # s''(1) row
 _POWERS = np.arange(5.0)
@@ -137,12 +140,15 @@ class SpeedQPConfig:
     terminal_accel_zero: bool = True
     t_min: float = 1.0                    # s, clip range of the QP horizon T
     t_max: float = 8.0
+    t_quantum: float = 0.1                # s: T is rounded up to a multiple, so consecutive plans mostly
+    # share D and with it P (OSQP then takes new vectors only, no refactorisation); 0 = exact T
     accel_usage: float = 0.7              # share of a_max / -a_min a speed change may plan with (see timing)
     horizon_s: float = 8.0                # s, length of the output profile (>= t_max)
     dt: float = 0.05                      # s, output sampling
     fallback_jerk: float = 2.0            # m/s^3
     eps_abs: float = 1e-6
     eps_rel: float = 1e-6
+    refine_eps: float = 1e-9              # tolerance of the follow-up solve when polishing fails; 0 = none
     max_iter: int = 4000
     check_termination: int = 5            # OSQP checks convergence every k iterations (warm solves take ~25)
     time_limit_s: float | None = None     # OSQP time limit per solve (s); None = none
@@ -156,6 +162,8 @@ class SpeedQPConfig:
             raise ValueError("need 0 < t_min <= t_max <= horizon_s")
         if self.dt <= 0.0 or self.fallback_jerk <= 0.0:
             raise ValueError("dt and fallback_jerk must be > 0")
+        if self.t_quantum < 0.0:
+            raise ValueError(f"t_quantum must be >= 0, got {self.t_quantum}")
         if not 0.0 < self.accel_usage <= 1.0:
             raise ValueError(f"accel_usage must be in (0, 1], got {self.accel_usage}")
 
@@ -196,7 +204,8 @@ def timing(goal_length: float, v_now: float, v_goal: float, cfg: SpeedQPConfig) 
     t_goal = 2 l / (v_now + v_goal), the time a linear speed change from v_now to v_goal needs to
     cover l (infinite when both are 0). T = t_goal clipped to [t_min, t_max], stretched first (up to
     t_max) to |v_goal - v_now| / (accel_usage * limit) when the speed change needs longer, so that
-    v(T) = v_goal stays reachable within the bounds. t_goal itself is not clipped: the targets then
+    v(T) = v_goal stays reachable within the bounds, and rounded up to a multiple of ``t_quantum``
+    (at most t_max; see the config). t_goal itself is not clipped: the targets then
     stay consistent with the boundary speeds (see ``fit_targets``).
     """
     vsum = v_now + v_goal
@@ -204,7 +213,10 @@ def timing(goal_length: float, v_now: float, v_goal: float, cfg: SpeedQPConfig) 
     dv = v_goal - v_now
     a_lim = cfg.a_max if dv > 0.0 else -cfg.a_min
     t_dyn = abs(dv) / (cfg.accel_usage * a_lim)
-    return float(t_goal), float(min(max(t_goal, t_dyn, cfg.t_min), cfg.t_max))
+    T = max(t_goal, t_dyn, cfg.t_min)
+    if cfg.t_quantum > 0.0 and T < cfg.t_max:
+        T = cfg.t_quantum * math.ceil(T / cfg.t_quantum - 1e-9)
+    return float(t_goal), float(min(T, cfg.t_max))
 
 
 def fit_targets(t: np.ndarray, t_goal: float, ref_u: np.ndarray, ref_s: np.ndarray, v_now: float,
@@ -388,12 +400,20 @@ class SpeedQP:
         else:
             self._solver.update(q=q, l=l, u=u)
         res = self._solver.solve(raise_error=False)
+        iters = res.info.iter
+        if res.info.status_val == _SOLVED and res.info.status_polish != _POLISHED and cfg.refine_eps > 0.0:
+            # polishing missed the active set: the ADMM iterate is only eps-accurate (~1e-4 m off the
+            # optimum); continue from it to a tighter tolerance (a few percent of solves)
+            self._solver.update_settings(eps_abs=cfg.refine_eps, eps_rel=cfg.refine_eps)
+            res = self._solver.solve(raise_error=False)
+            self._solver.update_settings(eps_abs=cfg.eps_abs, eps_rel=cfg.eps_rel)
+            iters += res.info.iter
         status = res.info.status_val
         x = res.x
         if status == _SOLVED or (status == _SOLVED_INACCURATE and self._sane(x, D, v_now, a_now)):
             viol = max(float(x[self._iv:self._ia].max()) / D, float(x[self._ia:].max()) / (D * D), 0.0)
             return self._sample(x[:5 * self.n].reshape(self.n, 5), D, T, t_goal, v_goal, res.info.status,
-                                res.info.iter, viol)
+                                iters, viol)
         # a failed solve leaves an iterate that would poison the next warm start: start it from zero
         self._solver.warm_start(x=np.zeros(self.n_var), y=np.zeros(self.n_con))
         return self._fallback(v_now, a_now, v_goal, v_limit, T, t_goal, f"fallback ({res.info.status})")

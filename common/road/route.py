@@ -50,6 +50,9 @@ class Route:
         s = np.atleast_1d(np.asarray(s, dtype=float))
         d = np.broadcast_to(np.asarray(d, dtype=float), s.shape)
         idx = self.index_at(s)
+        if idx.min() == idx.max():   # the usual case (one lane): no masking
+            i = int(idx[0])
+            return self.lanes[i].geometry.position(s - self.starts[i], d)
         out = np.empty(s.shape + (2,))
         for i in np.unique(idx):
             m = idx == i
@@ -59,6 +62,9 @@ class Route:
     def heading(self, s) -> np.ndarray:
         s = np.atleast_1d(np.asarray(s, dtype=float))
         idx = self.index_at(s)
+        if idx.min() == idx.max():
+            i = int(idx[0])
+            return self.lanes[i].geometry.heading(s - self.starts[i])
         out = np.empty(s.shape)
         for i in np.unique(idx):
             m = idx == i

@@ -30,6 +30,8 @@ class RuleConfig:
     decision_zone: float = 6.0            # m before the stop line where gaps are judged
     approach_speed: float = 20.0 / 3.6    # m/s towards a stop line with priority traffic about
     crossing_margin: float = 1.5          # s between the ego clearing a crossing and a car arriving
+    merge_response: float = 1.0           # s, response time granted to the car a junction merge puts behind us:
+    # it has watched the ego wait at the stop line, unlike the car behind a lane change (rss.rho_other)
     overtake_trigger_gap: float = 45.0    # m: a slow leader this close starts an overtake
     overtake_speed_deficit: float = 5.0 / 3.6
     overtake_speed: float = 40.0 / 3.6
@@ -124,7 +126,7 @@ class RuleBasedAgent:
                     continue
                 if merge:
                     need = v_z * t_clear + rss.longitudinal_same_direction(v_z, self.cfg.cruise_speed, self.cfg.rss,
-                                                                           rho=self.cfg.rss.rho_other)  # it is behind us
+                                                                           rho=self.cfg.merge_response)  # it is behind us
                 else:
                     need = v_z * (t_clear + self.cfg.crossing_margin)
                 if dist < need:

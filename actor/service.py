@@ -42,6 +42,7 @@ class ActorConfig:
     scenarios: tuple[str, ...] = ("single_lane_following",)
     seed: int = 0
     chunk_steps: int = 128             # steps per published chunk (a segment of the trainer's kind)
+    hold: int = 1                      # LBM: a new decision every `hold` ticks (TrainConfig.hold)
     max_chunks: int | None = None      # stop after this many chunks (tests, benchmarks)
     weights_retry_s: float = 0.5
     heartbeat_s: float = 1.0           # at most this long between heartbeats while running
@@ -50,6 +51,8 @@ class ActorConfig:
 
     def __post_init__(self) -> None:
         check_name("actor id", self.actor_id)
+        if self.hold < 1:
+            raise ValueError(f"hold must be >= 1 tick, got {self.hold}")
         expand_scenarios(self.scenarios)  # unknown names fail here, listing the valid ones
 
     @property
@@ -126,7 +129,7 @@ class Actor:
             subs = [self.session.declare_subscriber(self.keys.control(t), on_command)
                     for t in ("actors", cfg.actor_id)]
             self.policy = self._fetch_weights()
-            collector = Collector(scenario, self.policy, seed=cfg.episode_seed)
+            collector = Collector(scenario, self.policy, seed=cfg.episode_seed, hold=cfg.hold)
             self.state = "running"
             self._heartbeat()
             log.info("%s (%s) driving %s with weights v%d", cfg.actor_id, self.incarnation, scenario.label, self.policy.version)

@@ -48,4 +48,11 @@ def concat_batches(batches: list[Batch]) -> Batch:
                  np.concatenate(starts), np.concatenate([b.dones for b in batches]),
                  np.concatenate([b.terminated for b in batches]), [r for b in batches for r in b.reasons],
                  np.concatenate([b.final_obs for b in batches]), masks,
-                 np.concatenate([b.decided for b in batches]) if batches[0].decided is not None else None)
+                 _concat_decided(batches))
+
+
+def _concat_decided(batches: list[Batch]) -> np.ndarray | None:
+    """Decision ticks of the whole batch: a piece without them (no hold period) decided at every step."""
+    if all(b.decided is None for b in batches):
+        return None
+    return np.concatenate([b.decided if b.decided is not None else np.ones(len(b.obs), bool) for b in batches])

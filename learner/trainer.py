@@ -78,6 +78,8 @@ class TrainConfig:
         if self.warm_start < 0 or self.anchor < 0 or self.anchor_halflife < 1:
             raise ValueError(f"warm_start ({self.warm_start}) and anchor ({self.anchor}) must be >= 0, "
                              f"anchor_halflife ({self.anchor_halflife}) >= 1")
+        if self.hold < 1:
+            raise ValueError(f"hold must be >= 1 tick, got {self.hold}")
         if self.steps < self.batch:
             raise ValueError(f"steps ({self.steps}) must be at least one batch ({self.batch})")
         for name in self.scenarios:

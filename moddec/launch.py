@@ -46,7 +46,7 @@ def train_args(cfg: TrainConfig) -> list[str]:
              "--grad-penalty", str(cfg.learner.gail.grad_penalty), "--optimizer", cfg.learner.optimizer]
     args += ["--demos-dir", cfg.demos_dir, "--demo-keep", str(cfg.demo_keep), "--eval-every", str(cfg.eval_every),
              "--eval-episodes", str(cfg.eval_episodes), "--warm-start", str(cfg.warm_start), "--anchor", str(cfg.anchor),
-             "--infer-episodes", str(cfg.infer.max_episodes)]
+             "--infer-episodes", str(cfg.infer.max_episodes), "--hold", str(cfg.hold)]
     return args + (["--dataset", cfg.dataset] if cfg.dataset else [])
 
 
@@ -123,7 +123,8 @@ def launch_single_host(launch: Launch) -> int:
         if launch.record:
             procs.start("recorder", ["recorder", *common, "--out", str(out / "recordings")])
         actor_args = [a for s in cfg.scenarios for a in ("--actor-arg=-s", f"--actor-arg={s}")]
-        actor_args += [f"--actor-arg=--seed={cfg.seed}", f"--actor-arg=--chunk-steps={launch.chunk_steps}"]
+        actor_args += [f"--actor-arg=--seed={cfg.seed}", f"--actor-arg=--chunk-steps={launch.chunk_steps}",
+                       f"--actor-arg=--hold={cfg.hold}"]
         procs.start("watchdog", ["watchdog", *common, "--actors", str(launch.actors), "--log-dir", str(out / "logs"),
                                  "--hang-timeout", str(launch.hang_timeout_s), *actor_args])
         session = open_session(SessionConfig(connect=(launch.endpoint,)))

@@ -125,10 +125,11 @@ def learner(run_id, session, max_lag, checkpoint_every, no_resume, **opts) -> No
 @click.option("--scenario", "-s", "scenarios", multiple=True, default=("single_lane_following",), show_default=True)
 @click.option("--seed", type=int, default=0, show_default=True)
 @click.option("--chunk-steps", type=int, default=128, show_default=True)
+@click.option("--hold", type=int, default=1, show_default=True, help="LBM: a new decision every N ticks.")
 @click.option("--max-chunks", type=int, default=None, help="Stop after this many chunks.")
 @click.option("--health-file", type=click.Path(dir_okay=False), envvar="MODDEC_HEALTH_FILE",
               default="/tmp/moddec-actor.alive", show_default=True, help="Touched with every heartbeat (container healthchecks).")
-def actor(run_id, session, actor_id, index, restart, scenarios, seed, chunk_steps, max_chunks, health_file) -> None:
+def actor(run_id, session, actor_id, index, restart, scenarios, seed, chunk_steps, hold, max_chunks, health_file) -> None:
     """One actor: a PyBullet scene driven through the modular stack by the latest weights."""
     import torch
 
@@ -146,7 +147,7 @@ def actor(run_id, session, actor_id, index, restart, scenarios, seed, chunk_step
         logging.getLogger("moddec.actor").info("no --restart given: seeds from restart number %d", restart)
     try:
         cfg = ActorConfig(run=run_id, actor_id=actor_id, index=index, restart=restart, scenarios=tuple(scenarios),
-                          seed=seed, chunk_steps=chunk_steps, max_chunks=max_chunks, health_file=health_file,
+                          seed=seed, chunk_steps=chunk_steps, hold=hold, max_chunks=max_chunks, health_file=health_file,
                           session=session)
     except (KeyError, ValueError) as e:
         raise ModdecError(str(e).strip('"')) from None

@@ -41,6 +41,8 @@ TRAIN_OPTIONS = [
     click.option("--anchor", type=float, default=None,
                  help="LBM with warm start: weight of the inferred decisions' likelihood after each update, "
                       "halved every 25 updates (behaviour cloning as a regulariser; default: TrainConfig's, 1.0; 0: none)."),
+    click.option("--hold", type=int, default=1, show_default=True,
+                 help="LBM: a new decision every N ticks (re-planned every tick in between; held ticks train the value only)."),
     click.option("--infer-episodes", type=int, default=None,
                  help="Warm start: demonstrations per sub-environment to infer decisions from "
                       "(default: InferenceConfig's, 30; 0: all; cached)."),
@@ -81,8 +83,6 @@ def _given(**options) -> dict:
 @main.command()
 @train_options
 @click.option("--envs", type=int, default=2, show_default=True, help="Environment copies in this process.")
-@click.option("--hold", type=int, default=1, show_default=True,
-              help="LBM: a new decision every N ticks (re-planned every tick in between); single process only.")
 @click.option("--epochs", type=int, default=50, show_default=True, help="bc: passes over the demonstrations.")
 @click.option("--resume", type=click.Path(dir_okay=False, path_type=Path), default=None, help="Checkpoint to continue from.")
 @click.option("--checkpoint-every", type=int, default=10, show_default=True, help="Iterations between checkpoints.")
@@ -91,7 +91,7 @@ def _given(**options) -> dict:
 @click.option("--run", "run_id", default="default", show_default=True, help="Run id (distributed: part of every key).")
 @click.option("--port", type=int, default=7447, show_default=True, help="Distributed: the router's port on 127.0.0.1.")
 @click.option("--chunk-steps", type=int, default=128, show_default=True, help="Distributed: steps per published chunk.")
-def train(envs, hold, epochs, resume, checkpoint_every, actors, run_id, port, chunk_steps, **opts) -> None:
+def train(envs, epochs, resume, checkpoint_every, actors, run_id, port, chunk_steps, **opts) -> None:
     """Train a policy from demonstrations; checkpoints, metrics.csv, TensorBoard and a learning curve.
 
     With --actors N the same training runs as a distributed system on this host (the learner
@@ -105,9 +105,7 @@ def train(envs, hold, epochs, resume, checkpoint_every, actors, run_id, port, ch
 
     torch.set_num_threads(1)  # small networks: the simulation, not torch, is the cost
     try:
-        cfg = train_config(envs=envs, hold=hold, bc_epochs=epochs, checkpoint_every=checkpoint_every, **opts)
-        if actors and hold != 1:
-            raise ValueError("--hold is for the single-process trainer for now (chunks carry no decision ticks yet)")
+        cfg = train_config(envs=envs, bc_epochs=epochs, checkpoint_every=checkpoint_every, **opts)
         if actors:
             from moddec.launch import Launch, launch_single_host
 

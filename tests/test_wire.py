@@ -1,11 +1,14 @@
 """The wire format and the learner's intake: exact round trips of real chunks and weights, every
 message valid against its schema in proto/, and every kind of bad input refused and counted."""
 
+import dataclasses
+
 import msgpack
 import numpy as np
 import pytest
 from jsonschema import Draft202012Validator
 
+from common.batch import concat_batches
 from common.collector import Collector
 from common.proto import schema
 from common.scenarios import get_scenario
@@ -13,7 +16,7 @@ from common.stack.decision import DecisionSpace
 from common.stack.observation import LAYOUT, LAYOUT_VERSION
 from common.wire.keys import Keys
 from common.wire.messages import (MAX_MESSAGE_BYTES, ChunkId, TrajChunk, WireError, decode, decode_chunk, encode,
-                                  encode_chunk, message, policy_from_weights, weights_message)
+                                  encode_chunk, message, pack_array, policy_from_weights, weights_message)
 from learner.algo import Learner, LearnerConfig
 from learner.intake import ChunkIntake, IntakeConfig
 
@@ -57,6 +60,35 @@ def test_chunk_round_trip_is_exact(segments):
     assert np.array_equal(b.final_obs[done], g.final_obs[done]) and g.reasons == b.reasons
     if algo == "lbm":
         assert all(np.array_equal(x, y) for x, y in zip(b.masks, g.masks))
+
+
+def test_a_held_lbm_chunk_carries_its_decision_ticks_and_an_e2e_chunk_may_not():
+    learner = _learner("lbm")
+    c = Collector(get_scenario("single_lane_following"), learner, seed=3, hold=3)
+    try:
+        seg = c.collect(40)
+    finally:
+        c.close()
+    assert seg.batch.decided is not None and 0 < seg.batch.decided.sum() < 40
+    msg = msgpack.unpackb(encode_chunk(_chunk("lbm", seg, 0)), raw=False)
+    _validate("traj_chunk", msg)
+    got = decode_chunk(encode(msg), LAYOUT.size, LAYOUT_VERSION)
+    assert np.array_equal(got.batch.decided, seg.batch.decided)
+    msg["decided"] = pack_array(np.ones(39, bool), "|u1")          # one flag short
+    with pytest.raises(WireError, match="decided"):
+        decode_chunk(encode(msg), LAYOUT.size, LAYOUT_VERSION)
+    mixed = concat_batches([seg.batch, dataclasses.replace(seg.batch, decided=None)])  # no hold: decided everywhere
+    assert mixed.decided[:40].tolist() == seg.batch.decided.tolist() and mixed.decided[40:].all()
+
+
+def test_an_e2e_chunk_with_decision_ticks_is_refused(segments):
+    algo, segs = segments
+    if algo != "e2e":
+        pytest.skip("e2e only")
+    msg = msgpack.unpackb(encode_chunk(_chunk(algo, segs[0], 0)), raw=False)
+    msg["decided"] = pack_array(np.ones(len(segs[0].batch.obs), bool), "|u1")
+    with pytest.raises(WireError, match="decision ticks"):
+        decode_chunk(encode(msg), LAYOUT.size, LAYOUT_VERSION)
 
 
 def _validate(kind, msg):

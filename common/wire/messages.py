@@ -152,6 +152,7 @@ def encode_chunk(chunk: TrajChunk) -> bytes:
         actions=pack_array(b.actions, "<i4" if lbm else "<f4"), log_prob=pack_array(b.log_prob, "<f4"),
         masks=pack_array(np.concatenate(b.masks, axis=1), "|u1") if lbm else None,
         head_sizes=[m.shape[1] for m in b.masks] if lbm else None,
+        decided=pack_array(b.decided, "|u1") if b.decided is not None else None,
         controls=pack_array(b.controls, "<f4"), segment_start=pack_array(b.segment_start, "<i4"),
         dones=pack_array(b.dones, "|u1"), terminated=pack_array(b.terminated, "|u1"), reasons=reasons,
         final_obs_rows=pack_array(rows, "<i4"), final_obs=pack_array(b.final_obs[rows], "<f4"),
@@ -193,9 +194,13 @@ def _decode_chunk(payload: bytes, obs_size: int, layout_version: str, max_bytes:
         if not all(m[np.arange(n), actions[:, k]].all() for k, m in enumerate(masks)):
             raise WireError("invalid", "a chunk step took a masked decision")
         lp_cols = len(sizes)
+        decided = msg.get("decided")
+        if decided is not None:  # (a decision held from the previous chunk may open this one)
+            decided = unpack_array(decided, "decided", "|u1", (n,)).astype(bool)
     else:
-        if msg["masks"] is not None or msg["head_sizes"] is not None:
-            raise WireError("invalid", "an e2e chunk carries no decision masks or head sizes")
+        if msg["masks"] is not None or msg["head_sizes"] is not None or msg.get("decided") is not None:
+            raise WireError("invalid", "an e2e chunk carries no decision masks, head sizes or decision ticks")
+        decided = None
         actions = unpack_array(msg["actions"], "actions", "<f4", (n, 2))
         masks, lp_cols = None, 2
     log_prob = unpack_array(msg["log_prob"], "log_prob", "<f4", (n, lp_cols))
@@ -227,7 +232,7 @@ def _decode_chunk(payload: bytes, obs_size: int, layout_version: str, max_bytes:
         raise WireError("invalid", "episodes must be a list of metric maps")
     try:
         batch = Batch(obs, actions.astype(np.int64) if lbm else actions, log_prob, controls, starts.astype(np.int64),
-                      dones, terminated, reasons, final, masks)
+                      dones, terminated, reasons, final, masks, decided)
     except ValueError as e:
         raise WireError("invalid", str(e)) from None
     return TrajChunk(msg["run"], cid, _int(msg, "episode"), _int(msg, "policy_version"), algo, str(msg["scenario"]),

@@ -81,12 +81,12 @@ def test_lane_keeping_on_straight_bend_and_turn(seed):
     assert np.abs(tr[:, 1]).max() < TURN_CROSS_TRACK_MAX
 
 
-def _stop_run(seed: int, ticks: int = 300):
+def _stop_run(seed: int, ticks: int = 300, driver: ModularDriver | None = None):
     cfg = get_scenario("overtake").model_copy(update={"zombies": (), "time_limit": 30.0})
     scene = Scene(cfg, visuals=False)
     try:
         scene.reset(seed)
-        driver = ModularDriver()
+        driver = driver or ModularDriver()
         rows = []  # (throttle_brake, speed after the tick, route s, accel)
         for _ in range(ticks):
             _, _, out = driver.execute((KEEP, 3, 0), compute_masks(driver.space, scene), scene)
@@ -111,14 +111,19 @@ def test_a_stop_decision_brakes_to_rest_and_holds_there(seed):
     assert np.allclose(throttle[rest + 1:], -ControllerConfig().hold_brake)
 
 
-@pytest.mark.xfail(strict=True, reason="each plan starts from the measured acceleration and the speed PID adds "
-                   "kp * (previewed plan speed - speed) on top of the plan's acceleration, so braking escalates "
-                   "tick by tick (a 0 km/h / 40 m decision from 33.5 km/h stops in ~9 m at ~6 m/s^2). Planning "
-                   "from the committed plan's acceleration fixes this but made the rule-based module collide at "
-                   "merges (its stop-line timing relies on the harder braking); open in issue 3")
 def test_a_stop_decision_brakes_no_harder_than_the_planner_allows():
     rows = _stop_run(MODEL_SEEDS["sedan"], ticks=120)
     assert -rows[:, 3].min() < PLANNER_A_MIN + 0.5
+
+
+def test_planning_from_the_measured_acceleration_escalates_the_braking():
+    """Why plans start from the committed plan's acceleration: from the measured one, the speed
+    PID's correction feeds back into every new plan (the same stop decision brakes far harder)."""
+    stitched = _stop_run(MODEL_SEEDS["sedan"], ticks=120)
+    measured = _stop_run(MODEL_SEEDS["sedan"], ticks=120, driver=ModularDriver(stitch_tolerance=0.0))
+    assert -measured[:, 3].min() > PLANNER_A_MIN + 1.0 > -stitched[:, 3].min() + 1.0
+    rest = [int(np.argmax(r[:, 1] < REST_SPEED)) for r in (stitched, measured)]
+    assert stitched[rest[0], 2] - stitched[0, 2] > measured[rest[1], 2] - measured[0, 2] + 3.0  # stops later, gentler
 
 
 # ---- control() as a pure function -------------------------------------------------------------

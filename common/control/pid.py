@@ -65,6 +65,7 @@ class ControlOutput:
     heading_error: float
     speed_error: float
     state: ControllerState = field(repr=False)
+    plan: Trajectory | None = field(default=None, repr=False, compare=False)  # the plan this control tracks
 
     @property
     def u(self) -> tuple[float, float]:
@@ -126,7 +127,7 @@ def control(cfg: ControllerConfig, model: VehicleModel, dt: float, plan: Traject
             lon_integral = cs.lon_integral  # the pedal is saturated: no windup
     new = ControllerState(lat_integral, lat_error, lon_integral, speed_error)
     return ControlOutput(max(-1.0, min(1.0, steer)), max(-1.0, min(1.0, throttle)),
-                         cross_track, heading_error, speed_error, new)
+                         cross_track, heading_error, speed_error, new, plan)
 
 
 def _pedal(model: VehicleModel, speed: float, accel: float) -> float:

@@ -29,18 +29,25 @@ class ModularDriver:
     space: DecisionSpace = field(default_factory=DecisionSpace)
     planner_config: PlannerConfig = field(default_factory=PlannerConfig)
     controller_config: ControllerConfig = field(default_factory=ControllerConfig)
+    stitch_tolerance: float = 1.0
+    """m/s: while the car's speed is within this of what the committed plan expected now, the next
+    plan starts from that plan's acceleration instead of the measured one. Planning from the measured
+    acceleration fed the speed PID's correction back into every new plan, so braking escalated tick
+    by tick (a 40 m stop decision from 33 km/h braked at 6 m/s^2 and stopped within 9 m).
+    0: always plan from the measured acceleration."""
 
     def __post_init__(self) -> None:
-        self.planner = Planner(self.planner_config)
-        self.controller_state = ControllerState()
-        self.last_plan: Trajectory | None = None
+        if self.stitch_tolerance < 0.0:
+            raise ValueError(f"stitch_tolerance must be >= 0, got {self.stitch_tolerance}")
+        self.reset()
 
     def reset(self) -> None:
         """A fresh episode: controller state and the planner's warm start both restart, so an
         episode depends only on its own seed, not on the episodes this driver drove before."""
         self.planner = Planner(self.planner_config)
         self.controller_state = ControllerState()
-        self.last_plan = None
+        self.last_plan: Trajectory | None = None
+        self.committed_plan: Trajectory | None = None
 
     def target(self, decision: Decision, scene) -> Target:
         route, rp = scene.route, scene.route_pos
@@ -54,11 +61,19 @@ class ModularDriver:
                       self.space.target_speeds[decision.speed] / 3.6)
 
     def plan(self, target: Target, scene) -> Trajectory:
-        """Re-plan from the measured state (receding horizon, as the authors did)."""
+        """Re-plan from the measured pose and speed (receding horizon, as the authors did) and from
+        the acceleration the committed plan expects now, while the car keeps to that plan's speed."""
         st, rp = scene.state, scene.route_pos
         limit = scene.route.lanes[rp.index].speed_limit
-        return self.planner.plan(st.x, st.y, st.yaw, max(st.speed, 0.0), scene.ego_accel, scene.route, rp.s,
-                                 target.lateral_offset, target.goal_distance, target.speed, limit)
+        return self.planner.plan(st.x, st.y, st.yaw, max(st.speed, 0.0), self._start_accel(scene), scene.route,
+                                 rp.s, target.lateral_offset, target.goal_distance, target.speed, limit)
+
+    def _start_accel(self, scene) -> float:
+        c = self.committed_plan
+        if c is None or self.stitch_tolerance == 0.0:
+            return scene.ego_accel
+        k = min(int(round(scene.sim.tick / (c.t[1] - c.t[0]))), len(c.t) - 1)  # one tick into that plan
+        return float(c.a[k]) if abs(float(c.v[k]) - scene.state.speed) <= self.stitch_tolerance else scene.ego_accel
 
     def preview(self, target: Target, scene) -> ControlOutput:
         """The control this target would give now, without advancing the controller."""
@@ -69,6 +84,7 @@ class ModularDriver:
 
     def commit(self, out: ControlOutput) -> tuple[float, float]:
         self.controller_state = out.state
+        self.committed_plan = out.plan
         return out.u
 
     def execute(self, decision, masks: DecisionMasks, scene) -> tuple[Decision, Target, ControlOutput]:

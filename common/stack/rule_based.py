@@ -28,6 +28,8 @@ class RuleConfig:
     follow_release: float = 2.5           # ... until the gap exceeds release * RSS distance
     junction_lookahead: float = 60.0      # m before a stop line where the ego starts to care
     decision_zone: float = 6.0            # m before the stop line where gaps are judged
+    creep_zone: float = 12.0              # m before it: from here the ego approaches at creep_speed, so that
+    creep_speed: float = 10.0 / 3.6       # m/s  a stop decided in the decision zone ends before the line
     approach_speed: float = 20.0 / 3.6    # m/s towards a stop line with priority traffic about
     crossing_margin: float = 1.5          # s between the ego clearing a crossing and a car arriving
     merge_response: float = 1.0           # s, response time granted to the car a junction merge puts behind us:
@@ -35,6 +37,8 @@ class RuleConfig:
     overtake_trigger_gap: float = 45.0    # m: a slow leader this close starts an overtake
     overtake_speed_deficit: float = 5.0 / 3.6
     overtake_speed: float = 40.0 / 3.6
+    basket_hysteresis: float = 0.6        # keep the last speed basket while the wanted speed stays within
+    # this share of a basket step of it (a leader at 15 km/h must not flip the choice between 10 and 20)
 
 
 def _nearest_basket(values, target: float, below: bool = False) -> int:
@@ -51,14 +55,13 @@ class RuleBasedAgent:
     def __init__(self, space: DecisionSpace | None = None, cfg: RuleConfig | None = None) -> None:
         self.space = space or DecisionSpace()
         self.cfg = cfg or RuleConfig()
+        self.reset(None)
+
+    def reset(self, scene: Scene | None) -> None:
         self.stage = "follow"   # overtake stage: follow -> left -> pass -> right -> follow
         self.overtaken: int | None = None
         self.following = False
-
-    def reset(self, scene: Scene) -> None:
-        self.stage = "follow"
-        self.overtaken = None
-        self.following = False
+        self.speed_basket: int | None = None
 
     def _side_is_faster(self, scene: Scene, side, leader: Neighbour) -> bool:
         """Overtaking only pays if the lane beside is not held up by a car as slow as the leader."""
@@ -87,7 +90,10 @@ class RuleBasedAgent:
         d_min = rss.longitudinal_same_direction(v_ego, max(leader.speed, 0.0), self.cfg.rss)
         if leader.gap < d_min:
             self.following = True
-            return (0.0 if leader.gap < 0.5 * d_min else max(0.0, leader.speed - 2.0)), True
+            # no faster than the leader (its speed rounded down to a basket) lets the gap open again;
+            # below half the distance, stop (its speed minus a margin rounded down to 0 at every tick
+            # the gap dipped under d_min, and the choice flipped between stop and 20 km/h)
+            return (0.0 if leader.gap < 0.5 * d_min else max(0.0, leader.speed)), True
         limit = self.cfg.follow_release if self.following else self.cfg.follow_margin
         self.following = leader.gap < limit * d_min
         return (min(desired, leader.speed), False) if self.following else (desired, False)
@@ -95,8 +101,9 @@ class RuleBasedAgent:
     def _junction(self, scene: Scene) -> tuple[float | None, float | None]:
         """(distance to the stop line where the ego must wait or None, speed cap or None).
 
-        Far from a stop line with priority traffic the ego approaches at ``approach_speed``; within
-        ``decision_zone`` of it, it judges every conflict: a merge needs the RSS gap to the car that
+        Far from a stop line with priority traffic the ego approaches at ``approach_speed``, within
+        ``creep_zone`` at ``creep_speed`` (the smallest goal distance is 10 m: a stop decided later at
+        approach speed ran over the line); within ``decision_zone`` of it, it judges every conflict: a merge needs the RSS gap to the car that
         will be behind it once merged, a crossing needs the car to arrive ``crossing_margin`` after
         the ego has cleared the point."""
         route, rp, tr = scene.route, scene.route_pos, scene.traffic
@@ -113,7 +120,7 @@ class RuleBasedAgent:
             if len(slots) == 0:
                 continue
             if to_stop > self.cfg.decision_zone:
-                cap = self.cfg.approach_speed
+                cap = self.cfg.approach_speed if to_stop > self.cfg.creep_zone else self.cfg.creep_speed
                 continue
             v_avg = max(0.5 * (scene.state.speed + self.cfg.cruise_speed), 2.0)
             t_clear = (max(to_point, 0.0) + scene.ego.model.length + 2.0) / v_avg
@@ -189,9 +196,21 @@ class RuleBasedAgent:
             goal = max(stop_at, 1.0)
         if speed == 0.0 and leader is not None and stop_at is None:
             goal = max(leader.gap - 3.0, 1.0)
-        k = _nearest_basket(space.target_speeds, speed * 3.6, below=round_down)
+        k = self._speed_basket(speed * 3.6, round_down)
         if not masks.speed[k]:  # the safety masks are stricter here: the fastest allowed speed below
             allowed = np.flatnonzero(masks.speed)
             k = int(allowed[allowed < k].max()) if (allowed < k).any() else int(allowed.min())
+        self.speed_basket = k
         return AgentOutput((lateral if masks.lateral[lateral] else KEEP,
                             _nearest_basket(space.goal_distances, goal, below=True), k))
+
+    def _speed_basket(self, kmh: float, round_down: bool) -> int:
+        """The basket for ``kmh``: the nearest (or the fastest not above it when ``round_down``), but
+        the previous one while the wanted speed stays near it (hysteresis against chatter)."""
+        baskets = np.asarray(self.space.target_speeds, dtype=float)
+        k = _nearest_basket(baskets, kmh, below=round_down)
+        prev = self.speed_basket
+        if prev is None or prev == k or (round_down and baskets[prev] > kmh + 1e-6):
+            return k
+        step = float(np.min(np.diff(baskets))) if len(baskets) > 1 else 1.0
+        return prev if abs(kmh - baskets[prev]) <= self.cfg.basket_hysteresis * step else k

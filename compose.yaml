@@ -42,7 +42,7 @@ services:
     <<: *moddec
     command: ["learner", "-s", "${MODDEC_SCENARIO:-single_lane_following}", "--algo", "${MODDEC_ALGO:-lbm}",
               "--steps", "${MODDEC_STEPS:-50000}", "--seed", "${MODDEC_SEED:-0}", "--window", "${MODDEC_WINDOW:-1}",
-              "--out", "/data/checkpoints/${MODDEC_RUN:-default}"]
+              "--hold", "${MODDEC_HOLD:-1}", "--out", "/data/checkpoints/${MODDEC_RUN:-default}"]
     environment:
       MODDEC_RUN: ${MODDEC_RUN:-default}
       MODDEC_ROUTER: ${MODDEC_ROUTER:-tcp/127.0.0.1:7447}
@@ -68,7 +68,7 @@ services:
   actor:
     <<: *moddec
     command: ["actor", "-s", "${MODDEC_SCENARIO:-single_lane_following}", "--seed", "${MODDEC_SEED:-0}",
-              "--chunk-steps", "${MODDEC_CHUNK_STEPS:-128}"]
+              "--chunk-steps", "${MODDEC_CHUNK_STEPS:-128}", "--hold", "${MODDEC_HOLD:-1}"]
     deploy:
       replicas: ${MODDEC_ACTORS:-2}
     depends_on:

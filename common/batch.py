@@ -29,6 +29,8 @@ class Batch:
         for name in ("actions", "log_prob", "controls", "dones", "terminated", "final_obs"):
             if len(getattr(self, name)) != t:
                 raise ValueError(f"batch field {name} has {len(getattr(self, name))} rows, obs has {t}")
+        if self.decided is not None and len(self.decided) != t:
+            raise ValueError(f"batch field decided has {len(self.decided)} rows, obs has {t}")
         for name in ("obs", "log_prob", "controls", "final_obs"):
             if not np.all(np.isfinite(getattr(self, name))):
                 raise ValueError(f"batch field {name} contains NaN or infinity")

@@ -8,7 +8,7 @@ from common.scenarios import ZombieGroup, get_scenario
 from common.sim.scene import ZOMBIE_SIZE, Scene
 from common.stack import rss
 from common.stack.rollout import generate_traj
-from common.stack.rule_based import LEFT, RIGHT, RuleBasedAgent
+from common.stack.rule_based import LEFT, RIGHT, RuleBasedAgent, RuleConfig
 
 SEEDS = (0, 1, 2)
 LANE_WIDTH = 3.5
@@ -166,3 +166,21 @@ def test_rss_lateral_by_hand():
     q = rss.RSSParams(rho=0.5, lat_accel_max=1.0, lat_brake_min=2.0, mu=0.3)
     # v1 1 -> 1.5, v2 0 -> -0.5: 0.3 + [2.5/2*0.5 + 2.25/4 - (-0.5/2*0.5 - 0.25/4)]
     assert rss.lateral(1.0, 0.0, q) == pytest.approx(0.3 + 0.625 + 0.5625 + 0.125 + 0.0625)
+
+
+def test_speed_baskets_keep_their_choice_near_it_but_never_above_a_round_down():
+    agent = RuleBasedAgent()                          # baskets 0, 10, 20, 30, 40 km/h; hysteresis 0.6 x 10
+    assert agent._speed_basket(15.0, False) == 1      # a tie, first time: the nearest
+    agent.speed_basket = 2
+    assert agent._speed_basket(15.0, False) == 2      # a leader at 15 km/h does not flip 20 -> 10 ...
+    assert agent._speed_basket(13.0, False) == 1      # ... until it is 7 km/h away
+    assert agent._speed_basket(15.0, True) == 1       # closer than the RSS distance: never above the wish
+    agent.speed_basket = 1
+    assert agent._speed_basket(15.5, False) == 1 and agent._speed_basket(16.5, False) == 2
+
+
+def test_rule_config_refuses_inconsistent_zones():
+    with pytest.raises(ValueError, match="creep_zone"):
+        RuleConfig(creep_zone=3.0)
+    with pytest.raises(ValueError, match="basket_hysteresis"):
+        RuleConfig(basket_hysteresis=1.0)

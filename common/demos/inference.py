@@ -145,7 +145,8 @@ def _cache_path(ds: Dataset, label: str, cfg: InferenceConfig) -> Path:
     subset = content_hash({label: ds.index["variants"][label]})  # other sub-environments do not matter
     # the labels are what this planner and controller needed to reproduce the driver: they key the cache too
     key = {"dataset": subset, "labels": [label], "space": DecisionSpace().model_dump(), **asdict(cfg),
-           "planner": asdict(PlannerConfig()), "controller": asdict(ControllerConfig())}
+           "planner": asdict(PlannerConfig()), "controller": asdict(ControllerConfig()),
+           "stitch_tolerance": ModularDriver.stitch_tolerance}
     digest = hashlib.sha256(json.dumps(key, sort_keys=True).encode()).hexdigest()[:16]
     return ds.root / "inferred" / f"decisions-{digest}.npz"
 

@@ -77,13 +77,14 @@ def bench_planner(n_calls: int = 2000, seed: int = 0, cfg: PlannerConfig = Plann
     """Median / p95 / max milliseconds of warm full plans, their path and QP parts (replayed on the
     same inputs), and the cold costs; plus QP iteration counts and how many plans fell back.
 
-    The warm plans are timed ``repeats`` times over the same inputs and the quietest repeat (lowest
-    median) is reported with every repeat's median beside it: on a shared machine, other load
-    only ever adds time, and the spread shows how much it did."""
+    The closed loop records the inputs; fresh planners then replay them ``repeats`` times (the same
+    warm-start sequence each time) and the quietest repeat (lowest median) is reported with every
+    repeat's median beside it: on a shared machine other load only ever adds time, and the spread
+    shows how much it did."""
     if repeats < 1:
         raise ValueError(f"repeats must be >= 1, got {repeats}")
-    calls, plan_ms, fallbacks = _closed_loop_calls(n_calls, seed, cfg)
-    runs = [plan_ms] + [_replay_plans(calls, cfg) for _ in range(repeats - 1)]
+    calls, _, fallbacks = _closed_loop_calls(n_calls, seed, cfg)
+    runs = [_replay_plans(calls, cfg) for _ in range(repeats)]   # alike: each a fresh planner on the same inputs
     medians = [float(np.median(r)) for r in runs]
     plan_ms = runs[int(np.argmin(medians))]
 

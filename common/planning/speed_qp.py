@@ -96,7 +96,6 @@ import scipy.sparse as sp
 
 _SOLVED = osqp.SolverStatus.OSQP_SOLVED
 _SOLVED_INACCURATE = osqp.SolverStatus.OSQP_SOLVED_INACCURATE
-_POLISHED = 1                                  # info.status_polish of a successful polish
 _D1 = np.array([0.0, 1.0, 2.0, 3.0, 4.0])      # s'(1) row
 _D2 = np.array([0.0, 0.0, 2.0, 6.0, 12.0])     # s''(1) row
 _POWERS = np.arange(5.0)
@@ -401,13 +400,15 @@ class SpeedQP:
             self._solver.update(q=q, l=l, u=u)
         res = self._solver.solve(raise_error=False)
         iters = res.info.iter
-        if res.info.status_val == _SOLVED and res.info.status_polish != _POLISHED and cfg.refine_eps > 0.0:
-            # polishing missed the active set: the ADMM iterate is only eps-accurate (~1e-4 m off the
-            # optimum); continue from it to a tighter tolerance (a few percent of solves)
+        if res.info.status_val == _SOLVED and res.info.status_polish < 0 and cfg.refine_eps > 0.0:
+            # polishing failed: the ADMM iterate is only eps-accurate (~1e-4 m off the optimum);
+            # continue from it to a tighter tolerance (under 1 % of solves), keeping it if that fails
             self._solver.update_settings(eps_abs=cfg.refine_eps, eps_rel=cfg.refine_eps)
-            res = self._solver.solve(raise_error=False)
+            refined = self._solver.solve(raise_error=False)
             self._solver.update_settings(eps_abs=cfg.eps_abs, eps_rel=cfg.eps_rel)
-            iters += res.info.iter
+            iters += refined.info.iter
+            if refined.info.status_val == _SOLVED:
+                res = refined
         status = res.info.status_val
         x = res.x
         if status == _SOLVED or (status == _SOLVED_INACCURATE and self._sane(x, D, v_now, a_now)):

@@ -50,7 +50,7 @@ class Route:
         s = np.atleast_1d(np.asarray(s, dtype=float))
         d = np.broadcast_to(np.asarray(d, dtype=float), s.shape)
         idx = self.index_at(s)
-        if idx.min() == idx.max():   # the usual case (one lane): no masking
+        if idx.size and idx.min() == idx.max():   # the usual case (one lane): no masking
             i = int(idx[0])
             return self.lanes[i].geometry.position(s - self.starts[i], d)
         out = np.empty(s.shape + (2,))
@@ -62,7 +62,7 @@ class Route:
     def heading(self, s) -> np.ndarray:
         s = np.atleast_1d(np.asarray(s, dtype=float))
         idx = self.index_at(s)
-        if idx.min() == idx.max():
+        if idx.size and idx.min() == idx.max():
             i = int(idx[0])
             return self.lanes[i].geometry.heading(s - self.starts[i])
         out = np.empty(s.shape)

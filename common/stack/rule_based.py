@@ -40,6 +40,14 @@ class RuleConfig:
     basket_hysteresis: float = 0.6        # keep the last speed basket while the wanted speed stays within
     # this share of a basket step of it (a leader at 15 km/h must not flip the choice between 10 and 20)
 
+    def __post_init__(self) -> None:
+        if not 0.0 <= self.decision_zone <= self.creep_zone <= self.junction_lookahead:
+            raise ValueError("need 0 <= decision_zone <= creep_zone <= junction_lookahead")
+        if min(self.cruise_speed, self.creep_speed, self.approach_speed, self.merge_response) <= 0.0:
+            raise ValueError("cruise, creep and approach speeds and merge_response must be > 0")
+        if not 0.0 <= self.basket_hysteresis < 1.0:
+            raise ValueError(f"basket_hysteresis must be in [0, 1), got {self.basket_hysteresis}")
+
 
 def _nearest_basket(values, target: float, below: bool = False) -> int:
     values = np.asarray(values, dtype=float)
@@ -102,10 +110,11 @@ class RuleBasedAgent:
         """(distance to the stop line where the ego must wait or None, speed cap or None).
 
         Far from a stop line with priority traffic the ego approaches at ``approach_speed``, within
-        ``creep_zone`` at ``creep_speed`` (the smallest goal distance is 10 m: a stop decided later at
-        approach speed ran over the line); within ``decision_zone`` of it, it judges every conflict: a merge needs the RSS gap to the car that
-        will be behind it once merged, a crossing needs the car to arrive ``crossing_margin`` after
-        the ego has cleared the point."""
+        ``creep_zone`` at ``creep_speed`` (the smallest goal distance is 10 m: a stop decided later
+        at approach speed ran over the line); within ``decision_zone`` of it, it judges every
+        conflict: a merge needs the RSS gap to the car that will be behind it once merged, a
+        crossing needs the car to arrive ``crossing_margin`` after the ego has cleared the point.
+        Several stop lines ahead: the lowest cap holds."""
         route, rp, tr = scene.route, scene.route_pos, scene.traffic
         cap = None
         for k, c in enumerate(tr.conflicts):
@@ -120,7 +129,8 @@ class RuleBasedAgent:
             if len(slots) == 0:
                 continue
             if to_stop > self.cfg.decision_zone:
-                cap = self.cfg.approach_speed if to_stop > self.cfg.creep_zone else self.cfg.creep_speed
+                v_cap = self.cfg.approach_speed if to_stop > self.cfg.creep_zone else self.cfg.creep_speed
+                cap = v_cap if cap is None else min(cap, v_cap)
                 continue
             v_avg = max(0.5 * (scene.state.speed + self.cfg.cruise_speed), 2.0)
             t_clear = (max(to_point, 0.0) + scene.ego.model.length + 2.0) / v_avg
@@ -194,13 +204,13 @@ class RuleBasedAgent:
         if stop_at is not None:
             speed, round_down = 0.0, True
             goal = max(stop_at, 1.0)
-        if speed == 0.0 and leader is not None and stop_at is None:
-            goal = max(leader.gap - 3.0, 1.0)
         k = self._speed_basket(speed * 3.6, round_down)
         if not masks.speed[k]:  # the safety masks are stricter here: the fastest allowed speed below
             allowed = np.flatnonzero(masks.speed)
             k = int(allowed[allowed < k].max()) if (allowed < k).any() else int(allowed.min())
         self.speed_basket = k
+        if space.target_speeds[k] == 0.0 and leader is not None and stop_at is None:
+            goal = max(leader.gap - 3.0, 1.0)  # stopping for the car ahead: behind it
         return AgentOutput((lateral if masks.lateral[lateral] else KEEP,
                             _nearest_basket(space.goal_distances, goal, below=True), k))
 
@@ -212,5 +222,6 @@ class RuleBasedAgent:
         prev = self.speed_basket
         if prev is None or prev == k or (round_down and baskets[prev] > kmh + 1e-6):
             return k
-        step = float(np.min(np.diff(baskets))) if len(baskets) > 1 else 1.0
+        levels = np.unique(baskets)
+        step = float(np.min(np.diff(levels))) if len(levels) > 1 else 1.0
         return prev if abs(kmh - baskets[prev]) <= self.cfg.basket_hysteresis * step else k

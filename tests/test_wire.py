@@ -81,14 +81,17 @@ def test_a_held_lbm_chunk_carries_its_decision_ticks_and_an_e2e_chunk_may_not():
     assert mixed.decided[:40].tolist() == seg.batch.decided.tolist() and mixed.decided[40:].all()
 
 
-def test_an_e2e_chunk_with_decision_ticks_is_refused(segments):
+def test_decision_ticks_are_taken_from_lbm_chunks_and_refused_on_e2e_ones(segments):
     algo, segs = segments
-    if algo != "e2e":
-        pytest.skip("e2e only")
     msg = msgpack.unpackb(encode_chunk(_chunk(algo, segs[0], 0)), raw=False)
-    msg["decided"] = pack_array(np.ones(len(segs[0].batch.obs), bool), "|u1")
-    with pytest.raises(WireError, match="decision ticks"):
-        decode_chunk(encode(msg), LAYOUT.size, LAYOUT_VERSION)
+    n = len(segs[0].batch.obs)
+    msg["decided"] = pack_array(np.arange(n) % 2 == 0, "|u1")
+    if algo == "e2e":  # no decisions to hold
+        with pytest.raises(WireError, match="decision ticks"):
+            decode_chunk(encode(msg), LAYOUT.size, LAYOUT_VERSION)
+    else:
+        got = decode_chunk(encode(msg), LAYOUT.size, LAYOUT_VERSION)
+        assert got.batch.decided.tolist() == (np.arange(n) % 2 == 0).tolist()
 
 
 def _validate(kind, msg):

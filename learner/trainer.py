@@ -54,7 +54,9 @@ class TrainConfig:
     infer: InferenceConfig = field(default_factory=InferenceConfig)  # which demonstration steps get labelled, how
     anchor: float = 1.0            # LBM with warm start: weight of the inferred decisions' likelihood after each
                                    # update (behaviour cloning as a regulariser; 0: none) ...
-    anchor_halflife: int = 25      # ... halved every this many updates
+    anchor_halflife: int = 25      # ... halved every this many updates ...
+    anchor_floor: float = 0.25     # ... down to this fraction of it and no lower: once it had faded to 1/16 the
+                                   # policy drifted into time-outs on car following (session 5)
     checkpoint_every: int = 10
     eval_every: int = 0            # updates between held-out evaluations (0: none); they cost simulation time
     eval_episodes: int = 5         # per sub-environment, seeds eval_seed, eval_seed + 1, ... (the same each time)
@@ -70,7 +72,12 @@ class TrainConfig:
                 "dataset": self.dataset or self.demos_dir, "eval_every": self.eval_every,
                 "eval_episodes": self.eval_episodes, "window": self.learner.gail.window,
                 "grad_penalty": self.learner.gail.grad_penalty, "optimizer": self.learner.optimizer,
-                "anchor": self.anchor if self.algo == "lbm" else 0.0, "anchor_halflife": self.anchor_halflife}
+                "anchor": self.anchor if self.algo == "lbm" else 0.0, "anchor_halflife": self.anchor_halflife,
+                "anchor_floor": self.anchor_floor}
+
+    def anchor_weight(self, iteration: int) -> float:
+        """The anchor's weight after ``iteration`` updates: halving, but never below the floor."""
+        return self.anchor * max(self.anchor_floor, 0.5 ** (iteration / self.anchor_halflife))
 
     def __post_init__(self) -> None:
         if self.envs and self.batch % self.envs:
@@ -78,6 +85,8 @@ class TrainConfig:
         if self.warm_start < 0 or self.anchor < 0 or self.anchor_halflife < 1:
             raise ValueError(f"warm_start ({self.warm_start}) and anchor ({self.anchor}) must be >= 0, "
                              f"anchor_halflife ({self.anchor_halflife}) >= 1")
+        if not 0.0 <= self.anchor_floor <= 1.0:
+            raise ValueError(f"anchor_floor must be a fraction in [0, 1] of the anchor's weight, got {self.anchor_floor}")
         if self.hold < 1:
             raise ValueError(f"hold must be >= 1 tick, got {self.hold}")
         if self.steps < self.batch:
@@ -209,7 +218,7 @@ class Trainer:
             t1 = time.perf_counter()
             stats = self.learner.update(batch, self.expert_obs, self.expert_u, self.expert_starts, self.expert_windows)
             if self.anchor_labels is not None and self.cfg.anchor > 0:
-                w = self.cfg.anchor * 0.5 ** (self.iteration / self.cfg.anchor_halflife)
+                w = self.cfg.anchor_weight(self.iteration)
                 lab = self.anchor_labels
                 stats["anchor_nll"] = self.learner.anchor_decisions(lab.obs, lab.decision, lab.masks, w)
             stats["update_s"] = time.perf_counter() - t1

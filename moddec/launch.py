@@ -46,7 +46,7 @@ def train_args(cfg: TrainConfig) -> list[str]:
              "--grad-penalty", str(cfg.learner.gail.grad_penalty), "--optimizer", cfg.learner.optimizer]
     args += ["--demos-dir", cfg.demos_dir, "--demo-keep", str(cfg.demo_keep), "--eval-every", str(cfg.eval_every),
              "--eval-episodes", str(cfg.eval_episodes), "--warm-start", str(cfg.warm_start), "--anchor", str(cfg.anchor),
-             "--infer-episodes", str(cfg.infer.max_episodes), "--hold", str(cfg.hold)]
+             "--anchor-floor", str(cfg.anchor_floor), "--infer-episodes", str(cfg.infer.max_episodes), "--hold", str(cfg.hold)]
     return args + (["--dataset", cfg.dataset] if cfg.dataset else [])
 
 

@@ -41,6 +41,8 @@ TRAIN_OPTIONS = [
     click.option("--anchor", type=float, default=None,
                  help="LBM with warm start: weight of the inferred decisions' likelihood after each update, "
                       "halved every 25 updates (behaviour cloning as a regulariser; default: TrainConfig's, 1.0; 0: none)."),
+    click.option("--anchor-floor", type=float, default=None,
+                 help="The fraction of --anchor that the halving stops at (default: TrainConfig's, 0.25; 0: fades out)."),
     click.option("--hold", type=int, default=1, show_default=True,
                  help="LBM: a new decision every N ticks (re-planned every tick in between; held ticks train the value only)."),
     click.option("--infer-episodes", type=int, default=None,
@@ -57,7 +59,7 @@ def train_options(f):
 
 
 def train_config(scenarios, algo, steps, batch, seed, dataset, demos_dir, demo_keep, out, window, grad_penalty, optimizer,
-                 eval_every, eval_episodes, warm_start, anchor, infer_episodes, **rest):
+                 eval_every, eval_episodes, warm_start, anchor, anchor_floor, infer_episodes, **rest):
     """One TrainConfig from the shared options; ValueError names what is wrong."""
     from common.demos.inference import InferenceConfig
     from learner.algo import LearnerConfig
@@ -71,7 +73,7 @@ def train_config(scenarios, algo, steps, batch, seed, dataset, demos_dir, demo_k
     return TrainConfig(scenarios=tuple(scenarios), algo=algo, steps=steps, batch=batch, seed=seed, dataset=dataset or None,
                        demos_dir=demos_dir, demo_keep=demo_keep, eval_every=eval_every, eval_episodes=eval_episodes,
                        infer=InferenceConfig(**_given(max_episodes=infer_episodes)),
-                       **_given(anchor=anchor, warm_start=warm_start),
+                       **_given(anchor=anchor, anchor_floor=anchor_floor, warm_start=warm_start),
                        out=str(out), learner=LearnerConfig(gail=gail, optimizer=optimizer), **rest)
 
 

@@ -87,6 +87,25 @@ def test_two_lane_following_does_not_drive_on_the_lane_line(seed):
     assert np.sum(lat[1:] != lat[:-1]) <= 10
 
 
+@pytest.mark.parametrize("seed", SEEDS)
+def test_following_a_car_between_two_baskets_does_not_flip_the_speed_decision(seed):
+    speed = episode("two_lane_following", seed)[0].decision[:, 2]  # leaders at 18 +- 1 km/h
+    assert np.mean(speed[1:] != speed[:-1]) < 0.05  # it flipped at 18-57 % of ticks at the bare RSS distance
+
+
+def test_closer_than_the_rss_distance_holds_until_the_gap_has_opened_by_the_release():
+    from common.sim.perception import Neighbour
+    agent = RuleBasedAgent()
+    v, v_lead = 5.0, 5.0
+    d_min = rss.longitudinal_same_direction(v, v_lead, agent.cfg.rss)
+    at = lambda gap: agent._follow_speed(v, Neighbour(0, gap, v_lead), 30 / 3.6)  # noqa: E731
+    assert at(1.1 * d_min) == (v_lead, False)   # not yet close: follow, nearest basket
+    assert at(0.9 * d_min) == (v_lead, True)    # close: rounded down
+    assert at(1.1 * d_min) == (v_lead, True)    # still close inside close_release (1.2) x d_min
+    assert at(1.3 * d_min) == (v_lead, False)   # released
+    assert at(0.4 * d_min) == (0.0, True)       # below half of it: stop
+
+
 @pytest.mark.parametrize("name,seed", [("crossroad_merge@21", 0), ("crossroad_merge@25", 1)])
 def test_yields_at_the_stop_line_and_merges_safely(name, seed):
     """The ego approaches the stop line slowly, enters only when the RSS gap to the car that will
@@ -184,3 +203,5 @@ def test_rule_config_refuses_inconsistent_zones():
         RuleConfig(creep_zone=3.0)
     with pytest.raises(ValueError, match="basket_hysteresis"):
         RuleConfig(basket_hysteresis=1.0)
+    with pytest.raises(ValueError, match="close_release"):
+        RuleConfig(close_release=0.9)

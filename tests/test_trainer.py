@@ -219,3 +219,12 @@ def test_sample_efficiency_is_the_first_evaluation_at_the_target(tmp_path):
     assert sample_efficiency(csv, 0.99) == 2048
     csv.write_text("iteration,env_steps,eval_success_rate\n1,512,0.2\n")
     assert sample_efficiency(csv, 1.0) is None
+
+
+def test_the_anchor_halves_down_to_its_floor():
+    cfg = TrainConfig(anchor=2.0, anchor_halflife=25, anchor_floor=0.25)
+    assert [cfg.anchor_weight(i) for i in (0, 25, 50, 100, 1000)] == pytest.approx([2.0, 1.0, 0.5, 0.5, 0.5])
+    faded = TrainConfig(anchor=2.0, anchor_halflife=25, anchor_floor=0.0)
+    assert faded.anchor_weight(100) == pytest.approx(2.0 / 16)
+    with pytest.raises(ValueError, match="anchor_floor"):
+        TrainConfig(anchor_floor=1.5)

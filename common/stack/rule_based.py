@@ -26,6 +26,8 @@ class RuleConfig:
     cruise_speed: float = 30.0 / 3.6      # m/s, the basket driven on free road
     follow_margin: float = 1.5            # follow at the leader's speed inside margin * RSS distance ...
     follow_release: float = 2.5           # ... until the gap exceeds release * RSS distance
+    close_release: float = 1.2            # closer than the RSS distance: no faster than the leader (rounded down)
+    # until the gap exceeds this many RSS distances (at the bare distance the choice flipped every few ticks)
     junction_lookahead: float = 60.0      # m before a stop line where the ego starts to care
     decision_zone: float = 6.0            # m before the stop line where gaps are judged
     creep_zone: float = 12.0              # m before it: from here the ego approaches at creep_speed, so that
@@ -45,6 +47,8 @@ class RuleConfig:
             raise ValueError("need 0 <= decision_zone <= creep_zone <= junction_lookahead")
         if min(self.cruise_speed, self.creep_speed, self.approach_speed, self.merge_response) <= 0.0:
             raise ValueError("cruise, creep and approach speeds and merge_response must be > 0")
+        if not 1.0 <= self.close_release <= self.follow_margin <= self.follow_release:
+            raise ValueError("need 1 <= close_release <= follow_margin <= follow_release (multiples of the RSS distance)")
         if not 0.0 <= self.basket_hysteresis < 1.0:
             raise ValueError(f"basket_hysteresis must be in [0, 1), got {self.basket_hysteresis}")
 
@@ -69,6 +73,7 @@ class RuleBasedAgent:
         self.stage = "follow"   # overtake stage: follow -> left -> pass -> right -> follow
         self.overtaken: int | None = None
         self.following = False
+        self.close = False
         self.speed_basket: int | None = None
 
     def _side_is_faster(self, scene: Scene, side, leader: Neighbour) -> bool:
@@ -91,12 +96,14 @@ class RuleBasedAgent:
         """Target speed and whether it must be rounded down (closer than the RSS distance).
 
         Following starts inside ``follow_margin`` x the RSS distance and ends only beyond
-        ``follow_release`` x it (hysteresis, so the decision does not chatter between baskets)."""
+        ``follow_release`` x it; being closer than the distance itself ends beyond ``close_release``
+        x it (hysteresis, so the decision does not chatter between baskets)."""
         if leader is None:
-            self.following = False
+            self.following = self.close = False
             return desired, False
         d_min = rss.longitudinal_same_direction(v_ego, max(leader.speed, 0.0), self.cfg.rss)
-        if leader.gap < d_min:
+        self.close = leader.gap < (self.cfg.close_release if self.close else 1.0) * d_min
+        if self.close:
             self.following = True
             # no faster than the leader (its speed rounded down to a basket) lets the gap open again;
             # below half the distance, stop (its speed minus a margin rounded down to 0 at every tick

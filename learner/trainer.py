@@ -55,8 +55,8 @@ class TrainConfig:
     anchor: float = 1.0            # LBM with warm start: weight of the inferred decisions' likelihood after each
                                    # update (behaviour cloning as a regulariser; 0: none) ...
     anchor_halflife: int = 25      # ... halved every this many updates ...
-    anchor_floor: float = 0.25     # ... down to this fraction of it and no lower: once it had faded to 1/16 the
-                                   # policy drifted into time-outs on car following (session 5)
+    anchor_floor: float = 1.0      # ... down to this fraction of it (1: it stays). Faded to 1/16 a car-following
+                                   # policy drifted into time-outs, and with a floor of 0.25 still drove slow
     checkpoint_every: int = 10
     eval_every: int = 0            # updates between held-out evaluations (0: none); they cost simulation time
     eval_episodes: int = 5         # per sub-environment, seeds eval_seed, eval_seed + 1, ... (the same each time)
@@ -73,7 +73,7 @@ class TrainConfig:
                 "eval_episodes": self.eval_episodes, "window": self.learner.gail.window,
                 "grad_penalty": self.learner.gail.grad_penalty, "optimizer": self.learner.optimizer,
                 "anchor": self.anchor if self.algo == "lbm" else 0.0, "anchor_halflife": self.anchor_halflife,
-                "anchor_floor": self.anchor_floor}
+                "anchor_floor": self.anchor_floor if self.algo == "lbm" else 0.0}
 
     def anchor_weight(self, iteration: int) -> float:
         """The anchor's weight after ``iteration`` updates: halving, but never below the floor."""

@@ -40,9 +40,10 @@ TRAIN_OPTIONS = [
                       "(default: TrainConfig's, 20; 0: none)."),
     click.option("--anchor", type=float, default=None,
                  help="LBM with warm start: weight of the inferred decisions' likelihood after each update, "
-                      "halved every 25 updates (behaviour cloning as a regulariser; default: TrainConfig's, 1.0; 0: none)."),
+                      "halved every 25 updates down to --anchor-floor (behaviour cloning as a regulariser; default: "
+                      "TrainConfig's, 1.0; 0: none)."),
     click.option("--anchor-floor", type=float, default=None,
-                 help="The fraction of --anchor that the halving stops at (default: TrainConfig's, 0.25; 0: fades out)."),
+                 help="The fraction of --anchor that its halving stops at (default: TrainConfig's, 1.0: constant; 0: fades out)."),
     click.option("--hold", type=int, default=1, show_default=True,
                  help="LBM: a new decision every N ticks (re-planned every tick in between; held ticks train the value only)."),
     click.option("--infer-episodes", type=int, default=None,

@@ -25,16 +25,16 @@ def _stats(ms: list[float]) -> dict[str, float]:
             "n": int(a.size)}
 
 
-def _closed_loop_calls(n_calls: int, seed: int, cfg: PlannerConfig) -> tuple[list[dict], list[float], int]:
-    """Drive the loop with Planner.plan; returns the plan arguments of every cycle, the plan times and
-    how many plans used the fallback."""
+def _closed_loop_calls(n_calls: int, seed: int, cfg: PlannerConfig) -> tuple[list[dict], int]:
+    """Drive the loop with Planner.plan; returns the plan arguments of every cycle (replayed for the
+    timings) and how many plans used the fallback."""
     net = build_map("three_lane")
     route = Route(net, net.shortest_path("road:f1.0", "road:f1.2"))
     vlim = route.lanes[0].speed_limit
     rng = np.random.default_rng(seed)
     planner = Planner(cfg)
     k = int(round(REPLAN_S / cfg.speed.dt))
-    calls, times, fallbacks = [], [], 0
+    calls, fallbacks = [], 0
     offset, target = 0.0, 12.0
     state = None
     for i in range(n_calls):
@@ -51,15 +51,13 @@ def _closed_loop_calls(n_calls: int, seed: int, cfg: PlannerConfig) -> tuple[lis
         args = dict(ego_x=x, ego_y=y, ego_yaw=yaw, v_now=v, a_now=a, route=route, s_ego=s_ego,
                     target_offset=offset, goal_distance=float(np.clip(3.0 * v, 20.0, 50.0)),
                     target_speed=target, v_limit=vlim)
-        t0 = time.perf_counter()
         traj = planner.plan(**args)
-        times.append((time.perf_counter() - t0) * 1e3)
         calls.append(args)
         fallbacks += traj.used_fallback
         state = (float(traj.x[k]), float(traj.y[k]), float(traj.heading[k]), float(traj.v[k]), float(traj.a[k]))
         if s_ego > route.length - 80.0:
             state = None
-    return calls, times, fallbacks
+    return calls, fallbacks
 
 
 def _replay_plans(calls: list[dict], cfg: PlannerConfig) -> list[float]:
@@ -83,7 +81,7 @@ def bench_planner(n_calls: int = 2000, seed: int = 0, cfg: PlannerConfig = Plann
     shows how much it did."""
     if repeats < 1:
         raise ValueError(f"repeats must be >= 1, got {repeats}")
-    calls, _, fallbacks = _closed_loop_calls(n_calls, seed, cfg)
+    calls, fallbacks = _closed_loop_calls(n_calls, seed, cfg)
     runs = [_replay_plans(calls, cfg) for _ in range(repeats)]   # alike: each a fresh planner on the same inputs
     medians = [float(np.median(r)) for r in runs]
     plan_ms = runs[int(np.argmin(medians))]

@@ -67,6 +67,9 @@ class RuleBasedAgent:
     def __init__(self, space: DecisionSpace | None = None, cfg: RuleConfig | None = None) -> None:
         self.space = space or DecisionSpace()
         self.cfg = cfg or RuleConfig()
+        self._baskets = np.asarray(self.space.target_speeds, dtype=float)
+        levels = np.unique(self._baskets)
+        self._basket_step = float(np.min(np.diff(levels))) if len(levels) > 1 else 1.0  # the hysteresis unit
         self.reset(None)
 
     def reset(self, scene: Scene | None) -> None:
@@ -224,11 +227,9 @@ class RuleBasedAgent:
     def _speed_basket(self, kmh: float, round_down: bool) -> int:
         """The basket for ``kmh``: the nearest (or the fastest not above it when ``round_down``), but
         the previous one while the wanted speed stays near it (hysteresis against chatter)."""
-        baskets = np.asarray(self.space.target_speeds, dtype=float)
+        baskets = self._baskets
         k = _nearest_basket(baskets, kmh, below=round_down)
         prev = self.speed_basket
         if prev is None or prev == k or (round_down and baskets[prev] > kmh + 1e-6):
             return k
-        levels = np.unique(baskets)
-        step = float(np.min(np.diff(levels))) if len(levels) > 1 else 1.0
-        return prev if abs(kmh - baskets[prev]) <= self.cfg.basket_hysteresis * step else k
+        return prev if abs(kmh - baskets[prev]) <= self.cfg.basket_hysteresis * self._basket_step else k

@@ -13,7 +13,7 @@ from collections.abc import Callable
 from datetime import datetime, timezone
 from pathlib import Path
 
-from actor.watchdog import Slot
+from moddec.actor.watchdog import Slot
 
 log = logging.getLogger("moddec.watchdog")
 PR_SET_PDEATHSIG = 1

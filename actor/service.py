@@ -20,15 +20,15 @@ from pathlib import Path
 
 import zenoh
 
-from common.collector import Collector
-from common.models.acting import ActingPolicy
-from common.scenarios import expand_scenarios
-from common.stack.observation import LAYOUT_VERSION
-from common.wire.keys import Keys, check_name
-from common.wire.messages import (ChunkId, TrajChunk, WireError, command_callback, decode, encode, encode_chunk,
+from moddec.common.collector import Collector
+from moddec.common.models.acting import ActingPolicy
+from moddec.common.scenarios import expand_scenarios
+from moddec.common.stack.observation import LAYOUT_VERSION
+from moddec.common.wire.keys import Keys, check_name
+from moddec.common.wire.messages import (ChunkId, TrajChunk, WireError, command_callback, decode, encode, encode_chunk,
                                   message, now, policy_from_weights)
-from common.wire.session import SessionConfig, open_session
-from common.wire.signals import stop_on_signals
+from moddec.common.wire.session import SessionConfig, open_session
+from moddec.common.wire.signals import stop_on_signals
 
 log = logging.getLogger("moddec.actor")
 

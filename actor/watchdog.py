@@ -20,9 +20,9 @@ from typing import Protocol
 
 import zenoh
 
-from common.wire.keys import Keys
-from common.wire.messages import WireError, decode, encode, message, now
-from common.wire.session import SessionConfig, open_session
+from moddec.common.wire.keys import Keys
+from moddec.common.wire.messages import WireError, decode, encode, message, now
+from moddec.common.wire.session import SessionConfig, open_session
 
 log = logging.getLogger("moddec.watchdog")
 

@@ -13,13 +13,13 @@ from typing import Protocol
 
 import numpy as np
 
-from common.batch import Batch
-from common.scenarios import ScenarioConfig
-from common.sim.outcome import Termination
-from common.sim.scene import Scene
-from common.stack.decision import DecisionMasks
-from common.stack.observation import LocalMapObserver
-from common.stack.rollout import AgentOutput, StackDriver
+from moddec.common.batch import Batch
+from moddec.common.scenarios import ScenarioConfig
+from moddec.common.sim.outcome import Termination
+from moddec.common.sim.scene import Scene
+from moddec.common.stack.decision import DecisionMasks
+from moddec.common.stack.observation import LocalMapObserver
+from moddec.common.stack.rollout import AgentOutput, StackDriver
 
 
 class Policy(Protocol):

@@ -2,7 +2,7 @@
 
 All tunable numbers of the simulator live here as pydantic models, so an invalid value is refused
 with the name of the field that holds it, and a configuration can be dumped to / loaded from JSON.
-Scenario definitions (which use these models) live in ``common.scenarios``.
+Scenario definitions (which use these models) live in ``moddec.common.scenarios``.
 """
 
 from __future__ import annotations

@@ -15,11 +15,11 @@ from typing import Any, Protocol
 import gymnasium as gym
 import numpy as np
 
-from common.config import SimConfig
-from common.road.network import Turn
-from common.scenarios import ScenarioConfig, get_scenario
-from common.sim.outcome import Termination
-from common.sim.scene import Scene
+from moddec.common.config import SimConfig
+from moddec.common.road.network import Turn
+from moddec.common.scenarios import ScenarioConfig, get_scenario
+from moddec.common.sim.outcome import Termination
+from moddec.common.sim.scene import Scene
 
 
 class Observer(Protocol):
@@ -92,7 +92,7 @@ class DrivingEnv(gym.Env):
     def render(self):
         if self.render_mode != "rgb_array":
             return None
-        from common.sim.render import birdseye_frame, chase_frame
+        from moddec.common.sim.render import birdseye_frame, chase_frame
 
         st = self.scene.state
         if self.camera == "birdseye":

@@ -18,18 +18,18 @@ from pathlib import Path
 
 import numpy as np
 
-from common.scenarios import ScenarioConfig
-from common.sim.outcome import EpisodeMetrics
-from common.sim.scene import Scene
+from moddec.common.scenarios import ScenarioConfig
+from moddec.common.sim.outcome import EpisodeMetrics
+from moddec.common.sim.scene import Scene
 
 EpisodeRunner = Callable[..., tuple[EpisodeMetrics, np.ndarray]]
 """run(scene, seed, on_tick=None, progress=None) -> (episode record, ego path)."""
 
 
 def _rule_based(checkpoint: str | None = None, greedy: bool = False) -> EpisodeRunner:
-    from common.stack.modular import ModularDriver
-    from common.stack.rollout import generate_traj
-    from common.stack.rule_based import RuleBasedAgent
+    from moddec.common.stack.modular import ModularDriver
+    from moddec.common.stack.rollout import generate_traj
+    from moddec.common.stack.rule_based import RuleBasedAgent
 
     agent, driver = RuleBasedAgent(), ModularDriver()
 
@@ -41,8 +41,8 @@ def _rule_based(checkpoint: str | None = None, greedy: bool = False) -> EpisodeR
 
 
 def _autopilot(checkpoint: str | None = None, greedy: bool = False) -> EpisodeRunner:
-    from common.sim.autopilot import Autopilot
-    from common.sim.episode import drive_episode
+    from moddec.common.sim.autopilot import Autopilot
+    from moddec.common.sim.episode import drive_episode
 
     driver = Autopilot()
 
@@ -53,8 +53,8 @@ def _autopilot(checkpoint: str | None = None, greedy: bool = False) -> EpisodeRu
 
 
 def _expert(checkpoint: str | None = None, greedy: bool = False) -> EpisodeRunner:
-    from common.experts.scripted import ScriptedExpert
-    from common.sim.episode import drive_episode
+    from moddec.common.experts.scripted import ScriptedExpert
+    from moddec.common.sim.episode import drive_episode
 
     expert = ScriptedExpert()
 
@@ -70,9 +70,9 @@ def policy_runner(policy, greedy: bool = False, hold: int = 1) -> EpisodeRunner:
     in training, seeded by the episode seed so that episodes repeat, or takes the most likely
     ones with ``greedy``."""
     if policy.algo == "lbm":
-        from common.collector import PolicyAgent
-        from common.stack.modular import ModularDriver
-        from common.stack.rollout import generate_traj
+        from moddec.common.collector import PolicyAgent
+        from moddec.common.stack.modular import ModularDriver
+        from moddec.common.stack.rollout import generate_traj
 
         agent, driver = PolicyAgent(policy, deterministic=greedy), ModularDriver()
 
@@ -81,8 +81,8 @@ def policy_runner(policy, greedy: bool = False, hold: int = 1) -> EpisodeRunner:
             r = generate_traj(scene, agent, seed, driver=driver, hold=hold, on_tick=on_tick, progress=progress)
             return r.metrics, r.path
         return run
-    from common.sim.episode import drive_episode
-    from common.stack.observation import LocalMapObserver
+    from moddec.common.sim.episode import drive_episode
+    from moddec.common.stack.observation import LocalMapObserver
 
     observer = LocalMapObserver()
 
@@ -99,7 +99,7 @@ def policy_runner(policy, greedy: bool = False, hold: int = 1) -> EpisodeRunner:
 def _learned(algo: str):
     """A trained policy from a checkpoint (see ``policy_runner``)."""
     def factory(checkpoint: str | None = None, greedy: bool = False) -> EpisodeRunner:
-        from learner.checkpoint import load_checkpoint
+        from moddec.learner.checkpoint import load_checkpoint
 
         if checkpoint is None:
             raise ValueError(f"agent {algo} needs --checkpoint")
@@ -223,7 +223,7 @@ def summary_markdown(agent: str, summaries: list[Summary]) -> str:
 
 
 def plot_summary(agent: str, summaries: list[Summary], out: Path) -> Path:
-    from common.sim.plots import plt, save_figure
+    from moddec.common.sim.plots import plt, save_figure
 
     names = [s.scenario for s in summaries]
     fig, axes = plt.subplots(1, 4, figsize=(16, max(3.0, 0.45 * len(names) + 1.5)), sharey=True)

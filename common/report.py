@@ -8,9 +8,9 @@ from pathlib import Path
 
 import numpy as np
 
-from common.evaluation import Summary, evaluate, plan_jobs, summarise
-from common.road.maps import build_map
-from common.sim.plots import draw_map, plt, save_figure
+from moddec.common.evaluation import Summary, evaluate, plan_jobs, summarise
+from moddec.common.road.maps import build_map
+from moddec.common.sim.plots import draw_map, plt, save_figure
 
 COLUMNS = (("collision_rate", "collision %"), ("success_rate", "success %"), ("time_mean", "time (s)"),
            ("accel_mean", "|acc| m/s²"), ("jerk_mean", "|jerk| m/s³"))

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 from pydantic import Field, model_validator
 
-from common.config import Frozen
+from moddec.common.config import Frozen
 
 
 class ZombieGroup(Frozen):

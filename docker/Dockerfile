@@ -32,8 +32,6 @@ ENV PYTHONUNBUFFERED=1 PATH=/opt/venv/bin:$PATH
 RUN useradd --create-home --uid 1000 moddec \
  && mkdir -p /data/logs /data/datasets /data/checkpoints /data/recordings && chown -R moddec /data
 COPY --from=build /opt/venv /opt/venv
-# the schemas in proto/ are read at run time, next to the installed packages
-COPY --from=build /src/proto /opt/venv/lib/python3.11/site-packages/proto
 RUN moddec --version
 USER moddec
 WORKDIR /data

@@ -13,13 +13,13 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
-from common.batch import Batch
-from common.models.acting import build_policy, policy_act
-from common.models.networks import Discriminator, NetConfig, ValueNet
-from common.models.normalizer import RunningNorm
-from learner.gail import GAILConfig, control_windows, discriminator_rewards, discriminator_update
-from learner.ppo import PPOBatch, PPOConfig, compute_gae, ppo_update
-from learner.trpo import TRPOConfig, trpo_update
+from moddec.common.batch import Batch
+from moddec.common.models.acting import build_policy, policy_act
+from moddec.common.models.networks import Discriminator, NetConfig, ValueNet
+from moddec.common.models.normalizer import RunningNorm
+from moddec.learner.gail import GAILConfig, control_windows, discriminator_rewards, discriminator_update
+from moddec.learner.ppo import PPOBatch, PPOConfig, compute_gae, ppo_update
+from moddec.learner.trpo import TRPOConfig, trpo_update
 
 
 ALGOS = ("lbm", "e2e", "bc")

@@ -16,9 +16,9 @@ from pathlib import Path
 
 import torch
 
-from common.models.normalizer import RunningNorm
-from common.stack.observation import LAYOUT_VERSION
-from learner.algo import Learner, LearnerConfig
+from moddec.common.models.normalizer import RunningNorm
+from moddec.common.stack.observation import LAYOUT_VERSION
+from moddec.learner.algo import Learner, LearnerConfig
 
 CHECKPOINT_FORMAT, CHECKPOINT_VERSION = "moddec-checkpoint", 1
 HEADER = b"MODDEC-CHECKPOINT sha256="
@@ -35,12 +35,12 @@ def _config_dict(cfg: LearnerConfig) -> dict:
 
 
 def config_from_dict(d: dict) -> LearnerConfig:
-    from common.models.networks import NetConfig
-    from learner.gail import GAILConfig
-    from learner.ppo import PPOConfig
+    from moddec.common.models.networks import NetConfig
+    from moddec.learner.gail import GAILConfig
+    from moddec.learner.ppo import PPOConfig
 
     net = NetConfig(**{**d["net"], "hidden": tuple(d["net"]["hidden"])})
-    from learner.trpo import TRPOConfig
+    from moddec.learner.trpo import TRPOConfig
 
     return LearnerConfig(algo=d["algo"], net=net, ppo=PPOConfig(**d["ppo"]), gail=GAILConfig(**d["gail"]),
                          optimizer=d.get("optimizer", "ppo"), trpo=TRPOConfig(**d.get("trpo", {})))

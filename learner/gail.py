@@ -20,7 +20,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from common.models.networks import Discriminator
+from moddec.common.models.networks import Discriminator
 
 
 @dataclass(frozen=True)

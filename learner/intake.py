@@ -9,7 +9,7 @@ import threading
 from collections import Counter, defaultdict
 from dataclasses import dataclass, field
 
-from common.wire.messages import MAX_MESSAGE_BYTES, TrajChunk, WireError, decode_chunk
+from moddec.common.wire.messages import MAX_MESSAGE_BYTES, TrajChunk, WireError, decode_chunk
 
 
 @dataclass

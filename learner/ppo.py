@@ -13,7 +13,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from common.models.networks import HeadOutput
+from moddec.common.models.networks import HeadOutput
 
 
 @dataclass(frozen=True)

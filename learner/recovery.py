@@ -5,8 +5,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from common.demos.dataset import Dataset
-from learner.algo import Learner
+from moddec.common.demos.dataset import Dataset
+from moddec.learner.algo import Learner
 
 HEADS = ("lateral", "distance", "speed")
 

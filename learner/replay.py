@@ -7,12 +7,12 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 
-from common.batch import concat_batches
-from common.recording.mcap_file import RecordingError, read_all
-from common.stack.observation import LAYOUT, LAYOUT_VERSION
-from common.wire.messages import WireError, decode, decode_chunk
-from learner.service import learner_weights
-from learner.trainer import Trainer, TrainConfig
+from moddec.common.batch import concat_batches
+from moddec.common.recording.mcap_file import RecordingError, read_all
+from moddec.common.stack.observation import LAYOUT, LAYOUT_VERSION
+from moddec.common.wire.messages import WireError, decode, decode_chunk
+from moddec.learner.service import learner_weights
+from moddec.learner.trainer import Trainer, TrainConfig
 
 
 @dataclass

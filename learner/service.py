@@ -21,14 +21,14 @@ from pathlib import Path
 
 import zenoh
 
-from common.batch import concat_batches
-from common.stack.observation import LAYOUT, LAYOUT_VERSION
-from common.wire.keys import Keys
-from common.wire.messages import WireError, command_callback, decode, encode, message, now, weights_message
-from common.wire.session import SessionConfig, open_session
-from common.wire.signals import exit_on_signals, stop_on_signals
-from learner.intake import ChunkIntake, IntakeConfig
-from learner.trainer import Trainer, TrainConfig
+from moddec.common.batch import concat_batches
+from moddec.common.stack.observation import LAYOUT, LAYOUT_VERSION
+from moddec.common.wire.keys import Keys
+from moddec.common.wire.messages import WireError, command_callback, decode, encode, message, now, weights_message
+from moddec.common.wire.session import SessionConfig, open_session
+from moddec.common.wire.signals import exit_on_signals, stop_on_signals
+from moddec.learner.intake import ChunkIntake, IntakeConfig
+from moddec.learner.trainer import Trainer, TrainConfig
 
 log = logging.getLogger("moddec.learner")
 

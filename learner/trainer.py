@@ -19,17 +19,17 @@ from pathlib import Path
 
 import numpy as np
 
-from common.batch import Batch, concat_batches
-from common.collector import Collector
-from common.demos.collect import CollectConfig, ensure_dataset
-from common.demos.dataset import Dataset
-from common.demos.inference import InferenceConfig
-from common.scenarios import expand_scenarios, get_scenario
-from common.stack.decision import DecisionSpace
-from common.stack.observation import LAYOUT
-from learner.algo import Learner, LearnerConfig
-from learner.checkpoint import load_checkpoint, save_checkpoint
-from learner.gail import control_windows
+from moddec.common.batch import Batch, concat_batches
+from moddec.common.collector import Collector
+from moddec.common.demos.collect import CollectConfig, ensure_dataset
+from moddec.common.demos.dataset import Dataset
+from moddec.common.demos.inference import InferenceConfig
+from moddec.common.scenarios import expand_scenarios, get_scenario
+from moddec.common.stack.decision import DecisionSpace
+from moddec.common.stack.observation import LAYOUT
+from moddec.learner.algo import Learner, LearnerConfig
+from moddec.learner.checkpoint import load_checkpoint, save_checkpoint
+from moddec.learner.gail import control_windows
 
 
 EVAL_KEYS = ("eval_success_rate", "eval_collision_rate", "eval_jerk")
@@ -126,7 +126,7 @@ def inferred_decisions(cfg: TrainConfig, dataset: Dataset):
     and then read from the dataset's cache."""
     from tqdm import tqdm
 
-    from common.demos.inference import episode_count, infer_dataset
+    from moddec.common.demos.inference import episode_count, infer_dataset
 
     labels = [v.label for v in expand_scenarios(cfg.scenarios)]
     with tqdm(total=episode_count(dataset, labels, cfg.infer), desc="inferring decisions", unit="episode",
@@ -244,9 +244,9 @@ class Trainer:
     def evaluate(self) -> dict:
         """The current policy on held-out seeds (sampling, as it trains, with an RNG of its own so
         training's random stream is untouched): success and collision rates, mean |jerk|."""
-        from common.evaluation import policy_runner
-        from common.models.acting import ActingPolicy
-        from common.sim.scene import Scene
+        from moddec.common.evaluation import policy_runner
+        from moddec.common.models.acting import ActingPolicy
+        from moddec.common.sim.scene import Scene
 
         lr = self.learner
         runner = policy_runner(ActingPolicy(lr.algo, lr.policy, lr.norm), hold=self.cfg.hold)
@@ -312,7 +312,7 @@ class Trainer:
 
 
 def plot_learning_curve(history: list[dict], out: Path, cfg: TrainConfig) -> Path:
-    from common.sim.plots import plt, save_figure
+    from moddec.common.sim.plots import plt, save_figure
 
     x = [h["env_steps"] or h["iteration"] for h in history]
     keys = [k for k in ("success_rate", "collision_rate", "eval_success_rate", "eval_collision_rate", "reward_mean",
@@ -338,7 +338,7 @@ CURVE_KEYS = ("eval_success_rate", "eval_collision_rate", "reward_mean", "disc_a
 def plot_runs(runs: dict[str, Path], out: Path, window: int = 9, target: dict[str, float] | None = None) -> Path:
     """Several runs' metrics.csv on shared axes (running means over ``window`` updates); ``target``
     draws a reference level on the named panels (e.g. the expert's success rate)."""
-    from common.sim.plots import plt, save_figure
+    from moddec.common.sim.plots import plt, save_figure
 
     fig, axes = plt.subplots(1, len(CURVE_KEYS), figsize=(3.6 * len(CURVE_KEYS), 3.2), squeeze=False)
     for label, folder in runs.items():

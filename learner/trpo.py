@@ -16,8 +16,8 @@ import numpy as np
 import torch
 from torch import nn
 
-from common.models.networks import HeadOutput
-from learner.ppo import PPOBatch, PPOConfig
+from moddec.common.models.networks import HeadOutput
+from moddec.learner.ppo import PPOBatch, PPOConfig
 
 
 @dataclass(frozen=True)

@@ -11,9 +11,9 @@ from pathlib import Path
 
 import click
 
-from common.demos.collect import CollectConfig, collect
-from common.scenarios import get_scenario
-from learner.trainer import Trainer, TrainConfig
+from moddec.common.demos.collect import CollectConfig, collect
+from moddec.common.scenarios import get_scenario
+from moddec.learner.trainer import Trainer, TrainConfig
 
 
 def _rate(history: list[dict]) -> float:
@@ -34,9 +34,9 @@ def single_process(cfg: TrainConfig) -> float:
 
 
 def distributed(cfg: TrainConfig, actors: int, chunk_steps: int, port: int, logs: Path) -> tuple[float, dict]:
-    from common.wire.keys import Keys
-    from common.wire.messages import decode
-    from common.wire.session import SessionConfig, open_session
+    from moddec.common.wire.keys import Keys
+    from moddec.common.wire.messages import decode
+    from moddec.common.wire.session import SessionConfig, open_session
     from moddec.launch import Processes, wait_for_port, train_args
 
     endpoint = f"tcp/127.0.0.1:{port}"
@@ -76,11 +76,11 @@ def broadcast_latency(port: int, logs: Path, repeats: int = 200) -> dict:
     and fetched through a queryable as a starting actor does."""
     import zenoh
 
-    from common.stack.decision import DecisionSpace
-    from common.stack.observation import LAYOUT, LAYOUT_VERSION
-    from common.wire.messages import encode, weights_message
-    from common.wire.session import SessionConfig, open_session
-    from learner.algo import Learner, LearnerConfig
+    from moddec.common.stack.decision import DecisionSpace
+    from moddec.common.stack.observation import LAYOUT, LAYOUT_VERSION
+    from moddec.common.wire.messages import encode, weights_message
+    from moddec.common.wire.session import SessionConfig, open_session
+    from moddec.learner.algo import Learner, LearnerConfig
     from moddec.launch import Processes, wait_for_port
 
     lr = Learner(LAYOUT.size, DecisionSpace().sizes, LearnerConfig())

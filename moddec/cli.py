@@ -18,7 +18,7 @@ class ModdecError(click.ClickException):
 
 
 def _scenario_list(name: str, speed: float | None):
-    from common.scenarios import all_variants, get_scenario
+    from moddec.common.scenarios import all_variants, get_scenario
 
     try:
         if name == "all":
@@ -43,7 +43,7 @@ def main() -> None:
 @click.option("--json", "as_json", is_flag=True, help="Print the full configurations as JSON.")
 def scenarios(as_json: bool) -> None:
     """List the scenarios and their speed sub-environments."""
-    from common.scenarios import SCENARIOS
+    from moddec.common.scenarios import SCENARIOS
 
     if as_json:
         click.echo(json.dumps({k: v.model_dump() for k, v in SCENARIOS.items()}, indent=2))
@@ -78,10 +78,10 @@ def sim(name, speed, seed, episodes, out, video, camera, fps, time_limit, agent,
     """Drive scenarios with an agent; write videos, path plots and per-episode metrics."""
     from tqdm import tqdm
 
-    from common.evaluation import AGENTS, make_runner
-    from common.sim.plots import plot_paths
-    from common.sim.render import VideoWriter, annotate, birdseye_frame, chase_frame
-    from common.sim.scene import Scene
+    from moddec.common.evaluation import AGENTS, make_runner
+    from moddec.common.sim.plots import plot_paths
+    from moddec.common.sim.render import VideoWriter, annotate, birdseye_frame, chase_frame
+    from moddec.common.sim.scene import Scene
 
     if episodes < 1:
         raise ModdecError("--episodes must be at least 1")
@@ -160,16 +160,16 @@ def evaluate(agent, checkpoint, greedy, name, all_, episodes, seed, workers, out
     """Evaluate an agent: one JSON row per episode, the paper's summary table, plots."""
     from tqdm import tqdm
 
-    from common.evaluation import AGENTS, evaluate as run_eval, plan_jobs, plot_summary, summarise, summary_markdown, write_rows
-    from common.road.maps import build_map
-    from common.sim.plots import plot_paths
+    from moddec.common.evaluation import AGENTS, evaluate as run_eval, plan_jobs, plot_summary, summarise, summary_markdown, write_rows
+    from moddec.common.road.maps import build_map
+    from moddec.common.sim.plots import plot_paths
 
     if agent not in AGENTS:
         raise ModdecError(f"unknown agent {agent!r}; valid: {', '.join(AGENTS)}")
     if episodes < 1 or workers < 1:
         raise ModdecError("--episodes and --workers must be at least 1")
     if agent in ("lbm", "e2e", "bc"):
-        from learner.checkpoint import CheckpointError
+        from moddec.learner.checkpoint import CheckpointError
 
         try:
             AGENTS[agent](checkpoint)  # fail here, once, rather than in every worker
@@ -205,7 +205,7 @@ def bench() -> None:
 @click.option("--scenario", "-s", "name", default="all", show_default=True)
 def bench_sim(ticks: int, zombies: str, name: str) -> None:
     """Scene step rate per scenario on one core, and its growth with the number of zombies."""
-    from common.sim.bench import bench_scenario, bench_traffic, pin_to_one_core
+    from moddec.common.sim.bench import bench_scenario, bench_traffic, pin_to_one_core
 
     core = pin_to_one_core()
     click.echo(f"pinned to core {core}; median of 3 runs of {ticks} ticks each; only Scene.step is timed")
@@ -232,8 +232,8 @@ def bench_sim(ticks: int, zombies: str, name: str) -> None:
               help="Times the warm plans are timed; the quietest repeat is reported.")
 def bench_plan(calls: int, repeats: int) -> None:
     """Planning time (Bezier path + OSQP speed QP): median and p95, warm and cold."""
-    from common.planning.bench import bench_planner, format_bench
-    from common.sim.bench import pin_to_one_core
+    from moddec.common.planning.bench import bench_planner, format_bench
+    from moddec.common.sim.bench import pin_to_one_core
 
     click.echo(f"pinned to core {pin_to_one_core()}")
     click.echo(format_bench(bench_planner(calls, repeats=repeats)))
@@ -244,8 +244,8 @@ def bench_plan(calls: int, repeats: int) -> None:
 @click.option("--scenario", "-s", "name", default="all", show_default=True)
 def bench_loop_cmd(ticks: int, name: str) -> None:
     """Full-loop ticks/s with the rule-based agent: observe, decide, plan, control, step."""
-    from common.sim.bench import pin_to_one_core
-    from common.stack.rollout import bench_loop
+    from moddec.common.sim.bench import pin_to_one_core
+    from moddec.common.stack.rollout import bench_loop
 
     click.echo(f"pinned to core {pin_to_one_core()}; whole episodes, resets included")
     click.echo(f"{'scenario':28} {'ticks/s':>9} {'episodes':>8}")

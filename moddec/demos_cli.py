@@ -32,9 +32,9 @@ def collect(name, all_, episodes, keep, seed, driver, workers, out) -> None:
     """Run episodes, reject collisions, rule violations and failures, keep the requested number."""
     from tqdm import tqdm
 
-    from common.demos.collect import CollectConfig, collect as run_collect
-    from common.demos.dataset import Dataset
-    from common.demos.stats import dataset_stats, stats_table
+    from moddec.common.demos.collect import CollectConfig, collect as run_collect
+    from moddec.common.demos.dataset import Dataset
+    from moddec.common.demos.stats import dataset_stats, stats_table
 
     if not all_ and not name:
         raise ModdecError("give --scenario NAME or --all")
@@ -61,9 +61,9 @@ def collect(name, all_, episodes, keep, seed, driver, workers, out) -> None:
 @click.option("--verify/--no-verify", default=True, show_default=True, help="Check every file against the index hashes.")
 def stats(dataset, png, verify) -> None:
     """The "Statistics of Expert Data" table and pictures of the trajectories."""
-    from common.demos.dataset import Dataset
-    from common.demos.stats import dataset_stats, plot_comfort, plot_dataset, stats_table
-    from common.recording.mcap_file import RecordingError
+    from moddec.common.demos.dataset import Dataset
+    from moddec.common.demos.stats import dataset_stats, plot_comfort, plot_dataset, stats_table
+    from moddec.common.recording.mcap_file import RecordingError
 
     try:
         ds = Dataset(dataset)
@@ -84,7 +84,7 @@ def stats(dataset, png, verify) -> None:
 @click.argument("files", nargs=-1, required=True, type=click.Path(exists=True, dir_okay=False, path_type=Path))
 def salvage(files) -> None:
     """Rewrite MCAP files truncated by a crash (``*.partial``) up to their last complete chunk."""
-    from common.recording.mcap_file import RecordingError, salvage as run_salvage
+    from moddec.common.recording.mcap_file import RecordingError, salvage as run_salvage
 
     for f in files:
         try:
@@ -107,8 +107,8 @@ def drive(name, device, mapping, episodes, seed, out) -> None:
     Keyboard: arrow keys steer, throttle and brake; q quits. Joystick: see --mapping."""
     import pybullet as p
 
-    from common.demos.human import HumanDriver, JoystickInput, KeyboardInput, drive_session, follow_camera, get_mapping
-    from common.sim.scene import Scene
+    from moddec.common.demos.human import HumanDriver, JoystickInput, KeyboardInput, drive_session, follow_camera, get_mapping
+    from moddec.common.sim.scene import Scene
 
     configs = _scenario_list(name, None)
     if len(configs) != 1:
@@ -137,8 +137,8 @@ def drive(name, device, mapping, episodes, seed, out) -> None:
 @click.option("--scenario", "-s", "name", default="all", show_default=True)
 def bench_collect(ticks: int, name: str) -> None:
     """Demonstration collection speed with the scripted expert (recording included), one core."""
-    from common.demos.bench import bench_collect as run
-    from common.sim.bench import pin_to_one_core
+    from moddec.common.demos.bench import bench_collect as run
+    from moddec.common.sim.bench import pin_to_one_core
 
     click.echo(f"pinned to core {pin_to_one_core()}; whole episodes recorded to MCAP; target >= 20x real time")
     click.echo(f"{'scenario':28} {'ticks/s':>9} {'x real time':>11} {'episodes':>8}")

@@ -18,8 +18,8 @@ from pathlib import Path
 
 import click
 
-from actor.backends import die_with_parent
-from learner.trainer import TrainConfig
+from moddec.actor.backends import die_with_parent
+from moddec.learner.trainer import TrainConfig
 
 
 @dataclass(frozen=True)
@@ -94,12 +94,12 @@ class Processes:
 def launch_single_host(launch: Launch) -> int:
     from tqdm import tqdm
 
-    from common.wire.keys import Keys
-    from common.wire.messages import WireError, decode
-    from common.wire.session import SessionConfig, open_session
+    from moddec.common.wire.keys import Keys
+    from moddec.common.wire.messages import WireError, decode
+    from moddec.common.wire.session import SessionConfig, open_session
 
-    from common.scenarios import expand_scenarios
-    from learner.trainer import inferred_decisions, load_expert
+    from moddec.common.scenarios import expand_scenarios
+    from moddec.learner.trainer import inferred_decisions, load_expert
 
     cfg = launch.train
     out = Path(cfg.out)

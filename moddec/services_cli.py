@@ -32,8 +32,8 @@ def client_options(f):
                   help="Give up on the router after this many seconds (env MODDEC_CONNECT_TIMEOUT; default: wait).")
     @functools.wraps(f)
     def wrapper(run_id, routers, zenoh_config, connect_timeout, **kw):
-        from common.wire.keys import check_name
-        from common.wire.session import RouterUnreachable, SessionConfig
+        from moddec.common.wire.keys import check_name
+        from moddec.common.wire.session import RouterUnreachable, SessionConfig
 
         eps = tuple(e.strip() for r in routers for e in r.split(",") if e.strip())
         try:
@@ -48,7 +48,7 @@ def client_options(f):
 
 def _logging(role: str) -> None:
     """Log lines to stderr and, where MODDEC_LOG_DIR is set (compose's logs volume), to a file."""
-    from common.wire.identity import process_name
+    from moddec.common.wire.identity import process_name
 
     handlers: list[logging.Handler] = [logging.StreamHandler()]
     log_dir = os.environ.get("MODDEC_LOG_DIR")
@@ -71,7 +71,7 @@ def router(listen, zenoh_config) -> None:
     import signal
     import threading
 
-    from common.wire.session import SessionConfig, open_session
+    from moddec.common.wire.session import SessionConfig, open_session
 
     _logging("router")
     stop = threading.Event()
@@ -96,9 +96,9 @@ def learner(run_id, session, max_lag, checkpoint_every, no_resume, **opts) -> No
     """The distributed learner: updates from actors' chunks, publishes weights (resumes by default)."""
     import torch
 
-    from common.recording.mcap_file import RecordingError
-    from learner.checkpoint import CheckpointError
-    from learner.service import LearnerServiceConfig, run_learner
+    from moddec.common.recording.mcap_file import RecordingError
+    from moddec.learner.checkpoint import CheckpointError
+    from moddec.learner.service import LearnerServiceConfig, run_learner
 
     _logging("learner")
     torch.set_num_threads(1)
@@ -133,11 +133,11 @@ def actor(run_id, session, actor_id, index, restart, scenarios, seed, chunk_step
     """One actor: a PyBullet scene driven through the modular stack by the latest weights."""
     import torch
 
-    from actor.service import ActorConfig, run_actor
+    from moddec.actor.service import ActorConfig, run_actor
 
     _logging("actor")
     torch.set_num_threads(1)
-    from common.wire.identity import process_name
+    from moddec.common.wire.identity import process_name
 
     actor_id = actor_id or process_name()
     if index is None:  # compose replicas are alike: a stable index from the container's name
@@ -167,8 +167,8 @@ def actor(run_id, session, actor_id, index, restart, scenarios, seed, chunk_step
 def watchdog(run_id, session, backend, actors, hang_timeout, start_grace, max_restarts, log_dir,
              actor_args) -> None:
     """Restart dead and hung actors (local processes or Docker containers)."""
-    from actor.backends import DockerBackend, LocalProcessBackend, actor_command
-    from actor.watchdog import Slot, Watchdog, WatchdogConfig, run_watchdog
+    from moddec.actor.backends import DockerBackend, LocalProcessBackend, actor_command
+    from moddec.actor.watchdog import Slot, Watchdog, WatchdogConfig, run_watchdog
 
     _logging("watchdog")
     cfg = WatchdogConfig(run=run_id, hang_timeout_s=hang_timeout, start_grace_s=start_grace, max_restarts=max_restarts,
@@ -182,7 +182,7 @@ def watchdog(run_id, session, backend, actors, hang_timeout, start_grace, max_re
             be = DockerBackend(project=os.environ.get("MODDEC_COMPOSE_PROJECT"))
         except Exception as e:
             raise ModdecError(f"cannot reach the Docker engine (is /var/run/docker.sock mounted?): {e}") from None
-        from common.wire.signals import exit_on_signals
+        from moddec.common.wire.signals import exit_on_signals
 
         slots = []
         with exit_on_signals():
@@ -205,7 +205,7 @@ def recorder(run_id, session, out, rotate_mb, rotate_s) -> None:
     """Record a run (chunks, weights, updates, status, events, heartbeats) to rotating MCAP files."""
     import signal
 
-    from common.recording.recorder import Recorder, RecorderConfig
+    from moddec.common.recording.recorder import Recorder, RecorderConfig
 
     _logging("recorder")
     rec = Recorder(RecorderConfig(run=run_id, out=out, rotate_bytes=rotate_mb * 1024 * 1024, rotate_s=rotate_s,
@@ -226,8 +226,8 @@ def replay(recording, **opts) -> None:
     import torch
     from tqdm import tqdm
 
-    from common.recording.mcap_file import RecordingError
-    from learner.replay import replay as run_replay
+    from moddec.common.recording.mcap_file import RecordingError
+    from moddec.learner.replay import replay as run_replay
 
     torch.set_num_threads(1)
     try:
@@ -286,8 +286,8 @@ def status(service, run_id, session, timeout, max_age, health_file) -> None:
             raise SystemExit(1)
         click.echo(f"router {endpoint}: up")
         return
-    from common.wire.keys import Keys
-    from common.wire.session import open_session
+    from moddec.common.wire.keys import Keys
+    from moddec.common.wire.session import open_session
 
     s = open_session(session if session.connect_timeout_s else dataclasses.replace(session, connect_timeout_s=timeout))
     try:

@@ -62,10 +62,10 @@ def train_options(f):
 def train_config(scenarios, algo, steps, batch, seed, dataset, demos_dir, demo_keep, out, window, grad_penalty, optimizer,
                  eval_every, eval_episodes, warm_start, anchor, anchor_floor, infer_episodes, **rest):
     """One TrainConfig from the shared options; ValueError names what is wrong."""
-    from common.demos.inference import InferenceConfig
-    from learner.algo import LearnerConfig
-    from learner.gail import GAILConfig
-    from learner.trainer import TrainConfig
+    from moddec.common.demos.inference import InferenceConfig
+    from moddec.learner.algo import LearnerConfig
+    from moddec.learner.gail import GAILConfig
+    from moddec.learner.trainer import TrainConfig
 
     if window < 1:
         raise ValueError(f"--window must be at least 1, got {window}")
@@ -102,9 +102,9 @@ def train(envs, epochs, resume, checkpoint_every, actors, run_id, port, chunk_st
     import torch
     from tqdm import tqdm
 
-    from common.recording.mcap_file import RecordingError
-    from learner.checkpoint import CheckpointError
-    from learner.trainer import Trainer
+    from moddec.common.recording.mcap_file import RecordingError
+    from moddec.learner.checkpoint import CheckpointError
+    from moddec.learner.trainer import Trainer
 
     torch.set_num_threads(1)  # small networks: the simulation, not torch, is the cost
     try:
@@ -141,7 +141,7 @@ def train(envs, epochs, resume, checkpoint_every, actors, run_id, port, chunk_st
 @click.option("--out", type=click.Path(dir_okay=False, path_type=Path), default=Path("outputs/curves.png"), show_default=True)
 def curves(runs, out) -> None:
     """Learning curves of several runs (their metrics.csv) on shared axes, e.g. distributed vs single process."""
-    from learner.trainer import plot_runs
+    from moddec.learner.trainer import plot_runs
 
     missing = [str(r) for r in runs if not (r / "metrics.csv").exists()]
     if missing:
@@ -158,11 +158,11 @@ def bench_update(batch: int, repeats: int) -> None:
 
     import numpy as np
 
-    from common.sim.bench import pin_to_one_core
-    from common.stack.decision import DecisionSpace
-    from common.stack.observation import LAYOUT
-    from common.batch import Batch
-    from learner.algo import Learner, LearnerConfig
+    from moddec.common.sim.bench import pin_to_one_core
+    from moddec.common.stack.decision import DecisionSpace
+    from moddec.common.stack.observation import LAYOUT
+    from moddec.common.batch import Batch
+    from moddec.learner.algo import Learner, LearnerConfig
 
     import torch
 
@@ -222,9 +222,9 @@ def write_report(configs, agents: dict, episodes: int, seed: int, workers: int, 
     seeds; comparison.md, comparison.png and trajectory figures in ``out``."""
     from tqdm import tqdm
 
-    from common.evaluation import AGENTS
-    from common.report import checkpoint_for, comparison_markdown, plot_comparison, plot_trajectories, run_agents
-    from learner.checkpoint import CheckpointError
+    from moddec.common.evaluation import AGENTS
+    from moddec.common.report import checkpoint_for, comparison_markdown, plot_comparison, plot_trajectories, run_agents
+    from moddec.learner.checkpoint import CheckpointError
 
     for a, ckpts in agents.items():
         try:
@@ -256,10 +256,10 @@ def recovery(checkpoint, dataset, labels) -> None:
     """Planted-decision recovery: agreement of LBM's greedy decisions with the oracle's, per head."""
     import json
 
-    from common.demos.dataset import Dataset
-    from common.recording.mcap_file import RecordingError
-    from learner.checkpoint import CheckpointError, load_checkpoint
-    from learner.recovery import decision_agreement
+    from moddec.common.demos.dataset import Dataset
+    from moddec.common.recording.mcap_file import RecordingError
+    from moddec.learner.checkpoint import CheckpointError, load_checkpoint
+    from moddec.learner.recovery import decision_agreement
 
     try:
         learner, _ = load_checkpoint(checkpoint)
@@ -303,9 +303,9 @@ def compare(scenarios, steps, warm_start, seed, episodes, eval_seed, eval_every,
     import dataclasses
     import json
 
-    from common.recording.mcap_file import RecordingError
-    from learner.checkpoint import CheckpointError
-    from learner.trainer import TrainConfig, load_expert, sample_efficiency, train_runs
+    from moddec.common.recording.mcap_file import RecordingError
+    from moddec.learner.checkpoint import CheckpointError
+    from moddec.learner.trainer import TrainConfig, load_expert, sample_efficiency, train_runs
 
     runs: dict[str, dict[str, Path]] = {}
     todo = []
@@ -347,7 +347,7 @@ def compare(scenarios, steps, warm_start, seed, episodes, eval_seed, eval_every,
 
 
 def plot_runs_with_target(runs: dict[str, Path], target: float, out: Path) -> Path:
-    from learner.trainer import plot_runs
+    from moddec.learner.trainer import plot_runs
 
     return plot_runs(runs, out, window=1, target={"eval_success_rate": target})
 

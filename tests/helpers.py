@@ -6,9 +6,9 @@ from __future__ import annotations
 import socket
 import time
 
-from common.wire.keys import Keys
-from common.wire.messages import decode
-from common.wire.session import SessionConfig, open_session
+from moddec.common.wire.keys import Keys
+from moddec.common.wire.messages import decode
+from moddec.common.wire.session import SessionConfig, open_session
 
 
 def free_port() -> int:

@@ -7,7 +7,7 @@ import sys
 import imageio.v3 as iio
 from click.testing import CliRunner
 
-from common.scenarios import SCENARIOS
+from moddec.common.scenarios import SCENARIOS
 from moddec.cli import main
 
 

@@ -17,7 +17,7 @@ from pathlib import Path
 import pytest
 from helpers import Monitor, free_port, wait_for
 
-from common.recording.mcap_file import read_all
+from moddec.common.recording.mcap_file import read_all
 
 ROOT = Path(__file__).resolve().parent.parent
 PROJECT = "moddec-citest"

@@ -9,13 +9,13 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from common.config import VEHICLE_MODELS
-from common.control.pid import ControllerConfig, ControllerState, PIDGains, _pid, control
-from common.scenarios import get_scenario
-from common.sim.scene import Scene
-from common.stack.decision import KEEP, Decision, compute_masks
-from common.stack.modular import ModularDriver
-from common.stack.rollout import AgentOutput, generate_traj
+from moddec.common.config import VEHICLE_MODELS
+from moddec.common.control.pid import ControllerConfig, ControllerState, PIDGains, _pid, control
+from moddec.common.scenarios import get_scenario
+from moddec.common.sim.scene import Scene
+from moddec.common.stack.decision import KEEP, Decision, compute_masks
+from moddec.common.stack.modular import ModularDriver
+from moddec.common.stack.rollout import AgentOutput, generate_traj
 
 # |route d| of the ego (m) while tracking a keep-lane plan; measured maxima in brackets
 STRAIGHT_CROSS_TRACK_MAX = 0.10  # three_lane straight at 30 km/h [0.06]

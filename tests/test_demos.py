@@ -17,16 +17,16 @@ from click.testing import CliRunner
 from mcap.reader import make_reader
 from mcap.writer import Writer
 
-from common.demos.collect import CollectConfig, collect, record_episode, rejection
-from common.demos.dataset import INDEX, Dataset
-from common.demos.drivers import make_driver
-from common.demos.format import STEP, decode_step, encode_step, read_episode
-from common.proto import schema
-from common.recording.mcap_file import RecordingError, salvage
-from common.scenarios import get_scenario
-from common.sim.outcome import EpisodeMetrics
-from common.sim.scene import Scene
-from common.stack.observation import LAYOUT
+from moddec.common.demos.collect import CollectConfig, collect, record_episode, rejection
+from moddec.common.demos.dataset import INDEX, Dataset
+from moddec.common.demos.drivers import make_driver
+from moddec.common.demos.format import STEP, decode_step, encode_step, read_episode
+from moddec.common.proto import schema
+from moddec.common.recording.mcap_file import RecordingError, salvage
+from moddec.common.scenarios import get_scenario
+from moddec.common.sim.outcome import EpisodeMetrics
+from moddec.common.sim.scene import Scene
+from moddec.common.stack.observation import LAYOUT
 from moddec.cli import main
 
 
@@ -146,10 +146,10 @@ def test_corrupt_foreign_and_other_layout_files_are_refused(tmp_path, episode):
 _KILL_SCRIPT = """
 import sys
 from pathlib import Path
-from common.demos.collect import record_episode
-from common.demos.drivers import make_driver
-from common.scenarios import get_scenario
-from common.sim.scene import Scene
+from moddec.common.demos.collect import record_episode
+from moddec.common.demos.drivers import make_driver
+from moddec.common.scenarios import get_scenario
+from moddec.common.sim.scene import Scene
 scene = Scene(get_scenario('empty_town'), visuals=False)
 record_episode(scene, make_driver('expert'), 0, Path(sys.argv[1]), keep_only_success=False)
 """
@@ -272,7 +272,7 @@ def test_schemas_in_proto_are_valid_json_schema():
 
 
 def test_ensure_dataset_collects_once_then_reuses_and_rebuilds_when_tampered(tmp_path):
-    from common.demos.collect import ensure_dataset
+    from moddec.common.demos.collect import ensure_dataset
 
     variants = [_short("crossroad_merge@25", 40.0)]
     cfg = CollectConfig(episodes=2, keep=1)
@@ -288,7 +288,7 @@ def test_ensure_dataset_collects_once_then_reuses_and_rebuilds_when_tampered(tmp
 
 
 def test_a_new_sub_environment_is_added_to_the_dataset_without_dropping_the_others(tmp_path):
-    from common.demos.collect import ensure_dataset
+    from moddec.common.demos.collect import ensure_dataset
 
     cfg = CollectConfig(episodes=2, keep=1)
     first = ensure_dataset([_short("crossroad_merge@25", 40.0)], tmp_path, cfg)

@@ -13,9 +13,9 @@ import pytest
 import zenoh
 from helpers import Monitor, free_port, wait_for
 
-from common.demos.collect import CollectConfig, collect
-from common.scenarios import get_scenario
-from common.wire.messages import encode, message
+from moddec.common.demos.collect import CollectConfig, collect
+from moddec.common.scenarios import get_scenario
+from moddec.common.wire.messages import encode, message
 
 LABEL = "crossroad_merge@25"
 RUN = "dist-test"

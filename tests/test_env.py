@@ -5,10 +5,10 @@ import pytest
 from gymnasium.utils.env_checker import check_env
 from pydantic import ValidationError
 
-from common.config import SimConfig, VehicleModel
-from common.env import DrivingEnv, EgoObserver
-from common.scenarios import SCENARIOS, ScenarioConfig, ZombieGroup, all_variants, get_scenario
-from common.sim.autopilot import Autopilot
+from moddec.common.config import SimConfig, VehicleModel
+from moddec.common.env import DrivingEnv, EgoObserver
+from moddec.common.scenarios import SCENARIOS, ScenarioConfig, ZombieGroup, all_variants, get_scenario
+from moddec.common.sim.autopilot import Autopilot
 
 
 def rollout(env: DrivingEnv, seed: int, ticks: int):

@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 from click.testing import CliRunner
 
-from common.evaluation import AGENTS, evaluate, make_runner, plan_jobs, summarise, summary_markdown, write_rows
-from common.scenarios import get_scenario
+from moddec.common.evaluation import AGENTS, evaluate, make_runner, plan_jobs, summarise, summary_markdown, write_rows
+from moddec.common.scenarios import get_scenario
 from moddec.cli import main
 
 PNG = b"\x89PNG\r\n\x1a\n"

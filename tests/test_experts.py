@@ -7,16 +7,16 @@ import sys
 import numpy as np
 import pytest
 
-from common.experts.scripted import ScriptedExpert
-from common.experts.style import STYLE_RANGES, draw_style
-from common.scenarios import get_scenario
-from common.sim.scene import Scene
+from moddec.common.experts.scripted import ScriptedExpert
+from moddec.common.experts.style import STYLE_RANGES, draw_style
+from moddec.common.scenarios import get_scenario
+from moddec.common.sim.scene import Scene
 
-STACK_MODULES = ("common.stack", "common.planning", "common.control")
+STACK_MODULES = ("moddec.common.stack", "moddec.common.planning", "moddec.common.control")
 
 
 def test_experts_import_nothing_from_the_decision_planner_or_controller():
-    code = ("import sys, common.experts.scripted, common.experts.style, common.demos.human; "
+    code = ("import sys, moddec.common.experts.scripted, moddec.common.experts.style, moddec.common.demos.human; "
             f"print([m for m in sys.modules if m.startswith({STACK_MODULES!r})])")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
     assert out.strip().splitlines()[-1] == "[]", out

@@ -12,11 +12,11 @@ os.environ.setdefault("PYGAME_HIDE_SUPPORT_PROMPT", "1")
 
 import pygame  # noqa: E402
 
-from common.demos.format import read_episode  # noqa: E402
-from common.demos.human import (KEY_DOWN, KEY_IS_DOWN, KEY_LEFT, KEY_QUIT, KEY_RIGHT, KEY_UP, MAPPINGS,  # noqa: E402
+from moddec.common.demos.format import read_episode  # noqa: E402
+from moddec.common.demos.human import (KEY_DOWN, KEY_IS_DOWN, KEY_LEFT, KEY_QUIT, KEY_RIGHT, KEY_UP, MAPPINGS,  # noqa: E402
                                 HumanDriver, JoystickInput, KeyboardInput, drive_session, get_mapping)
-from common.scenarios import get_scenario  # noqa: E402
-from common.sim.scene import Scene  # noqa: E402
+from moddec.common.scenarios import get_scenario  # noqa: E402
+from moddec.common.sim.scene import Scene  # noqa: E402
 
 
 class Keys:

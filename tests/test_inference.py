@@ -7,19 +7,19 @@ import shutil
 import numpy as np
 import pytest
 
-from common.demos.collect import record_episode
-from common.demos.dataset import Dataset, write_index
-from common.demos.drivers import make_driver
-from common.demos.format import read_episode
-from common.demos.inference import InferenceConfig, agreement_with_planted, infer_dataset, infer_episode
-from common.recording.mcap_file import RecordingError
-from common.scenarios import get_scenario
-from common.sim.perception import lane_neighbours
-from common.sim.scene import Scene
-from common.stack.decision import DecisionSpace, compute_masks
-from common.stack.modular import ModularDriver
-from common.stack.rollout import AgentOutput, generate_traj
-from learner.trainer import Trainer, TrainConfig
+from moddec.common.demos.collect import record_episode
+from moddec.common.demos.dataset import Dataset, write_index
+from moddec.common.demos.drivers import make_driver
+from moddec.common.demos.format import read_episode
+from moddec.common.demos.inference import InferenceConfig, agreement_with_planted, infer_dataset, infer_episode
+from moddec.common.recording.mcap_file import RecordingError
+from moddec.common.scenarios import get_scenario
+from moddec.common.sim.perception import lane_neighbours
+from moddec.common.sim.scene import Scene
+from moddec.common.stack.decision import DecisionSpace, compute_masks
+from moddec.common.stack.modular import ModularDriver
+from moddec.common.stack.rollout import AgentOutput, generate_traj
+from moddec.learner.trainer import Trainer, TrainConfig
 
 LABEL = "two_lane_following"
 

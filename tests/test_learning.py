@@ -6,13 +6,13 @@ import numpy as np
 import pytest
 import torch
 
-from common.models.networks import DecisionPolicy, Discriminator, ValueNet
-from common.models.normalizer import RunningNorm
-from common.batch import Batch
-from learner.algo import Learner, LearnerConfig
-from learner.gail import GAILConfig, control_windows, discriminator_update
-from learner.ppo import PPOBatch, PPOConfig, compute_gae, ppo_update
-from learner.trpo import TRPOConfig, trpo_update
+from moddec.common.models.networks import DecisionPolicy, Discriminator, ValueNet
+from moddec.common.models.normalizer import RunningNorm
+from moddec.common.batch import Batch
+from moddec.learner.algo import Learner, LearnerConfig
+from moddec.learner.gail import GAILConfig, control_windows, discriminator_update
+from moddec.learner.ppo import PPOBatch, PPOConfig, compute_gae, ppo_update
+from moddec.learner.trpo import TRPOConfig, trpo_update
 
 HEADS = (3, 4)
 STEER = np.array([0.6, 0.0, -0.6])          # lateral class -> steer
@@ -186,8 +186,8 @@ def test_a_batch_with_nan_is_refused_with_the_field_named():
 
 
 def test_reaching_the_goal_bootstraps_while_crashes_end_the_return():
-    from learner.algo import absorbing_steps
-    from learner.gail import GAILConfig
+    from moddec.learner.algo import absorbing_steps
+    from moddec.learner.gail import GAILConfig
 
     n = 4
     obs = np.zeros((n, 6), np.float32)

@@ -7,19 +7,19 @@ import numpy as np
 import pybullet as p
 import pytest
 
-from common.config import SimConfig
-from common.road.geometry import StraightGeometry
-from common.road.maps import MAPS
-from common.road.network import Lane, RoadNetwork
-from common.scenarios import ZombieGroup, get_scenario
-from common.sim.outcome import (
+from moddec.common.config import SimConfig
+from moddec.common.road.geometry import StraightGeometry
+from moddec.common.road.maps import MAPS
+from moddec.common.road.network import Lane, RoadNetwork
+from moddec.common.scenarios import ZombieGroup, get_scenario
+from moddec.common.sim.outcome import (
     COLLISION_INFLATE,
     EpisodeMetrics,
     MetricsAccumulator,
     Termination,
     boxes_overlap,
 )
-from common.sim.scene import Scene
+from moddec.common.sim.scene import Scene
 
 KMH = 1 / 3.6
 SINGLE = ("road:f0.0", "road:f0.2")  # following_single: 200 m east at y=-1.75, U-bend, 200 m west

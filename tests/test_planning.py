@@ -8,10 +8,10 @@ import numpy as np
 import pytest
 from scipy.optimize import minimize
 
-from common.planning import LaneLine, Planner, PlannerConfig, SpeedQP, SpeedQPConfig, bezier_path
-from common.road.geometry import wrap_angle
-from common.road.maps import build_map
-from common.road.route import Route
+from moddec.common.planning import LaneLine, Planner, PlannerConfig, SpeedQP, SpeedQPConfig, bezier_path
+from moddec.common.road.geometry import wrap_angle
+from moddec.common.road.maps import build_map
+from moddec.common.road.route import Route
 
 
 # ---- an independent formulation of the same QP ------------------------------------------------

@@ -8,9 +8,9 @@ import msgpack
 import numpy as np
 import pytest
 
-from common.recording.mcap_file import read_all, salvage
-from common.recording.recorder import Recorder, RecorderConfig
-from common.wire.messages import encode, message
+from moddec.common.recording.mcap_file import read_all, salvage
+from moddec.common.recording.recorder import Recorder, RecorderConfig
+from moddec.common.wire.messages import encode, message
 
 
 def _status(i):

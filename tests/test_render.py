@@ -9,10 +9,10 @@ import numpy as np
 import pybullet as p
 import pytest
 
-from common.sim import bullet
-from common.sim.render import (SKY_RGB, VideoWriter, annotate, birdseye_frame, birdseye_pixel,
+from moddec.common.sim import bullet
+from moddec.common.sim.render import (SKY_RGB, VideoWriter, annotate, birdseye_frame, birdseye_pixel,
                                chase_frame)
-from common.sim.visuals import (Marking, Surface, add_road_visuals, add_vehicle_visual, chunk_mesh,
+from moddec.common.sim.visuals import (Marking, Surface, add_road_visuals, add_vehicle_visual, chunk_mesh,
                                 marking_mesh, move_vehicle_visuals, surface_mesh)
 
 ROAD_X = (-40.0, 40.0)

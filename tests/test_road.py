@@ -5,11 +5,11 @@ import math
 import numpy as np
 import pytest
 
-from common.road.blocks import MapBuilder
-from common.road.geometry import ArcGeometry, PolylineGeometry, StraightGeometry, wrap_angle
-from common.road.maps import MAPS, build_map
-from common.road.network import LineType, Turn
-from common.road.route import Route
+from moddec.common.road.blocks import MapBuilder
+from moddec.common.road.geometry import ArcGeometry, PolylineGeometry, StraightGeometry, wrap_angle
+from moddec.common.road.maps import MAPS, build_map
+from moddec.common.road.network import LineType, Turn
+from moddec.common.road.route import Route
 
 GEOMETRIES = {
     "straight": StraightGeometry((3.0, -2.0), (40.0, 25.0)),

@@ -7,13 +7,13 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from common.scenarios import get_scenario
-from common.sim.scene import Scene
-from common.stack.decision import KEEP, DecisionMasks, DecisionSpace, check_decision, compute_masks
-from common.stack.modular import ModularDriver
-from common.stack.observation import LAYOUT, LocalMapObserver, validate_observation
-from common.stack.rollout import AgentOutput, generate_traj
-from common.stack.rule_based import RuleBasedAgent
+from moddec.common.scenarios import get_scenario
+from moddec.common.sim.scene import Scene
+from moddec.common.stack.decision import KEEP, DecisionMasks, DecisionSpace, check_decision, compute_masks
+from moddec.common.stack.modular import ModularDriver
+from moddec.common.stack.observation import LAYOUT, LocalMapObserver, validate_observation
+from moddec.common.stack.rollout import AgentOutput, generate_traj
+from moddec.common.stack.rule_based import RuleBasedAgent
 
 SPACE = DecisionSpace()
 SCENARIOS = ("overtake", "two_lane_following", "crossroad_merge@21", "roundabout_merge@25", "empty_town")

@@ -3,12 +3,12 @@
 import numpy as np
 import pytest
 
-from common.config import vehicle_model
-from common.scenarios import ZombieGroup, get_scenario
-from common.sim.scene import ZOMBIE_SIZE, Scene
-from common.stack import rss
-from common.stack.rollout import generate_traj
-from common.stack.rule_based import LEFT, RIGHT, RuleBasedAgent, RuleConfig
+from moddec.common.config import vehicle_model
+from moddec.common.scenarios import ZombieGroup, get_scenario
+from moddec.common.sim.scene import ZOMBIE_SIZE, Scene
+from moddec.common.stack import rss
+from moddec.common.stack.rollout import generate_traj
+from moddec.common.stack.rule_based import LEFT, RIGHT, RuleBasedAgent, RuleConfig
 
 SEEDS = (0, 1, 2)
 LANE_WIDTH = 3.5
@@ -94,7 +94,7 @@ def test_following_a_car_between_two_baskets_does_not_flip_the_speed_decision(se
 
 
 def test_closer_than_the_rss_distance_holds_until_the_gap_has_opened_by_the_release():
-    from common.sim.perception import Neighbour
+    from moddec.common.sim.perception import Neighbour
     agent = RuleBasedAgent()
     v, v_lead = 5.0, 5.0
     d_min = rss.longitudinal_same_direction(v, v_lead, agent.cfg.rss)

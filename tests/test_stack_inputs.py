@@ -5,10 +5,10 @@ import math
 import numpy as np
 import pytest
 
-from common.scenarios import get_scenario
-from common.sim.scene import Scene
-from common.stack.decision import DecisionSpace, check_decision, compute_masks
-from common.stack.observation import LAYOUT, LAYOUT_VERSION, SLOT_DISTANCES, LocalMapObserver, validate_observation
+from moddec.common.scenarios import get_scenario
+from moddec.common.sim.scene import Scene
+from moddec.common.stack.decision import DecisionSpace, check_decision, compute_masks
+from moddec.common.stack.observation import LAYOUT, LAYOUT_VERSION, SLOT_DISTANCES, LocalMapObserver, validate_observation
 
 
 @pytest.fixture

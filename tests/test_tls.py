@@ -9,7 +9,7 @@ import time
 import pytest
 from helpers import free_port, wait_for
 
-from common.wire.session import RouterUnreachable, SessionConfig, open_session
+from moddec.common.wire.session import RouterUnreachable, SessionConfig, open_session
 
 pytestmark = pytest.mark.skipif(shutil.which("openssl") is None, reason="needs openssl to make certificates")
 

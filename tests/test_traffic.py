@@ -9,12 +9,12 @@ import math
 import numpy as np
 import pytest
 
-from common.road.blocks import MapBuilder
-from common.road.maps import build_map
-from common.scenarios import ZombieGroup, get_scenario
-from common.sim.outcome import boxes_overlap
-from common.sim.scene import Scene
-from common.sim.traffic import IDMParams, OccupancyEntry, Traffic
+from moddec.common.road.blocks import MapBuilder
+from moddec.common.road.maps import build_map
+from moddec.common.scenarios import ZombieGroup, get_scenario
+from moddec.common.sim.outcome import boxes_overlap
+from moddec.common.sim.scene import Scene
+from moddec.common.sim.traffic import IDMParams, OccupancyEntry, Traffic
 
 DT = 0.05
 KMH = 1 / 3.6

@@ -6,10 +6,10 @@ import pytest
 import torch
 from click.testing import CliRunner
 
-from common.demos.collect import CollectConfig, collect
-from common.scenarios import get_scenario
-from learner.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
-from learner.trainer import Trainer, TrainConfig
+from moddec.common.demos.collect import CollectConfig, collect
+from moddec.common.scenarios import get_scenario
+from moddec.learner.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
+from moddec.learner.trainer import Trainer, TrainConfig
 from moddec.cli import main
 
 LABEL = "crossroad_merge@25"
@@ -128,10 +128,10 @@ def test_recovery_reports_agreement_per_head_against_the_planted_decisions(datas
     oracle = tmp_path / "oracle"
     cfg = get_scenario(LABEL).model_copy(update={"time_limit": 8.0})
     # an 8 s episode cannot succeed, so it is recorded directly rather than through the protocol
-    from common.demos.collect import record_episode
-    from common.demos.dataset import write_index
-    from common.demos.drivers import make_driver
-    from common.sim.scene import Scene
+    from moddec.common.demos.collect import record_episode
+    from moddec.common.demos.dataset import write_index
+    from moddec.common.demos.drivers import make_driver
+    from moddec.common.sim.scene import Scene
 
     scene = Scene(cfg, visuals=False)
     try:
@@ -210,7 +210,7 @@ def test_compare_trains_both_learners_then_reports_and_reuses_finished_runs(data
 
 
 def test_sample_efficiency_is_the_first_evaluation_at_the_target(tmp_path):
-    from learner.trainer import sample_efficiency
+    from moddec.learner.trainer import sample_efficiency
 
     csv = tmp_path / "metrics.csv"
     csv.write_text("iteration,env_steps,eval_success_rate\n1,512,nan\n2,1024,0.5\n3,1536,\n4,2048,1.0\n5,2560,0.8\n")

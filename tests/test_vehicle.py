@@ -9,9 +9,9 @@ from collections.abc import Callable, Iterable, Iterator
 import pybullet as p
 import pytest
 
-from common.config import VEHICLE_MODELS, SimConfig, VehicleModel, vehicle_model
-from common.sim import bullet
-from common.sim.vehicle import (
+from moddec.common.config import VEHICLE_MODELS, SimConfig, VehicleModel, vehicle_model
+from moddec.common.sim import bullet
+from moddec.common.sim.vehicle import (
     EgoVehicle,
     VehicleState,
     bicycle_steer_angle,

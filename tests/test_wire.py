@@ -8,17 +8,17 @@ import numpy as np
 import pytest
 from jsonschema import Draft202012Validator
 
-from common.batch import concat_batches
-from common.collector import Collector
-from common.proto import schema
-from common.scenarios import get_scenario
-from common.stack.decision import DecisionSpace
-from common.stack.observation import LAYOUT, LAYOUT_VERSION
-from common.wire.keys import Keys
-from common.wire.messages import (MAX_MESSAGE_BYTES, ChunkId, TrajChunk, WireError, decode, decode_chunk, encode,
+from moddec.common.batch import concat_batches
+from moddec.common.collector import Collector
+from moddec.common.proto import schema
+from moddec.common.scenarios import get_scenario
+from moddec.common.stack.decision import DecisionSpace
+from moddec.common.stack.observation import LAYOUT, LAYOUT_VERSION
+from moddec.common.wire.keys import Keys
+from moddec.common.wire.messages import (MAX_MESSAGE_BYTES, ChunkId, TrajChunk, WireError, decode, decode_chunk, encode,
                                   encode_chunk, message, pack_array, policy_from_weights, weights_message)
-from learner.algo import Learner, LearnerConfig
-from learner.intake import ChunkIntake, IntakeConfig
+from moddec.learner.algo import Learner, LearnerConfig
+from moddec.learner.intake import ChunkIntake, IntakeConfig
 
 RUN = "t"
 

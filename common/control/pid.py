@@ -14,9 +14,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from common.config import VehicleModel
-from common.planning.planner import Trajectory
-from common.sim.vehicle import VehicleState
+from moddec.common.config import VehicleModel
+from moddec.common.planning.planner import Trajectory
+from moddec.common.sim.vehicle import VehicleState
 
 GRAVITY = 9.81
 

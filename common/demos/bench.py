@@ -5,10 +5,10 @@ from __future__ import annotations
 import tempfile
 from pathlib import Path
 
-from common.demos.collect import record_episode
-from common.demos.drivers import make_driver
-from common.sim.bench import whole_episode_rate
-from common.sim.scene import Scene
+from moddec.common.demos.collect import record_episode
+from moddec.common.demos.drivers import make_driver
+from moddec.common.sim.bench import whole_episode_rate
+from moddec.common.sim.scene import Scene
 
 
 def bench_collect(scenario, ticks: int = 3000, seed: int = 0) -> tuple[float, float, int]:

@@ -18,14 +18,14 @@ from dataclasses import dataclass
 from multiprocessing import get_context
 from pathlib import Path
 
-from common.demos.dataset import Dataset, write_index
-from common.demos.drivers import ControlDriver, make_driver
-from common.demos.format import EpisodeRecorder
-from common.recording.mcap_file import RecordingError
-from common.scenarios import ScenarioConfig
-from common.sim.outcome import EpisodeMetrics
-from common.sim.scene import Scene
-from common.stack.observation import LocalMapObserver
+from moddec.common.demos.dataset import Dataset, write_index
+from moddec.common.demos.drivers import ControlDriver, make_driver
+from moddec.common.demos.format import EpisodeRecorder
+from moddec.common.recording.mcap_file import RecordingError
+from moddec.common.scenarios import ScenarioConfig
+from moddec.common.sim.outcome import EpisodeMetrics
+from moddec.common.sim.scene import Scene
+from moddec.common.stack.observation import LocalMapObserver
 
 BLOCK = 10  # seeds per worker task
 

@@ -11,8 +11,8 @@ from __future__ import annotations
 import json
 from typing import Protocol
 
-from common.experts.scripted import ScriptedExpert
-from common.sim.scene import Scene
+from moddec.common.experts.scripted import ScriptedExpert
+from moddec.common.sim.scene import Scene
 
 
 class ControlDriver(Protocol):
@@ -56,8 +56,8 @@ class OracleDriver:
     kind = "oracle"
 
     def __init__(self, hold: int = 1) -> None:
-        from common.stack.rollout import StackDriver
-        from common.stack.rule_based import RuleBasedAgent
+        from moddec.common.stack.rollout import StackDriver
+        from moddec.common.stack.rule_based import RuleBasedAgent
 
         self.stack = StackDriver(RuleBasedAgent(), hold=hold)
         self.decision: tuple[tuple[int, int, int], bool, list[list[bool]]] | None = None

@@ -20,9 +20,9 @@ from pathlib import Path
 import msgpack
 import numpy as np
 
-from common.recording import foxglove
-from common.recording.mcap_file import ChannelSpec, McapFileWriter, RecordingError, read_all
-from common.stack.observation import LAYOUT, LAYOUT_VERSION
+from moddec.common.recording import foxglove
+from moddec.common.recording.mcap_file import ChannelSpec, McapFileWriter, RecordingError, read_all
+from moddec.common.stack.observation import LAYOUT, LAYOUT_VERSION
 
 STEP = ChannelSpec("/demo/step", "msgpack", "moddec.DemoStep", "demo_step.v1.schema.json")
 ORACLE = ChannelSpec("/oracle/decision", "msgpack", "moddec.OracleDecision", "oracle_decision.v1.schema.json")

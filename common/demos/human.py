@@ -16,8 +16,8 @@ from pathlib import Path
 
 from pydantic import Field
 
-from common.config import Frozen
-from common.sim.scene import Scene
+from moddec.common.config import Frozen
+from moddec.common.sim.scene import Scene
 
 # PyBullet's keyboard codes and state flags (pybullet.B3G_*, KEY_IS_DOWN, KEY_WAS_TRIGGERED)
 KEY_LEFT, KEY_RIGHT, KEY_UP, KEY_DOWN = 65295, 65296, 65297, 65298
@@ -187,8 +187,8 @@ def drive_session(scene: Scene, driver: HumanDriver, out_dir: Path, episodes: in
                   realtime: bool = True, on_tick: Callable[[Scene], None] | None = None) -> list[dict]:
     """Drive ``episodes`` episodes (seeds ``seed``, ``seed + 1``, ...), recording each one; returns
     one summary per episode. Quitting ends the session and keeps the episode as far as it went."""
-    from common.demos.collect import episode_name, record_episode
-    from common.recording.mcap_file import salvage
+    from moddec.common.demos.collect import episode_name, record_episode
+    from moddec.common.recording.mcap_file import salvage
 
     tick = scene.sim.tick
     results = []

@@ -25,16 +25,16 @@ from pathlib import Path
 
 import numpy as np
 
-from common.control.pid import ControllerConfig
-from common.demos.dataset import Dataset, content_hash
-from common.planning.planner import PlannerConfig
-from common.demos.format import Episode, read_episode
-from common.recording.mcap_file import RecordingError
-from common.scenarios import expand_scenarios
-from common.sim.scene import Scene
-from common.stack.decision import Decision, DecisionSpace, compute_masks
-from common.stack.modular import ModularDriver
-from common.stack.observation import LocalMapObserver
+from moddec.common.control.pid import ControllerConfig
+from moddec.common.demos.dataset import Dataset, content_hash
+from moddec.common.planning.planner import PlannerConfig
+from moddec.common.demos.format import Episode, read_episode
+from moddec.common.recording.mcap_file import RecordingError
+from moddec.common.scenarios import expand_scenarios
+from moddec.common.sim.scene import Scene
+from moddec.common.stack.decision import Decision, DecisionSpace, compute_masks
+from moddec.common.stack.modular import ModularDriver
+from moddec.common.stack.observation import LocalMapObserver
 
 
 @dataclass(frozen=True)

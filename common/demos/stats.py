@@ -9,10 +9,10 @@ from pathlib import Path
 
 import numpy as np
 
-from common.demos.dataset import Dataset
-from common.road.maps import build_map
-from common.scenarios import get_scenario
-from common.sim.plots import draw_map, plt, save_figure
+from moddec.common.demos.dataset import Dataset
+from moddec.common.road.maps import build_map
+from moddec.common.scenarios import get_scenario
+from moddec.common.sim.plots import draw_map, plt, save_figure
 
 
 @dataclass(frozen=True)

@@ -15,11 +15,11 @@ from collections import deque
 
 import numpy as np
 
-from common.experts.style import DriverStyle, draw_style
-from common.road.geometry import wrap_angle
-from common.road.network import LineType
-from common.sim.perception import lane_neighbours
-from common.sim.scene import Scene
+from moddec.common.experts.style import DriverStyle, draw_style
+from moddec.common.road.geometry import wrap_angle
+from moddec.common.road.network import LineType
+from moddec.common.sim.perception import lane_neighbours
+from moddec.common.sim.scene import Scene
 
 STYLE_STREAM = 0x5E1EC7     # keeps the expert's random stream apart from the scene's
 BRISK = 1.6                 # accel and braking factor of a brisk move (also used to take a gap)

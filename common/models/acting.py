@@ -8,8 +8,8 @@ import numpy as np
 import torch
 from torch import nn
 
-from common.models.networks import DecisionPolicy, GaussianControlPolicy, NetConfig
-from common.models.normalizer import RunningNorm
+from moddec.common.models.networks import DecisionPolicy, GaussianControlPolicy, NetConfig
+from moddec.common.models.normalizer import RunningNorm
 
 
 def build_policy(algo: str, obs_size: int, head_sizes: tuple[int, ...], net: NetConfig) -> nn.Module:

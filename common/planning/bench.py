@@ -2,7 +2,7 @@
 every 0.1 s) while the targets change (lane changes left and right, new speeds), so every solve is
 warm-started from the previous cycle as in the simulator.
 
-``python -m common.planning.bench`` prints the table.
+``python -m moddec.common.planning.bench`` prints the table.
 """
 
 from __future__ import annotations
@@ -11,10 +11,10 @@ import time
 
 import numpy as np
 
-from common.planning.planner import Planner, PlannerConfig
-from common.planning.speed_qp import SpeedQP
-from common.road.maps import build_map
-from common.road.route import Route
+from moddec.common.planning.planner import Planner, PlannerConfig
+from moddec.common.planning.speed_qp import SpeedQP
+from moddec.common.road.maps import build_map
+from moddec.common.road.route import Route
 
 REPLAN_S = 0.1
 

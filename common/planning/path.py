@@ -24,7 +24,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from common.road.route import Route
+from moddec.common.road.route import Route
 
 # 3-point Gauss-Legendre rule on [0, 1]: exact arc length integration up to degree 5 per interval
 _GL_X = 0.5 + 0.5 * np.array([-math.sqrt(0.6), 0.0, math.sqrt(0.6)])

@@ -10,10 +10,10 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from common.planning.path import BezierPathBuilder, LaneLine, Path, PathConfig, frenet_bezier_path
-from common.planning.speed_qp import SpeedProfile, SpeedQP, SpeedQPConfig
-from common.road.geometry import wrap_angle
-from common.road.route import Route
+from moddec.common.planning.path import BezierPathBuilder, LaneLine, Path, PathConfig, frenet_bezier_path
+from moddec.common.planning.speed_qp import SpeedProfile, SpeedQP, SpeedQPConfig
+from moddec.common.road.geometry import wrap_angle
+from moddec.common.road.route import Route
 
 
 @dataclass(frozen=True)

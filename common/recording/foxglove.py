@@ -11,7 +11,7 @@ import math
 
 import numpy as np
 
-from common.recording.mcap_file import ChannelSpec
+from moddec.common.recording.mcap_file import ChannelSpec
 
 FRAME = "map"
 SCENE = ChannelSpec("/scene", "json", "foxglove.SceneUpdate", "foxglove/SceneUpdate.schema.json")

@@ -21,7 +21,7 @@ from mcap.records import Channel, Message, Metadata, Schema
 from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType, Writer
 
-from common.proto import schema_text
+from moddec.common.proto import schema_text
 
 CHUNK_SIZE = 64 * 1024
 MAGIC = b"\x89MCAP0\r\n"

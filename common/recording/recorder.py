@@ -20,9 +20,9 @@ from pathlib import Path
 
 import msgpack
 
-from common.recording.mcap_file import ChannelSpec, McapFileWriter
-from common.wire.keys import Keys
-from common.wire.session import SessionConfig, open_session
+from moddec.common.recording.mcap_file import ChannelSpec, McapFileWriter
+from moddec.common.wire.keys import Keys
+from moddec.common.wire.session import SessionConfig, open_session
 
 log = logging.getLogger("moddec.recorder")
 

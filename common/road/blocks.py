@@ -18,8 +18,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from common.road.geometry import ArcGeometry, Geometry, StraightGeometry, wrap_angle
-from common.road.network import Lane, LineType, RoadNetwork
+from moddec.common.road.geometry import ArcGeometry, Geometry, StraightGeometry, wrap_angle
+from moddec.common.road.network import Lane, LineType, RoadNetwork
 
 DEFAULT_LANE_WIDTH = 3.5
 URBAN_SPEED_LIMIT = 50 / 3.6

@@ -11,7 +11,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from common.road.network import RoadNetwork
+from moddec.common.road.network import RoadNetwork
 
 SAMPLE_STEP = 0.5
 

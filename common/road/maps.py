@@ -9,8 +9,8 @@ from __future__ import annotations
 
 from collections.abc import Callable
 
-from common.road.blocks import MapBuilder
-from common.road.network import RoadNetwork
+from moddec.common.road.blocks import MapBuilder
+from moddec.common.road.network import RoadNetwork
 
 ARM = 120.0  # length of the open roads around a single junction, m
 

@@ -15,7 +15,7 @@ from enum import Enum
 
 import numpy as np
 
-from common.road.geometry import Geometry, wrap_angle
+from moddec.common.road.geometry import Geometry, wrap_angle
 
 CONTINUITY_TOLERANCE_M = 0.02
 """Largest gap allowed between a lane's end and its successor's start."""

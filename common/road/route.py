@@ -12,8 +12,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from common.road.geometry import wrap_angle
-from common.road.network import Lane, RoadNetwork, Turn
+from moddec.common.road.geometry import wrap_angle
+from moddec.common.road.network import Lane, RoadNetwork, Turn
 
 TURN_THRESHOLD_RAD = math.radians(30.0)
 

@@ -10,7 +10,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-from common.sim.scene import Scene
+from moddec.common.sim.scene import Scene
 
 
 @dataclass(frozen=True)

@@ -12,9 +12,9 @@ import statistics
 import time
 from dataclasses import dataclass
 
-from common.scenarios import SCENARIOS, ScenarioConfig, ZombieGroup
-from common.sim.autopilot import Autopilot
-from common.sim.scene import Scene
+from moddec.common.scenarios import SCENARIOS, ScenarioConfig, ZombieGroup
+from moddec.common.sim.autopilot import Autopilot
+from moddec.common.sim.scene import Scene
 
 
 @dataclass(frozen=True)

@@ -6,7 +6,7 @@ import os
 
 import pybullet as p
 
-from common.config import SimConfig
+from moddec.common.config import SimConfig
 
 
 def connect(gui: bool = False) -> int:

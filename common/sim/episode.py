@@ -6,8 +6,8 @@ from collections.abc import Callable
 
 import numpy as np
 
-from common.sim.outcome import EpisodeMetrics
-from common.sim.scene import Scene
+from moddec.common.sim.outcome import EpisodeMetrics
+from moddec.common.sim.scene import Scene
 
 Driver = Callable[[Scene], tuple[float, float]]
 

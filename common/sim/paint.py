@@ -9,8 +9,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from common.road.network import LineType, RoadNetwork
-from common.sim.visuals import Marking, Surface
+from moddec.common.road.network import LineType, RoadNetwork
+from moddec.common.sim.visuals import Marking, Surface
 
 PAINT_STEP = 2.0  # m between painted stations
 

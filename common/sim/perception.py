@@ -10,7 +10,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-from common.sim.scene import Scene
+from moddec.common.sim.scene import Scene
 
 SEARCH_RADIUS = 100.0  # m: cars farther than this are ignored
 LANE_SLACK = 0.3       # m beyond half a lane width that still counts as "in the lane"

@@ -11,7 +11,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from common.road.network import RoadNetwork  # noqa: E402
+from moddec.common.road.network import RoadNetwork  # noqa: E402
 
 ROAD_COLOUR = "#b8b8b8"
 JUNCTION_COLOUR = "#d8d8d8"

@@ -13,24 +13,24 @@ from dataclasses import dataclass
 import numpy as np
 import pybullet as p
 
-from common.config import VEHICLE_MODELS, SimConfig, VehicleModel
-from common.road.maps import build_map
-from common.road.network import RoadNetwork, Turn
-from common.road.route import Route, RoutePosition
-from common.scenarios import ScenarioConfig, ZombieGroup
-from common.sim import bullet
-from common.sim.outcome import (
+from moddec.common.config import VEHICLE_MODELS, SimConfig, VehicleModel
+from moddec.common.road.maps import build_map
+from moddec.common.road.network import RoadNetwork, Turn
+from moddec.common.road.route import Route, RoutePosition
+from moddec.common.scenarios import ScenarioConfig, ZombieGroup
+from moddec.common.sim import bullet
+from moddec.common.sim.outcome import (
     WRONG_WAY_RAD,
     EpisodeMetrics,
     MetricsAccumulator,
     Termination,
     boxes_overlap,
 )
-from common.sim.traffic import OccupancyEntry, Traffic
-from common.sim.vehicle import EgoVehicle, VehicleState, create_ground
-from common.sim.visuals import add_road_visuals, add_vehicle_visual, move_vehicle_visuals
-from common.sim.paint import road_paint
-from common.road.geometry import wrap_angle
+from moddec.common.sim.traffic import OccupancyEntry, Traffic
+from moddec.common.sim.vehicle import EgoVehicle, VehicleState, create_ground
+from moddec.common.sim.visuals import add_road_visuals, add_vehicle_visual, move_vehicle_visuals
+from moddec.common.sim.paint import road_paint
+from moddec.common.road.geometry import wrap_angle
 
 ZOMBIE_SIZE = (4.5, 1.8, 1.5)
 ZOMBIE_COLOUR = (0.85, 0.25, 0.2, 1.0)

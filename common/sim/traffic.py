@@ -17,8 +17,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from common.road.conflicts import Conflict, find_conflicts
-from common.road.network import RoadNetwork
+from moddec.common.road.conflicts import Conflict, find_conflicts
+from moddec.common.road.network import RoadNetwork
 
 PATH_STEP = 0.5           # m between path table samples
 LOOKAHEAD = 120.0         # m: leaders further away are ignored

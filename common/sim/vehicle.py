@@ -63,8 +63,8 @@ from dataclasses import dataclass
 
 import pybullet as p
 
-from common.config import VEHICLE_MODELS, SimConfig, VehicleModel
-from common.sim import bullet
+from moddec.common.config import VEHICLE_MODELS, SimConfig, VehicleModel
+from moddec.common.sim import bullet
 
 GROUND_CLEARANCE = 0.15
 """Gap between the chassis box bottom and the ground, m (sets the centre-of-mass height)."""

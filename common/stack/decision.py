@@ -20,10 +20,10 @@ from dataclasses import dataclass
 import numpy as np
 from pydantic import Field, field_validator
 
-from common.config import Frozen
-from common.road.network import LineType
-from common.sim.perception import lane_neighbours
-from common.stack import rss
+from moddec.common.config import Frozen
+from moddec.common.road.network import LineType
+from moddec.common.sim.perception import lane_neighbours
+from moddec.common.stack import rss
 
 LATERAL = ("left", "keep", "right")
 KEEP = 1

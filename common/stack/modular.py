@@ -10,9 +10,9 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
-from common.control.pid import ControllerConfig, ControllerState, ControlOutput, control
-from common.planning.planner import Planner, PlannerConfig, Trajectory
-from common.stack.decision import KEEP, Decision, DecisionMasks, DecisionSpace, check_decision
+from moddec.common.control.pid import ControllerConfig, ControllerState, ControlOutput, control
+from moddec.common.planning.planner import Planner, PlannerConfig, Trajectory
+from moddec.common.stack.decision import KEEP, Decision, DecisionMasks, DecisionSpace, check_decision
 
 
 @dataclass(frozen=True)

@@ -15,7 +15,7 @@ from dataclasses import dataclass, field
 import gymnasium as gym
 import numpy as np
 
-from common.road.network import Turn
+from moddec.common.road.network import Turn
 
 LAYOUT_VERSION = "1"
 SLOT_BASE = 1.3

@@ -14,11 +14,11 @@ from typing import Protocol
 
 import numpy as np
 
-from common.sim.outcome import EpisodeMetrics
-from common.sim.scene import Scene
-from common.stack.decision import Decision, DecisionMasks, check_decision, compute_masks
-from common.stack.modular import ModularDriver, Target
-from common.stack.observation import LocalMapObserver, validate_observation
+from moddec.common.sim.outcome import EpisodeMetrics
+from moddec.common.sim.scene import Scene
+from moddec.common.stack.decision import Decision, DecisionMasks, check_decision, compute_masks
+from moddec.common.stack.modular import ModularDriver, Target
+from moddec.common.stack.observation import LocalMapObserver, validate_observation
 
 
 @dataclass(frozen=True)
@@ -150,8 +150,8 @@ def generate_traj(scene: Scene, agent: DecisionAgent, seed: int, driver: Modular
 def bench_loop(scenario, ticks: int = 2000, seed: int = 0) -> tuple[float, int]:
     """Full-loop rate with the rule-based agent (observe, decide, plan, control, step): ticks per
     second over at least ``ticks`` ticks of whole episodes, and the episodes it took."""
-    from common.sim.bench import whole_episode_rate
-    from common.stack.rule_based import RuleBasedAgent
+    from moddec.common.sim.bench import whole_episode_rate
+    from moddec.common.stack.rule_based import RuleBasedAgent
 
     scene = Scene(scenario, visuals=False)
     agent, driver = RuleBasedAgent(), ModularDriver()

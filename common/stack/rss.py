@@ -8,7 +8,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from common.sim.perception import lane_neighbours
+from moddec.common.sim.perception import lane_neighbours
 
 
 @dataclass(frozen=True)

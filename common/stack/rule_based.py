@@ -11,11 +11,11 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from common.sim.perception import Neighbour, lane_neighbours
-from common.sim.scene import Scene
-from common.stack.decision import KEEP, DecisionMasks, DecisionSpace
-from common.stack.rollout import AgentOutput
-from common.stack import rss
+from moddec.common.sim.perception import Neighbour, lane_neighbours
+from moddec.common.sim.scene import Scene
+from moddec.common.stack.decision import KEEP, DecisionMasks, DecisionSpace
+from moddec.common.stack.rollout import AgentOutput
+from moddec.common.stack import rss
 
 LEFT, RIGHT = 0, 2
 

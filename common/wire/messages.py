@@ -18,11 +18,11 @@ import msgpack
 import numpy as np
 import torch
 
-from common.batch import Batch
-from common.models.acting import ActingPolicy, build_policy
-from common.models.networks import NetConfig
-from common.models.normalizer import RunningNorm
-from common.proto import schema
+from moddec.common.batch import Batch
+from moddec.common.models.acting import ActingPolicy, build_policy
+from moddec.common.models.networks import NetConfig
+from moddec.common.models.normalizer import RunningNorm
+from moddec.common.proto import schema
 
 WIRE_VERSION = 1
 MAX_MESSAGE_BYTES = 16 * 1024 * 1024

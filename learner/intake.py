@@ -10,6 +10,7 @@ from collections import Counter, defaultdict
 from dataclasses import dataclass, field
 
 from moddec.common.wire.messages import MAX_MESSAGE_BYTES, TrajChunk, WireError, decode_chunk
+from moddec.common.wire.validate import sender_of
 
 
 @dataclass
@@ -58,8 +59,9 @@ class ChunkIntake:
     def _reject(self, reason: str) -> None:
         self.rejected[reason] += 1
 
-    def offer(self, payload: bytes, version: int) -> TrajChunk | None:
-        """Accept one message from the trajectory keys, or count why not."""
+    def offer(self, payload: bytes, version: int, key: str | None = None) -> TrajChunk | None:
+        """Accept one message that arrived on ``key`` (a trajectory key, ``moddec/<run>/traj/<actor>``),
+        or count why not. Without a key (a replay of recorded chunks) the sender is not checked."""
         try:
             chunk = decode_chunk(payload, self.cfg.obs_size, self.cfg.layout_version, self.cfg.max_message_bytes)
         except WireError as e:
@@ -68,6 +70,9 @@ class ChunkIntake:
         with self._lock:
             if chunk.run != self.cfg.run:
                 self._reject("other_run")
+                return None
+            if key is not None and sender_of(key, "traj") != chunk.id.actor:
+                self._reject("key_mismatch")   # the payload names another actor than the key it came on
                 return None
             if chunk.algo != self.cfg.algo:
                 self._reject("other_algo")

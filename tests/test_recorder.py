@@ -1,39 +1,59 @@
-"""The run recorder's files: rotation into several complete MCAP files, and a full disk (a real
-tmpfs that fills up) stopping it with a clear error while what was written stays salvageable."""
+"""The run recorder's files: rotation into several complete MCAP files, a full disk (a real tmpfs that
+fills up) stopping it with a clear error while what was written stays salvageable, and a recording
+that holds only what the run accepted: intruders' messages go, raw and with their reason, to
+/rejected, and every message on a typed channel validates against that channel's own schema."""
 
+import json
 import os
 import subprocess
 
 import msgpack
 import numpy as np
 import pytest
+from jsonschema import Draft202012Validator
 
+from moddec.common.batch import Batch
 from moddec.common.recording.mcap_file import read_all, salvage
 from moddec.common.recording.recorder import Recorder, RecorderConfig
-from moddec.common.wire.messages import encode, message
+from moddec.common.stack.observation import LAYOUT, LAYOUT_VERSION
+from moddec.common.wire.keys import Keys
+from moddec.common.wire.messages import ChunkId, TrajChunk, decode_chunk, encode, encode_chunk, message
+
+RUN = "t"
+KEYS = Keys(RUN)
 
 
-def _status(i):
-    return encode(message("learner_status", "t", state="training", version=i, updates=i, env_steps=i * 512,
+def _status(i, run=RUN):
+    return encode(message("learner_status", run, state="training", version=i, updates=i, env_steps=i * 512,
                           steps_received=i * 512, pending_steps=0, rejected={}, actors={}, lag={"mean": 0.0, "max": 0},
                           steps_per_s=1.0, target_steps=10, time=float(i)))
 
 
-def _chunkish(i, size):
-    # the recorder keeps raw chunks as published: any bytes will do for its file handling
-    return msgpack.packb({"i": i, "noise": np.random.default_rng(i).bytes(size)})
+def _chunk(i, steps, actor="a0", run=RUN):
+    """A valid end-to-end chunk of ``steps`` random steps (about 1.1 kB each)."""
+    rng = np.random.default_rng(i)
+    obs = rng.standard_normal((steps, LAYOUT.size)).astype(np.float32)
+    dones = np.zeros(steps, bool)
+    dones[-1] = True
+    batch = Batch(obs, rng.uniform(-1, 1, (steps, 2)).astype(np.float32), np.full((steps, 2), -1.0, np.float32),
+                  rng.uniform(-1, 1, (steps, 2)).astype(np.float32), np.array([0]), dones, np.zeros(steps, bool),
+                  [""] * steps, obs)
+    return encode_chunk(TrajChunk(run, ChunkId(actor, "0.x", i), 0, 0, "e2e", "crossroad_merge@25", LAYOUT_VERSION,
+                                  batch, []))
 
 
 def _feed(rec, items):
-    for topic, as_json, payload in items:
-        rec.queue.put((topic, as_json, 1_000 + len(payload), payload))
+    """(topic, key, payload) items through the recorder's writer thread's loop."""
+    for topic, key, payload in items:
+        rec.queue.put((topic, key, 1_000 + len(payload), payload))
     rec.queue.put(None)
     rec._drain()
 
 
 def test_files_rotate_and_each_is_complete(tmp_path):
     rec = Recorder(RecorderConfig(run="t", out=str(tmp_path), rotate_bytes=200_000))
-    _feed(rec, [("/traj/chunk", False, _chunkish(i, 50_000)) for i in range(12)] + [("/learner/status", True, _status(1))])
+    _feed(rec, [("/traj/chunk", KEYS.traj("a0"), _chunk(i, 46)) for i in range(12)]
+          + [("/learner/status", KEYS.status("learner"), _status(1))])
     rec._close()
     files = sorted(tmp_path.glob("*"))
     assert len(files) >= 3 and all(f.suffix == ".mcap" for f in files)
@@ -49,10 +69,48 @@ def test_a_full_disk_stops_the_recorder_with_a_clear_error_and_keeps_what_was_wr
         pytest.skip("cannot mount a tmpfs here")
     try:
         rec = Recorder(RecorderConfig(run="t", out=str(disk)))
-        _feed(rec, [("/traj/chunk", False, _chunkish(i, 40_000)) for i in range(40)])
+        _feed(rec, [("/traj/chunk", KEYS.traj("a0"), _chunk(i, 37)) for i in range(40)])
         assert rec.error is not None and "No space left on device" in rec.error and "salvage" in rec.error
         partial = next(disk.glob("*.partial"))
         out, kept = salvage(partial, tmp_path / "salvaged.mcap")
         assert 0 < kept < 40 and len(read_all(out).messages) == kept
     finally:
         subprocess.run(["umount", str(disk)])
+
+
+def test_a_recording_holds_only_accepted_messages_and_the_rest_raw_with_its_reason(tmp_path):
+    rec = Recorder(RecorderConfig(run=RUN, out=str(tmp_path)))
+    good = [("/traj/chunk", KEYS.traj("a0"), _chunk(0, 8)), ("/traj/chunk", KEYS.traj("a1"), _chunk(1, 8, actor="a1")),
+            ("/learner/status", KEYS.status("learner"), _status(1))]
+    garbage = np.random.default_rng(5).bytes(300)
+    intruders = {
+        "malformed": ("/traj/chunk", KEYS.traj("intruder"), garbage),
+        "key_mismatch": ("/traj/chunk", KEYS.traj("intruder"), _chunk(2, 8, actor="a1")),   # claims to be a1
+        "other_run": ("/traj/chunk", KEYS.traj("a0"), _chunk(3, 8, run="elsewhere")),
+        "invalid": ("/learner/status", KEYS.status("learner"),                             # a field of the wrong type
+                    encode({**msgpack.unpackb(_status(2), raw=False), "version": "nine"})),
+        "wrong_type": ("/heartbeat", KEYS.heartbeat("a0"), _status(3)),
+    }
+    _feed(rec, good[:2] + list(intruders.values()) + good[2:])
+    rec._close()
+    (path,) = tmp_path.glob("*.mcap")
+    contents = read_all(path)
+    by_topic: dict[str, list] = {}
+    for schema, channel, msg in contents.messages:
+        by_topic.setdefault(channel.topic, []).append((schema, channel, msg))
+    assert len(by_topic["/traj/chunk"]) == 2 and len(by_topic["/learner/status"]) == 1
+    assert "/heartbeat" not in by_topic
+    # every message on a typed channel validates against the schema that channel registered
+    for topic, items in by_topic.items():
+        for schema, channel, msg in items:
+            doc = json.loads(msg.data) if channel.message_encoding == "json" else msgpack.unpackb(msg.data, raw=False)
+            Draft202012Validator(json.loads(schema.data)).validate(doc)
+    for _, _, msg in by_topic["/traj/chunk"]:
+        decode_chunk(msg.data, LAYOUT.size, LAYOUT_VERSION)
+    rejected = [msgpack.unpackb(m.data, raw=False) for _, _, m in by_topic["/rejected"]]
+    assert sorted(r["reason"] for r in rejected) == sorted(intruders)
+    for r in rejected:   # kept exactly as they arrived, with the key and the channel they were meant for
+        topic, key, payload = intruders[r["reason"]]
+        assert (r["channel"], r["key"], r["payload"]) == (topic, key, payload)
+    assert dict(rec.rejected) == {reason: 1 for reason in intruders}
+    assert rec.counts["/rejected"] == len(intruders)

@@ -240,3 +240,16 @@ def test_weights_with_malformed_fields_are_refused_not_raised():
         msg = dict(_weights(_learner()), **change)
         with pytest.raises(WireError):
             policy_from_weights(decode(encode(msg), "weights"), LAYOUT_VERSION)
+
+
+def test_a_chunk_naming_another_actor_than_its_key_changes_nothing_but_the_rejection_count(segments):
+    algo, segs = segments
+    intake = _intake(algo)
+    keys = Keys(RUN)
+    forged = encode_chunk(_chunk(algo, segs[0], 0, actor="actor-1"))
+    assert intake.offer(forged, version=0, key=keys.traj("intruder")) is None
+    assert intake.rejected == {"key_mismatch": 1}
+    assert intake.steps_received == 0 and "actor-1" not in intake.actors and intake.pending_steps == 0
+    # the same bytes on actor-1's own key are actor-1's chunk
+    assert intake.offer(forged, version=0, key=keys.traj("actor-1")) is not None
+    assert intake.actors["actor-1"].chunks == 1

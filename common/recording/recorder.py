@@ -1,10 +1,14 @@
 """The run recorder: everything that crosses the wire, into rotating, crash-safe MCAP files.
 
-Trajectory chunks, weights and update manifests are kept as the exact msgpack bytes that were
-published (channels registered with their ``proto/`` schemas), so ``moddec replay`` can feed them
-to a learner again; the learner's status, events and heartbeats are also written as JSON under
-the same schemas so that Foxglove can plot and list them. Zenoh callbacks only enqueue; one thread
-writes. Files rotate by size and age; each is ``.partial`` until finished (see mcap_file).
+A recording holds what the run accepted: every message is checked first (``wire.validate``: its
+kind, its schema field by field, the run, and that a chunk's or heartbeat's sender is the one its
+key names), so each typed channel holds only messages that its own schema says are valid. Trajectory
+chunks, weights and update manifests are kept as the exact msgpack bytes that were published, so
+``moddec replay`` can feed them to a learner again; the learner's status, events and heartbeats are
+also written as JSON under the same schemas so that Foxglove can plot and list them. Anything
+refused goes, raw and with its reason, to ``/rejected`` (``proto/rejected.v1``): nothing that
+arrived is lost, and nothing invalid poses as valid. Zenoh callbacks only enqueue; one thread
+checks and writes. Files rotate by size and age; each is ``.partial`` until finished (see mcap_file).
 """
 
 from __future__ import annotations
@@ -15,26 +19,47 @@ import math
 import queue
 import threading
 import time
+from collections import Counter
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import msgpack
 
 from moddec.common.recording.mcap_file import ChannelSpec, McapFileWriter
-from moddec.common.wire.keys import Keys
+from moddec.common.stack.observation import LAYOUT, LAYOUT_VERSION
+from moddec.common.wire.keys import DEFAULT_RUN, Keys
+from moddec.common.wire.messages import WireError
 from moddec.common.wire.session import SessionConfig, open_session
+from moddec.common.wire.validate import check_message, rejected_record
 
 log = logging.getLogger("moddec.recorder")
 
-# (the key it comes from, topic, file encoding, schema name, schema file, as JSON for Foxglove)
+@dataclass(frozen=True)
+class Stream:
+    key: Callable[[Keys], str]   # the key expression it is subscribed on
+    topic: str                   # the MCAP channel
+    kind: str                    # the message type, whose proto/ schema the channel carries
+    as_json: bool                # re-encoded as JSON (Foxglove plots and lists those), else the exact bytes
+
+    @property
+    def encoding(self) -> str:
+        return "json" if self.as_json else "msgpack"
+
+    @property
+    def schema_name(self) -> str:
+        return "moddec." + "".join(w.capitalize() for w in self.kind.split("_"))
+
+
 STREAMS = [
-    (lambda k: k.traj(), "/traj/chunk", "msgpack", "moddec.TrajChunk", "traj_chunk.v1.schema.json", False),
-    (lambda k: k.weights, "/weights", "msgpack", "moddec.Weights", "weights.v1.schema.json", False),
-    (lambda k: k.updates, "/updates", "msgpack", "moddec.Update", "update.v1.schema.json", False),
-    (lambda k: k.status("learner"), "/learner/status", "json", "moddec.LearnerStatus", "learner_status.v1.schema.json", True),
-    (lambda k: k.events(), "/events", "json", "moddec.Event", "event.v1.schema.json", True),
-    (lambda k: k.heartbeat(), "/heartbeat", "json", "moddec.Heartbeat", "heartbeat.v1.schema.json", True),
+    Stream(lambda k: k.traj(), "/traj/chunk", "traj_chunk", False),
+    Stream(lambda k: k.weights, "/weights", "weights", False),
+    Stream(lambda k: k.updates, "/updates", "update", False),
+    Stream(lambda k: k.status("learner"), "/learner/status", "learner_status", True),
+    Stream(lambda k: k.events(), "/events", "event", True),
+    Stream(lambda k: k.heartbeat(), "/heartbeat", "heartbeat", True),
 ]
+STREAM = {s.topic: s for s in STREAMS}
+REJECTED = ChannelSpec("/rejected", "msgpack", "moddec.Rejected", "rejected.v1.schema.json")
 
 
 def _json_safe(x):
@@ -50,10 +75,14 @@ def _json_safe(x):
 
 @dataclass(frozen=True)
 class RecorderConfig:
-    run: str = "default"
-    out: str = "outputs/recordings"
-    rotate_bytes: int = 256 * 1024 * 1024
-    rotate_s: float = 600.0
+    run: str = DEFAULT_RUN
+    out: str = field(default="outputs/recordings", metadata={"help": "Folder of the MCAP files."})
+    rotate_bytes: int = 256 * 1024 * 1024   # start a new file after this many bytes ...
+    rotate_s: float = field(default=600.0, metadata={"help": "... or after this many seconds."})
+
+    @property
+    def rotate_mb(self) -> int:
+        return self.rotate_bytes // (1024 * 1024)
     session: SessionConfig = field(default_factory=SessionConfig)
 
 
@@ -63,14 +92,16 @@ class Recorder:
         self.stop = threading.Event()
         self.queue: queue.Queue = queue.Queue()
         self.files: list[Path] = []
-        self.counts: dict[str, int] = {s[1]: 0 for s in STREAMS}
+        self.counts: dict[str, int] = {s.topic: 0 for s in STREAMS} | {REJECTED.topic: 0}
+        self.rejected: Counter = Counter()   # refused messages by reason
         self._writer: McapFileWriter | None = None
         self.error: str | None = None
 
     def _open(self) -> None:
         index = len(self.files)
         path = Path(self.cfg.out) / f"{self.cfg.run}-{time.strftime('%Y%m%d-%H%M%S')}-{index:04d}.mcap"
-        self._writer = McapFileWriter(path, [ChannelSpec(t, enc, name, f) for _, t, enc, name, f, _ in STREAMS])
+        self._writer = McapFileWriter(path, [ChannelSpec(s.topic, s.encoding, s.schema_name, f"{s.kind}.v1.schema.json")
+                                             for s in STREAMS] + [REJECTED])
         self._writer.metadata("moddec.recording", {"run": self.cfg.run, "index": index, "started": time.time()})
         self._opened_at, self._bytes = time.monotonic(), 0
         self.files.append(path)
@@ -81,15 +112,18 @@ class Recorder:
             log.info("finished %s", self._writer.path)
             self._writer = None
 
-    def _write(self, topic: str, as_json: bool, t_ns: int, payload: bytes) -> None:
+    def _write(self, topic: str, key: str, t_ns: int, payload: bytes) -> None:
         if self._writer is None or self._bytes > self.cfg.rotate_bytes or time.monotonic() - self._opened_at > self.cfg.rotate_s:
             self._close()
             self._open()
-        if as_json:
-            try:
-                payload = json.dumps(_json_safe(msgpack.unpackb(payload, raw=False)), allow_nan=False).encode()
-            except Exception:  # not ours to judge: garbage is recorded as such on the raw channels only
-                return
+        stream = STREAM[topic]
+        try:
+            msg = check_message(stream.kind, payload, key, self.cfg.run, LAYOUT.size, LAYOUT_VERSION)
+            if stream.as_json:
+                payload = json.dumps(_json_safe(msg), allow_nan=False).encode()
+        except (WireError, TypeError, ValueError) as e:  # TypeError: bytes where the JSON channel needs text
+            self.rejected[e.reason if isinstance(e, WireError) else "invalid"] += 1
+            topic, payload = REJECTED.topic, rejected_record(self.cfg.run, key, topic, e, payload, t_ns / 1e9)
         self._writer.write(topic, t_ns, payload)
         self._bytes += len(payload)
         self.counts[topic] += 1
@@ -115,10 +149,10 @@ class Recorder:
         session = open_session(self.cfg.session)
         try:
             subs = []
-            for key_of, topic, _, _, _, as_json in STREAMS:
-                def enqueue(sample, topic=topic, as_json=as_json):
-                    self.queue.put((topic, as_json, time.time_ns(), sample.payload.to_bytes()))
-                subs.append(session.declare_subscriber(key_of(self.keys), enqueue))
+            for stream in STREAMS:
+                def enqueue(sample, topic=stream.topic):
+                    self.queue.put((topic, str(sample.key_expr), time.time_ns(), sample.payload.to_bytes()))
+                subs.append(session.declare_subscriber(stream.key(self.keys), enqueue))
             writer = threading.Thread(target=self._drain, name="mcap-writer")
             writer.start()
             log.info("recording run %s into %s", self.cfg.run, self.cfg.out)

@@ -4,7 +4,7 @@ PYTHON ?= python3.11
 VENV   ?= .venv
 BIN     = $(VENV)/bin
 
-.PHONY: run sim test bench clean
+.PHONY: run sim test test-fast bench clean
 
 $(VENV)/.installed: pyproject.toml
 	@command -v $(PYTHON) >/dev/null || { echo "moddec needs Python 3.11 ($(PYTHON) not found; set PYTHON=...)"; exit 1; }
@@ -22,6 +22,10 @@ sim: $(VENV)/.installed  ## every scenario driven by the rule-based modular stac
 test: $(VENV)/.installed  ## static checks (undefined names, redefinitions, syntax), then the test suite
 	$(BIN)/ruff check --select F,E9 common actor learner moddec tests
 	$(BIN)/python -m pytest
+
+test-fast: $(VENV)/.installed  ## day-to-day: the same checks without the tests marked slow (a few minutes)
+	$(BIN)/ruff check --select F,E9 common actor learner moddec tests
+	$(BIN)/python -m pytest -m "not slow"
 
 bench: $(VENV)/.installed
 	$(BIN)/moddec bench sim

@@ -1,1 +1,2 @@
-"""The learner: discriminator and decision-policy updates, weight broadcast (to come)."""
+"""The learner: GAIL's discriminator and policy updates (PPO or TRPO), behaviour cloning, checkpoints, the
+single-process trainer, and the distributed learner service that takes chunks and broadcasts weights."""

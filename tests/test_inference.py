@@ -18,7 +18,8 @@ from moddec.common.sim.perception import lane_neighbours
 from moddec.common.sim.scene import Scene
 from moddec.common.stack.decision import DecisionSpace, compute_masks
 from moddec.common.stack.modular import ModularDriver
-from moddec.common.stack.rollout import AgentOutput, generate_traj
+from moddec.common.stack.agent import AgentOutput
+from moddec.common.stack.rollout import generate_traj
 from moddec.learner.trainer import Trainer, TrainConfig
 
 LABEL = "two_lane_following"
@@ -45,7 +46,8 @@ def test_inference_recovers_the_planted_lateral_and_speed_decisions(oracle_datas
     labels = infer_episode(ep, InferenceConfig(stride=1))
     assert len(labels) == len(ep)
     agree = agreement_with_planted(labels)
-    # the goal distance barely shows in the controls (see original-system.md); lane and speed do
+    # the goal distance barely shows in the controls (two goals on the same lane plan nearly the same first
+    # ticks); lane and speed do
     assert agree["lateral"] == 1.0 and agree["speed"] >= 0.95, agree
     assert (labels.error < 1e-2).mean() > 0.95  # the best decision reproduces the driver's control
     assert all(labels.masks[k][np.arange(len(labels)), labels.decision[:, k]].all() for k in range(3))
@@ -83,7 +85,8 @@ def test_inferred_labels_are_cached_with_the_dataset(oracle_dataset, tmp_path):
 def test_warm_start_pretrains_the_policy_towards_the_inferred_decisions(oracle_dataset, tmp_path):
     cfg = TrainConfig(scenarios=(LABEL,), steps=512, batch=256, envs=2, dataset=str(oracle_dataset),
                       out=str(tmp_path / "ws"), warm_start=300, infer=InferenceConfig(stride=1))
-    trainer = Trainer(cfg)
+    events = []
+    trainer = Trainer(cfg, on_progress=events.append).prepare()
     try:
         stats = json.loads((tmp_path / "ws" / "warm_start.json").read_text())
         labels = infer_dataset(trainer.dataset, cfg=cfg.infer, workers=1)
@@ -91,6 +94,10 @@ def test_warm_start_pretrains_the_policy_towards_the_inferred_decisions(oracle_d
     finally:
         trainer.close()
     assert stats["labels"] == len(labels)
+    last = {e.stage: e for e in events}  # the preparation's steps reported their progress, in order
+    assert list(last) == ["inferring decisions", "warm start"]
+    assert last["warm start"].done == last["warm start"].total == 300
+    assert last["inferring decisions"].done == last["inferring decisions"].total > 0
     speed_agreement = (greedy[:, 2] == labels.decision[:, 2]).mean()
     majority = np.bincount(labels.decision[:, 2]).max() / len(labels)
     assert speed_agreement == pytest.approx(stats["pretrain_agreement"][2])

@@ -1,8 +1,8 @@
 """Running observation normalisation, shared by policy, value and discriminator.
 
 One normaliser per run; its statistics travel with the weights and checkpoints so that actors and
-learner always see the same inputs (the released code normalised with ``x - mean / std`` and never
-sent the statistics to its actors; see ``shared/reference/original-system.md``).
+learner always see the same inputs (the paper's released code normalised with ``x - mean / std``, an
+operator-precedence slip, and never sent the statistics to its actors).
 """
 
 from __future__ import annotations

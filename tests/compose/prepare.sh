@@ -10,8 +10,18 @@ set -euo pipefail
 cd "$(dirname "$0")/../.."
 PIDFILE=/tmp/moddec-dockerd.pid
 PYTHON=${PYTHON:-.venv/bin/python}
-MIRROR=${DEBIAN_MIRROR:-$(awk '/^URIs:/ {print $2; exit}' /etc/apt/sources.list.d/debian.sources 2>/dev/null || true)}
-MIRROR=${MIRROR:-http://deb.debian.org/debian}
+# The Debian mirror for debootstrap: DEBIAN_MIRROR, else the first Debian archive in this machine's apt
+# sources (deb822 .sources files or one-line .list files); none is hard-coded here.
+debian_mirror() {
+  [ -n "${DEBIAN_MIRROR:-}" ] && { echo "$DEBIAN_MIRROR"; return; }
+  local f
+  for f in /etc/apt/sources.list.d/*.sources; do
+    [ -f "$f" ] && awk '/^URIs:/ {for (i = 2; i <= NF; i++) if ($i !~ /security/) {print $i; exit}}' "$f"
+  done | head -1
+  for f in /etc/apt/sources.list /etc/apt/sources.list.d/*.list; do
+    [ -f "$f" ] && awk '$1 == "deb" {for (i = 2; i <= NF; i++) if ($i ~ /^(https?|file):/ && $i !~ /security/) {print $i; exit}}' "$f"
+  done | head -1
+}
 
 if [ "${1:-}" = "--stop-engine" ]; then
   if [ -f "$PIDFILE" ]; then kill "$(cat "$PIDFILE")" 2>/dev/null || true; rm -f "$PIDFILE"; echo "stopped dockerd"; fi
@@ -34,6 +44,11 @@ if ! docker image inspect moddec-base:bookworm >/dev/null 2>&1; then
   if ! command -v debootstrap >/dev/null; then
     apt-get update -q >/dev/null
     DEBIAN_FRONTEND=noninteractive apt-get install -y -q debootstrap >/dev/null
+  fi
+  MIRROR=$(debian_mirror | head -1)
+  if [ -z "$MIRROR" ]; then
+    echo "no Debian mirror: set DEBIAN_MIRROR (e.g. DEBIAN_MIRROR=http://HOST/debian) or add one to /etc/apt/sources.list.d/" >&2
+    exit 1
   fi
   dir=$(mktemp -d)
   debootstrap --variant=minbase --include=python3,python3-venv,ca-certificates bookworm "$dir" "$MIRROR" >/tmp/moddec-debootstrap.log 2>&1 \

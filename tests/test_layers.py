@@ -131,3 +131,28 @@ def test_pyproject_lists_every_source_folder_under_the_moddec_namespace():
     mapping = cfg["package-dir"]
     for prefix, folder in FOLDERS.items():
         assert (ROOT / mapping[prefix]).resolve() == folder.resolve()
+
+
+def test_the_built_wheel_holds_only_the_moddec_namespace_with_its_schemas(tmp_path):
+    import subprocess
+    import sys
+    import zipfile
+
+    subprocess.run([sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation", "--quiet", str(ROOT),
+                    "-w", str(tmp_path / "dist")], check=True, capture_output=True, cwd=tmp_path)
+    (wheel,) = (tmp_path / "dist").glob("moddec-*.whl")
+    with zipfile.ZipFile(wheel) as z:
+        names = z.namelist()
+        z.extractall(tmp_path / "site")
+    top = {n.split("/")[0] for n in names}
+    assert {t for t in top if not t.endswith(".dist-info")} == {"moddec"}, top
+    schemas = {p.name for p in (ROOT / "proto").glob("*.json")}
+    assert schemas and all(f"moddec/proto/{s}" in names for s in schemas)
+    # from the unpacked wheel alone (not this checkout): the schemas load, and there is no `common` to import
+    code = ("import sys; sys.path.insert(0, sys.argv[1]); from moddec.common import proto; "
+            "assert proto.schema('traj_chunk.v1.schema.json')['title']; "
+            "import importlib.util; print(importlib.util.find_spec('common'))")
+    out = subprocess.run([sys.executable, "-I", "-c", code, str(tmp_path / "site")], capture_output=True, text=True,
+                         cwd=tmp_path)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip() == "None"

@@ -13,14 +13,15 @@ PYTHON=${PYTHON:-.venv/bin/python}
 # The Debian mirror for debootstrap: DEBIAN_MIRROR, else the first Debian archive in this machine's apt
 # sources (deb822 .sources files or one-line .list files); none is hard-coded here.
 debian_mirror() {
-  [ -n "${DEBIAN_MIRROR:-}" ] && { echo "$DEBIAN_MIRROR"; return; }
+  if [ -n "${DEBIAN_MIRROR:-}" ]; then echo "$DEBIAN_MIRROR"; return 0; fi
   local f
   for f in /etc/apt/sources.list.d/*.sources; do
-    [ -f "$f" ] && awk '/^URIs:/ {for (i = 2; i <= NF; i++) if ($i !~ /security/) {print $i; exit}}' "$f"
-  done | head -1
+    if [ -f "$f" ]; then awk '/^URIs:/ {for (i = 2; i <= NF; i++) if ($i !~ /security/) print $i}' "$f"; fi
+  done
   for f in /etc/apt/sources.list /etc/apt/sources.list.d/*.list; do
-    [ -f "$f" ] && awk '$1 == "deb" {for (i = 2; i <= NF; i++) if ($i ~ /^(https?|file):/ && $i !~ /security/) {print $i; exit}}' "$f"
-  done | head -1
+    if [ -f "$f" ]; then awk '$1 == "deb" {for (i = 2; i <= NF; i++) if ($i ~ /^(https?|file):/ && $i !~ /security/) {print $i; next}}' "$f"; fi
+  done
+  return 0
 }
 
 if [ "${1:-}" = "--stop-engine" ]; then
@@ -45,7 +46,7 @@ if ! docker image inspect moddec-base:bookworm >/dev/null 2>&1; then
     apt-get update -q >/dev/null
     DEBIAN_FRONTEND=noninteractive apt-get install -y -q debootstrap >/dev/null
   fi
-  MIRROR=$(debian_mirror | head -1)
+  MIRROR=$(debian_mirror | head -n 1 || true)
   if [ -z "$MIRROR" ]; then
     echo "no Debian mirror: set DEBIAN_MIRROR (e.g. DEBIAN_MIRROR=http://HOST/debian) or add one to /etc/apt/sources.list.d/" >&2
     exit 1

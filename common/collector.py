@@ -1,9 +1,11 @@
 """Collecting policy experience in fixed-length segments from one environment copy.
 
 A collector keeps its episode running across calls (a segment may end mid-episode: it is then a
-truncation and the value of the next observation bootstraps it). LBM acts through the modular
-stack (GENERATE-TRAJ's per-tick StackDriver with the policy as decision agent); E2E emits controls
-directly. Episode i of a collector uses seed ``seed + i * stride``, so copies never share a seed.
+truncation and the value of the next observation bootstraps it). A policy whose algorithm acts
+through the stack (LBM) drives GENERATE-TRAJ's per-tick StackDriver as its decision agent; the
+others (E2E) emit controls directly. Episode i of a collector uses seed ``seed + i * stride``, so
+copies never share a seed. Episodes run through the shared episode loop
+(``moddec.common.sim.episode``), tick by tick, because a segment ends wherever its step count does.
 """
 
 from __future__ import annotations
@@ -13,19 +15,22 @@ from typing import Protocol
 
 import numpy as np
 
+from moddec.common.algorithms import Algorithm
 from moddec.common.batch import Batch
 from moddec.common.scenarios import ScenarioConfig
+from moddec.common.sim.episode import EpisodeLoop
 from moddec.common.sim.outcome import Termination
 from moddec.common.sim.scene import Scene
+from moddec.common.stack.agent import AgentOutput
 from moddec.common.stack.decision import DecisionMasks
 from moddec.common.stack.observation import LocalMapObserver
-from moddec.common.stack.rollout import AgentOutput, StackDriver
+from moddec.common.stack.rollout import StackDriver
 
 
 class Policy(Protocol):
     """What collecting needs of a policy: the Learner and an actor's ActingPolicy both are one."""
 
-    algo: str
+    algorithm: type[Algorithm]
 
     def act(self, obs: np.ndarray, masks: list[np.ndarray] | None = None, deterministic: bool = False): ...
 
@@ -44,6 +49,22 @@ class PolicyAgent:
         return AgentOutput(tuple(int(a) for a in actions[0]), tuple(float(x) for x in log_prob[0]))
 
 
+class ControlPolicyDriver:
+    """A policy that emits controls (E2E, BC) as an episode loop's driver: it acts on the loop's
+    observation; ``last`` keeps the sampled action and its log-probability."""
+
+    def __init__(self, policy: Policy, deterministic: bool = False) -> None:
+        self.policy, self.deterministic = policy, deterministic
+
+    def reset(self, scene: Scene, seed: int | None) -> None:
+        self.last: tuple[np.ndarray, np.ndarray] | None = None
+
+    def act(self, scene: Scene, obs: np.ndarray) -> tuple[float, float]:
+        actions, log_prob = self.policy.act(obs, deterministic=self.deterministic)
+        self.last = (actions[0], log_prob[0])
+        return self.policy.algorithm.to_control(actions[0])
+
+
 @dataclass
 class Segment:
     batch: Batch
@@ -51,31 +72,38 @@ class Segment:
 
 
 class Collector:
-    def __init__(self, scenario: ScenarioConfig, learner: Policy, seed: int, stride: int = 1_000_003, hold: int = 1) -> None:
+    def __init__(self, scenario: ScenarioConfig, learner: Policy, seed: int, stride: int = 1_000_003, hold: int = 1,
+                 first_episode: int = 0) -> None:
+        """``first_episode``: the index of the episode to start with (a resumed run continues
+        with the seeds its collectors had not used yet)."""
         self.scene = Scene(scenario, visuals=False)
         self.learner = learner
         self.observer = LocalMapObserver()
         self.hold = hold
-        self.stack = StackDriver(PolicyAgent(learner), observer=self.observer, hold=hold) if learner.algo == "lbm" else None
+        if learner.algorithm.acts_through_stack:
+            self.stack: StackDriver | None = StackDriver(PolicyAgent(learner), observer=self.observer, hold=hold)
+            driver = self.stack
+        else:
+            self.stack, driver = None, ControlPolicyDriver(learner)
+        self.driver = driver
+        self.loop = EpisodeLoop(self.scene, driver, observation=self.observer)
         self.seed, self.stride = seed, stride
-        self.episode = 0
+        self.episode = first_episode
         self._start_episode()
 
     def _start_episode(self) -> None:
-        self.scene.reset(self.seed + self.episode * self.stride)
-        if self.stack is not None:
-            self.stack.reset(self.scene)
-        self.obs = self.observer.observe(self.scene)
+        self.loop.reset(self.seed + self.episode * self.stride)
         self.episode += 1
 
-    def _act(self, obs: np.ndarray):
+    def _taken(self):
+        """What the policy did at the last tick: action, per-component log-probability, the masks
+        it chose under (None without the stack) and whether it took a new decision."""
         if self.stack is not None:
-            r = self.stack.tick(self.scene, obs)
-            return (np.array(r.decision.as_tuple()), np.array(r.output.log_prob), [m.copy() for m in r.masks.heads()],
-                    r.control, r.decided)
-        actions, log_prob = self.learner.act(obs)
-        a = actions[0]
-        return a, log_prob[0], None, (float(np.clip(a[0], -1, 1)), float(np.clip(a[1], -1, 1))), True
+            r = self.stack.last
+            return np.array(r.decision.as_tuple()), np.array(r.output.log_prob), [m.copy() for m in r.masks.heads()], \
+                r.decided
+        action, log_prob = self.driver.last
+        return action, log_prob, None, True
 
     def collect(self, steps: int, on_tick=None) -> Segment:
         """``steps`` consecutive steps; ``on_tick()`` is called after every one (an actor's heartbeat)."""
@@ -84,16 +112,14 @@ class Collector:
         decided: list[bool] = []
         starts, episodes = [0], []
         for t in range(steps):
-            obs = self.obs
-            action, log_prob, mask, u, sampled = self._act(obs)
-            report = self.scene.step(u)
-            nxt = self.observer.observe(self.scene)
-            end = report.termination
-            rec["obs"].append(obs)
+            tick = self.loop.tick()
+            action, log_prob, mask, sampled = self._taken()
+            end = tick.report.termination
+            rec["obs"].append(tick.obs)
             rec["act"].append(action)
             rec["lp"].append(log_prob)
-            rec["u"].append(u)
-            rec["final"].append(nxt)
+            rec["u"].append(tick.control)
+            rec["final"].append(tick.next_obs)
             if mask is not None:
                 masks.append(mask)
                 decided.append(sampled)
@@ -104,12 +130,10 @@ class Collector:
             rec["term"].append(end is not None and end is not Termination.TIMEOUT)
             rec["reason"].append(end.value if end is not None else "")
             if end is not None:
-                episodes.append(self.scene.metrics().as_dict())
+                episodes.append(self.loop.metrics.as_dict())
                 self._start_episode()
                 if not last:
                     starts.append(t + 1)
-            else:
-                self.obs = nxt
         heads = [np.array([m[k] for m in masks]) for k in range(len(masks[0]))] if masks else None
         batch = Batch(np.array(rec["obs"], np.float32), np.array(rec["act"]), np.array(rec["lp"], np.float32),
                       np.array(rec["u"], np.float32), np.array(starts), np.array(rec["done"]), np.array(rec["term"]),

@@ -3,7 +3,9 @@ processes, and summarise the paper's way (collision rate, success rate, time tak
 |acceleration|, mean |jerk|).
 
 An agent is named in ``AGENTS``: decision agents drive through GENERATE-TRAJ (decision -> plan ->
-control); control-level drivers (the scripted autopilot, later the experts) drive directly.
+control); control-level drivers (the scripted autopilot, the experts) drive directly; every
+learning algorithm's trained policy is an agent under the algorithm's name, read from a
+checkpoint (``moddec.common.models.checkpoint``).
 """
 
 from __future__ import annotations
@@ -18,19 +20,25 @@ from pathlib import Path
 
 import numpy as np
 
+from moddec.common.algorithms import ALGORITHMS, Algorithm
+from moddec.common.collector import ControlPolicyDriver, PolicyAgent
+from moddec.common.experts.scripted import ScriptedExpert
+from moddec.common.models.checkpoint import load_policy
 from moddec.common.scenarios import ScenarioConfig
+from moddec.common.sim.autopilot import Autopilot
+from moddec.common.sim.episode import drive_episode, run_episode
 from moddec.common.sim.outcome import EpisodeMetrics
 from moddec.common.sim.scene import Scene
+from moddec.common.stack.modular import ModularDriver
+from moddec.common.stack.observation import LocalMapObserver
+from moddec.common.stack.rollout import generate_traj
+from moddec.common.stack.rule_based import RuleBasedAgent
 
 EpisodeRunner = Callable[..., tuple[EpisodeMetrics, np.ndarray]]
 """run(scene, seed, on_tick=None, progress=None) -> (episode record, ego path)."""
 
 
 def _rule_based(checkpoint: str | None = None, greedy: bool = False) -> EpisodeRunner:
-    from moddec.common.stack.modular import ModularDriver
-    from moddec.common.stack.rollout import generate_traj
-    from moddec.common.stack.rule_based import RuleBasedAgent
-
     agent, driver = RuleBasedAgent(), ModularDriver()
 
     def run(scene: Scene, seed: int, on_tick=None, progress=None):
@@ -41,9 +49,6 @@ def _rule_based(checkpoint: str | None = None, greedy: bool = False) -> EpisodeR
 
 
 def _autopilot(checkpoint: str | None = None, greedy: bool = False) -> EpisodeRunner:
-    from moddec.common.sim.autopilot import Autopilot
-    from moddec.common.sim.episode import drive_episode
-
     driver = Autopilot()
 
     def run(scene: Scene, seed: int, on_tick=None, progress=None):
@@ -53,9 +58,6 @@ def _autopilot(checkpoint: str | None = None, greedy: bool = False) -> EpisodeRu
 
 
 def _expert(checkpoint: str | None = None, greedy: bool = False) -> EpisodeRunner:
-    from moddec.common.experts.scripted import ScriptedExpert
-    from moddec.common.sim.episode import drive_episode
-
     expert = ScriptedExpert()
 
     def run(scene: Scene, seed: int, on_tick=None, progress=None):
@@ -65,15 +67,11 @@ def _expert(checkpoint: str | None = None, greedy: bool = False) -> EpisodeRunne
 
 
 def policy_runner(policy, greedy: bool = False, hold: int = 1) -> EpisodeRunner:
-    """Episodes driven by a learned policy (anything with ``algo``, ``act`` and a ``generator``):
-    LBM through the modular stack, E2E and BC on the controls directly. It samples its actions as
-    in training, seeded by the episode seed so that episodes repeat, or takes the most likely
-    ones with ``greedy``."""
-    if policy.algo == "lbm":
-        from moddec.common.collector import PolicyAgent
-        from moddec.common.stack.modular import ModularDriver
-        from moddec.common.stack.rollout import generate_traj
-
+    """Episodes driven by a learned policy (anything with ``algorithm``, ``act`` and a
+    ``generator``): through the modular stack when its algorithm acts through it (LBM), on the
+    controls directly otherwise (E2E, BC). It samples its actions as in training, seeded by the
+    episode seed so that episodes repeat, or takes the most likely ones with ``greedy``."""
+    if policy.algorithm.acts_through_stack:
         agent, driver = PolicyAgent(policy, deterministic=greedy), ModularDriver()
 
         def run(scene: Scene, seed: int, on_tick=None, progress=None):
@@ -81,38 +79,29 @@ def policy_runner(policy, greedy: bool = False, hold: int = 1) -> EpisodeRunner:
             r = generate_traj(scene, agent, seed, driver=driver, hold=hold, on_tick=on_tick, progress=progress)
             return r.metrics, r.path
         return run
-    from moddec.common.sim.episode import drive_episode
-    from moddec.common.stack.observation import LocalMapObserver
-
-    observer = LocalMapObserver()
-
-    def act(scene: Scene):
-        a, _ = policy.act(observer.observe(scene), deterministic=greedy)
-        return float(np.clip(a[0, 0], -1, 1)), float(np.clip(a[0, 1], -1, 1))
+    driver, observer = ControlPolicyDriver(policy, deterministic=greedy), LocalMapObserver()
 
     def run_direct(scene: Scene, seed: int, on_tick=None, progress=None):
         policy.generator.manual_seed(seed)
-        return drive_episode(scene, act, seed, on_tick=on_tick, progress=progress)
+        return run_episode(scene, driver, seed, on_tick=on_tick, progress=progress, observation=observer)
     return run_direct
 
 
-def _learned(algo: str):
-    """A trained policy from a checkpoint (see ``policy_runner``)."""
+def _learned(algorithm: type[Algorithm]):
+    """A trained policy of ``algorithm`` from a checkpoint (see ``policy_runner``)."""
     def factory(checkpoint: str | None = None, greedy: bool = False) -> EpisodeRunner:
-        from moddec.learner.checkpoint import load_checkpoint
-
         if checkpoint is None:
-            raise ValueError(f"agent {algo} needs --checkpoint")
-        learner, extra = load_checkpoint(checkpoint)
-        if learner.cfg.algo != algo:
-            raise ValueError(f"{checkpoint} holds a {learner.cfg.algo} policy, not {algo}")
-        return policy_runner(learner, greedy, hold=extra.get("hold", 1))  # decide as often as in training
+            raise ValueError(f"agent {algorithm.name} needs --checkpoint")
+        policy, extra = load_policy(checkpoint)
+        if policy.algorithm is not algorithm:
+            raise ValueError(f"{checkpoint} holds a {policy.algorithm.name} policy, not {algorithm.name}")
+        return policy_runner(policy, greedy, hold=extra.get("hold", 1))  # decide as often as in training
     return factory
 
 
 AGENTS: dict[str, Callable[..., EpisodeRunner]] = {
     "rule-based": _rule_based, "expert": _expert, "autopilot": _autopilot,
-    "lbm": _learned("lbm"), "e2e": _learned("e2e"), "bc": _learned("bc")}
+    **{name: _learned(algorithm) for name, algorithm in ALGORITHMS.items()}}
 
 
 def make_runner(agent: str, checkpoint: str | None = None, greedy: bool = False) -> EpisodeRunner:

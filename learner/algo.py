@@ -1,20 +1,23 @@
-"""One learner update (the paper's Algorithm 1, lines 4-7) for LBM and for end-to-end GAIL.
+"""The learner: one update (the paper's Algorithm 1, lines 4-7) for every algorithm.
 
 LBM: the policy emits decisions; the planner and controller turned them into the controls in the
 batch; the discriminator judges (s, u) only. E2E: the policy emits the controls itself. Both share
 the discriminator, the reward, GAE and PPO; only the policy and how its actions are re-evaluated
-differ. The single-process trainer and the distributed learner call ``update`` alike.
+differ, and the algorithm's class (``moddec.common.algorithms``) says how. BC fits the policy to
+the drivers' controls instead. The single-process trainer and the distributed learner call
+``update`` alike.
 """
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
 import torch
 
+from moddec.common.algorithms import get_algorithm
 from moddec.common.batch import Batch
-from moddec.common.models.acting import build_policy, policy_act
 from moddec.common.models.networks import Discriminator, NetConfig, ValueNet
 from moddec.common.models.normalizer import RunningNorm
 from moddec.learner.gail import GAILConfig, control_windows, discriminator_rewards, discriminator_update
@@ -22,12 +25,9 @@ from moddec.learner.ppo import PPOBatch, PPOConfig, compute_gae, ppo_update
 from moddec.learner.trpo import TRPOConfig, trpo_update
 
 
-ALGOS = ("lbm", "e2e", "bc")
-
-
 @dataclass(frozen=True)
 class LearnerConfig:
-    algo: str = "lbm"              # lbm | e2e | bc (behaviour cloning: the e2e policy fitted to the drivers' controls)
+    algo: str = "lbm"              # a name in moddec.common.algorithms.ALGORITHMS: lbm | e2e | bc
     net: NetConfig = field(default_factory=NetConfig)
     ppo: PPOConfig = field(default_factory=PPOConfig)
     gail: GAILConfig = field(default_factory=GAILConfig)
@@ -45,17 +45,17 @@ def absorbing_steps(batch: Batch, cfg: GAILConfig) -> np.ndarray:
 
 
 class Learner:
-    """Policy, value, discriminator, shared normaliser and their optimisers."""
+    """Policy, value, discriminator, shared normaliser and their optimisers, for the algorithm
+    ``cfg.algo`` names (``self.algorithm``, its class)."""
 
     def __init__(self, obs_size: int, head_sizes: tuple[int, ...], cfg: LearnerConfig, seed: int = 0) -> None:
-        if cfg.algo not in ALGOS:
-            raise ValueError(f"unknown algorithm {cfg.algo!r}; valid: {', '.join(ALGOS)}")
+        self.algorithm = get_algorithm(cfg.algo)
         if cfg.optimizer not in ("ppo", "trpo"):
             raise ValueError(f"unknown policy optimizer {cfg.optimizer!r}; valid: ppo, trpo")
         self.cfg, self.obs_size, self.head_sizes = cfg, obs_size, tuple(head_sizes)
         with torch.random.fork_rng(devices=[]):  # seeded initial weights without touching the caller's RNG
             torch.manual_seed(seed)
-            self.policy = build_policy(cfg.algo, obs_size, head_sizes, cfg.net)
+            self.policy = self.algorithm.make_policy(obs_size, head_sizes, cfg.net)
             self.value = ValueNet(obs_size, cfg.net)
             self.disc = Discriminator(obs_size, 2, cfg.gail.window, cfg.net)
         self.norm = RunningNorm(obs_size)
@@ -106,14 +106,10 @@ class Learner:
         adv, ret = compute_gae(rewards, values, next_values, batch.dones, self.cfg.ppo.gamma, self.cfg.ppo.gae_lambda)
         weight = self._t(batch.decided) if batch.decided is not None else None
         ppo_batch = PPOBatch(self._t(batch.log_prob), self._t(adv), self._t(ret), p_obs, weight)
-        if self.cfg.algo == "lbm":
-            actions = self._t(batch.actions, torch.long)
-            masks = [self._t(m, torch.bool) for m in batch.masks] if batch.masks is not None else None
-            evaluate = lambda idx: self.policy.evaluate(p_obs[idx], actions[idx],  # noqa: E731
-                                                        [m[idx] for m in masks] if masks else None)
-        else:
-            actions = self._t(batch.actions)
-            evaluate = lambda idx: self.policy.evaluate(p_obs[idx], actions[idx])  # noqa: E731
+        actions = self.algorithm.action_tensor(batch.actions)
+        masks = [self._t(m, torch.bool) for m in batch.masks] if batch.masks is not None else None
+        evaluate = lambda idx: self.algorithm.evaluate(self.policy, p_obs[idx], actions[idx],  # noqa: E731
+                                                       [m[idx] for m in masks] if masks else None)
         if self.cfg.optimizer == "trpo":  # the value net's parameters are the only ones the loss reaches in pv_opt
             stats.update(trpo_update(evaluate, list(self.policy.parameters()), self.value, self.pv_opt, ppo_batch,
                                      self.cfg.ppo, self.cfg.trpo, self.generator))
@@ -127,8 +123,8 @@ class Learner:
 
     def bc_update(self, expert_obs: np.ndarray, expert_controls: np.ndarray, epochs: int = 1, minibatch: int = 256) -> dict:
         """Behaviour cloning: maximum likelihood of the drivers' controls under the Gaussian policy."""
-        if self.cfg.algo != "bc":
-            raise ValueError("bc_update is for the bc algorithm")
+        if self.algorithm.has_rollouts:
+            raise ValueError(f"bc_update fits the demonstrations alone; {self.algorithm.name} learns from rollouts")
         obs, u = self._t(self.norm(expert_obs)), self._t(expert_controls)
         losses = []
         for _ in range(epochs):
@@ -148,10 +144,11 @@ class Learner:
         return {"bc_nll": float(np.mean(losses)), "bc_mse": mse}
 
     def pretrain_decisions(self, obs: np.ndarray, decisions: np.ndarray, masks: list[np.ndarray], epochs: int,
-                           minibatch: int = 256) -> dict:
+                           minibatch: int = 256, on_epoch: Callable[[int], None] | None = None) -> dict:
         """Warm start: maximum likelihood of decisions inferred from the demonstrations (each step
         labelled with the decision whose control fits the driver's best), under the masks the label
-        was chosen from; returns the last epoch's loss and the greedy agreement with the labels per head."""
+        was chosen from; returns the last epoch's loss and the greedy agreement with the labels per
+        head. ``on_epoch(1)`` is called after every epoch (a progress count)."""
         o, a, m = self._decision_labels(obs, decisions, masks)
         opt = torch.optim.Adam(self.policy.parameters(), lr=self.cfg.ppo.lr)
         epoch_losses = []
@@ -159,6 +156,8 @@ class Learner:
             perm = torch.randperm(len(o), generator=self.generator)
             epoch_losses = [self._decision_nll_step(o[idx], a[idx], [x[idx] for x in m], opt, 1.0)
                             for idx in torch.split(perm, minibatch)]
+            if on_epoch is not None:
+                on_epoch(1)
         with torch.no_grad():
             greedy = self.policy.act(o, m, deterministic=True).actions
         return {"pretrain_nll": float(np.mean(epoch_losses)) if epoch_losses else float("nan"),
@@ -178,8 +177,9 @@ class Learner:
         return float(np.mean(losses))
 
     def _decision_labels(self, obs, decisions, masks):
-        if self.cfg.algo != "lbm":
-            raise ValueError("decision labels are for the lbm algorithm")
+        if not self.algorithm.warm_starts:
+            raise ValueError(f"decision labels are for a policy that warm-starts on decisions, "
+                             f"not {self.algorithm.name}")
         return (self._t(self.norm(obs)), self._t(decisions, torch.long), [self._t(x, torch.bool) for x in masks])
 
     def _decision_nll_step(self, o, a, m, optimizer, weight: float) -> float:
@@ -192,10 +192,6 @@ class Learner:
         return loss.item()
 
     # ---- acting -------------------------------------------------------------------------------
-    @property
-    def algo(self) -> str:
-        return self.cfg.algo
-
     def act(self, obs: np.ndarray, masks: list[np.ndarray] | None = None, deterministic: bool = False):
         """Actions and per-component log-probabilities for a batch of raw observations."""
-        return policy_act(self.policy, self.norm, self.cfg.algo, self.generator, obs, masks, deterministic)
+        return self.algorithm.act(self.policy, self.norm, self.generator, obs, masks, deterministic)

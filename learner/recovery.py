@@ -16,8 +16,8 @@ def decision_agreement(learner: Learner, dataset: Dataset, labels: list[str] | N
     constant guess of the most frequent planted class would get (the floor to beat), and the
     recall of every planted class with their mean (balanced agreement: a constant guess scores
     1 / classes planted, however rare the other classes are)."""
-    if learner.cfg.algo != "lbm":
-        raise ValueError(f"decision recovery needs an lbm policy, this one is {learner.cfg.algo}")
+    if not learner.algorithm.acts_through_stack:
+        raise ValueError(f"decision recovery needs a policy that takes decisions, this one is {learner.algorithm.name}")
     obs, planted, masks = [], [], [[], [], []]
     for ep in dataset.episodes(labels, oracle=True):
         obs.append(ep.obs)

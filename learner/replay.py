@@ -48,7 +48,7 @@ def replay(recording: Path, cfg: TrainConfig, progress=None) -> ReplayResult:
     if updates and updates[0]["version"] != 1:
         raise RecordingError(f"{recording}: the recording starts at update {updates[0]['version']}; replay needs a run "
                              "recorded from its first update")
-    trainer = Trainer(cfg)
+    trainer = Trainer(cfg).prepare()
     matched, missing, first_bad = 0, 0, None
     try:
         for u in updates:

@@ -1,8 +1,12 @@
 """The single-process trainer (the paper's Algorithm 1), one readable loop.
 
-Per iteration: every environment copy collects ``batch / envs`` steps with the current policy;
-the learner updates the discriminator and then the policy on rewards from it; statistics go to
-CSV and TensorBoard; a checkpoint is written every ``checkpoint_every`` iterations and at the end.
+Constructing a ``Trainer`` is cheap; ``prepare`` does the slow part, in explicit steps that report
+their progress through a callback: load the demonstrations (collecting them on first use), build
+the learner (or restore it from a checkpoint), infer the decisions behind the demonstrations and
+warm-start the policy on them (algorithms that warm-start: LBM), start the environment copies.
+``train`` prepares, then loops. Per iteration: every environment copy collects ``batch / envs``
+steps with the current policy; the learner updates the discriminator and then the policy on
+rewards from it; statistics go to CSV and TensorBoard; a checkpoint is written every ``checkpoint_every`` iterations and at the end.
 Several scenarios (and speed sub-environments) can be mixed into one policy (distillation):
 environment copy i drives scenario i mod len(scenarios), and the expert data mixes them all.
 """
@@ -14,17 +18,23 @@ import dataclasses
 import json
 import math
 import time
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+from tqdm import tqdm
 
+from moddec.common.algorithms import Algorithm, get_algorithm
 from moddec.common.batch import Batch, concat_batches
 from moddec.common.collector import Collector
 from moddec.common.demos.collect import CollectConfig, ensure_dataset
 from moddec.common.demos.dataset import Dataset
-from moddec.common.demos.inference import InferenceConfig
+from moddec.common.demos.inference import InferenceConfig, InferredLabels, episode_count, infer_dataset
+from moddec.common.evaluation import policy_runner
+from moddec.common.models.acting import ActingPolicy
 from moddec.common.scenarios import expand_scenarios, get_scenario
+from moddec.common.sim.scene import Scene
 from moddec.common.stack.decision import DecisionSpace
 from moddec.common.stack.observation import LAYOUT
 from moddec.learner.algo import Learner, LearnerConfig
@@ -38,7 +48,7 @@ EVAL_KEYS = ("eval_success_rate", "eval_collision_rate", "eval_jerk")
 @dataclass(frozen=True)
 class TrainConfig:
     scenarios: tuple[str, ...] = ("single_lane_following",)
-    algo: str = "lbm"
+    algo: str = "lbm"              # a name in moddec.common.algorithms.ALGORITHMS (checkpoints keep it)
     steps: int = 50_000            # environment steps in total
     batch: int = 512               # steps per update (the paper's batch)
     envs: int = 2                  # environment copies in this process (0: experience comes from remote actors)
@@ -64,22 +74,33 @@ class TrainConfig:
     out: str = "outputs/train/run"
     learner: LearnerConfig = field(default_factory=LearnerConfig)
 
+    @property
+    def algorithm(self) -> type[Algorithm]:
+        return get_algorithm(self.algo)
+
+    @property
+    def uses_inferred_decisions(self) -> bool:
+        """The run warm-starts on decisions inferred from the demonstrations (and anchors to them)."""
+        return self.algorithm.warm_starts and self.warm_start > 0
+
     def summary(self) -> dict:
         """What defines the run (config.json; ``moddec compare`` reuses a finished run whose summary matches)."""
+        warm = self.algorithm.warm_starts
         return {"scenarios": list(self.scenarios), "algo": self.algo, "steps": self.steps, "batch": self.batch,
                 "envs": self.envs, "seed": self.seed, "hold": self.hold,
-                "warm_start": self.warm_start if self.algo == "lbm" else 0,
+                "warm_start": self.warm_start if warm else 0,
                 "dataset": self.dataset or self.demos_dir, "eval_every": self.eval_every,
                 "eval_episodes": self.eval_episodes, "window": self.learner.gail.window,
                 "grad_penalty": self.learner.gail.grad_penalty, "optimizer": self.learner.optimizer,
-                "anchor": self.anchor if self.algo == "lbm" else 0.0, "anchor_halflife": self.anchor_halflife,
-                "anchor_floor": self.anchor_floor if self.algo == "lbm" else 0.0}
+                "anchor": self.anchor if warm else 0.0, "anchor_halflife": self.anchor_halflife,
+                "anchor_floor": self.anchor_floor if warm else 0.0}
 
     def anchor_weight(self, iteration: int) -> float:
         """The anchor's weight after ``iteration`` updates: halving, but never below the floor."""
         return self.anchor * max(self.anchor_floor, 0.5 ** (iteration / self.anchor_halflife))
 
     def __post_init__(self) -> None:
+        get_algorithm(self.algo)  # an unknown name fails here, listing the valid ones
         if self.envs and self.batch % self.envs:
             raise ValueError(f"batch ({self.batch}) must be a multiple of envs ({self.envs})")
         if self.warm_start < 0 or self.anchor < 0 or self.anchor_halflife < 1:
@@ -121,77 +142,176 @@ def load_expert(cfg: TrainConfig, progress=None) -> Dataset:
                           CollectConfig(episodes=cfg.demo_attempts, keep=cfg.demo_keep, workers=2), progress=progress)
 
 
-def inferred_decisions(cfg: TrainConfig, dataset: Dataset):
-    """The warm start's labels for this run's sub-environments, inferred once (with a progress bar)
-    and then read from the dataset's cache."""
-    from tqdm import tqdm
+def inferred_decisions(cfg: TrainConfig, dataset: Dataset, progress=None) -> InferredLabels:
+    """The warm start's labels for this run's sub-environments, inferred once and then read from
+    the dataset's cache; ``progress`` (anything with ``update(n)``) counts the episodes."""
+    return infer_dataset(dataset, [v.label for v in expand_scenarios(cfg.scenarios)], cfg.infer, progress=progress)
 
-    from moddec.common.demos.inference import episode_count, infer_dataset
 
-    labels = [v.label for v in expand_scenarios(cfg.scenarios)]
-    with tqdm(total=episode_count(dataset, labels, cfg.infer), desc="inferring decisions", unit="episode",
-              disable=None) as bar:
-        return infer_dataset(dataset, labels, cfg.infer, progress=bar)
+def inference_episodes(cfg: TrainConfig, dataset: Dataset) -> int:
+    """How many demonstrations the warm start infers decisions from."""
+    return episode_count(dataset, [v.label for v in expand_scenarios(cfg.scenarios)], cfg.infer)
+
+
+@dataclass(frozen=True)
+class Progress:
+    """How far one step of ``Trainer.prepare`` has come: ``done`` of ``total`` (demonstrations
+    kept, demonstrations whose decisions were inferred, warm-start epochs)."""
+
+    stage: str
+    done: int
+    total: int
+    detail: str = ""
+
+
+ProgressCallback = Callable[[Progress], None]
+
+
+class _StageCounter:
+    """One stage's count, reported to the callback: what ``collect`` and ``infer_dataset`` take as
+    their ``progress`` (``update(n)``, ``set_postfix_str(text)``, as a tqdm bar has)."""
+
+    def __init__(self, stage: str, total: int, callback: ProgressCallback | None) -> None:
+        self.stage, self.total, self.callback = stage, total, callback
+        self.done, self.detail = 0, ""
+
+    def update(self, n: int = 1) -> None:
+        self.done += n
+        self._report()
+
+    def set_postfix_str(self, text: str, refresh: bool = True) -> None:
+        self.detail = text
+        self._report()
+
+    def finish(self) -> None:
+        """The stage is over: a stage that reported anything reports its end (a partly collected
+        dataset ends below its total)."""
+        if self.done or self.detail:
+            self.done = max(self.done, self.total)
+            self._report()
+
+    def _report(self) -> None:
+        if self.callback is not None:
+            self.callback(Progress(self.stage, self.done, self.total, self.detail))
 
 
 class Trainer:
-    def __init__(self, cfg: TrainConfig, resume: Path | None = None, dataset: Dataset | None = None) -> None:
+    """The training run of ``cfg``: cheap to construct; ``prepare`` (or ``train``, which calls it)
+    does the slow steps in order, reporting each through ``on_progress``; ``resume`` continues from
+    a checkpoint; ``dataset`` is the demonstrations when the caller has them already."""
+
+    def __init__(self, cfg: TrainConfig, resume: Path | None = None, dataset: Dataset | None = None,
+                 on_progress: ProgressCallback | None = None) -> None:
         self.cfg = cfg
+        self.algorithm = cfg.algorithm
         self.out = Path(cfg.out)
-        self.out.mkdir(parents=True, exist_ok=True)
-        self.dataset = dataset or load_expert(cfg)
-        labels = [v.label for v in expand_scenarios(cfg.scenarios)]
-        expert = self.dataset.arrays(labels)
-        self.expert_obs, self.expert_u, self.expert_starts = expert.obs, expert.control, expert.episode_start
-        self.expert_windows = control_windows(self.expert_u, self.expert_starts, cfg.learner.gail.window)
+        self.resume = None if resume is None else Path(resume)
+        self.dataset = dataset
+        self.on_progress = on_progress
+        self.learner: Learner | None = None
         self.iteration, self.env_steps, self.history = 0, 0, []
         self.checkpoint_extra: dict = {}   # what a caller wants kept with every checkpoint (the service's version)
-        self.anchor_labels = None          # the inferred decisions of the warm start, for the anchor
-        if resume is not None:
-            self.learner, extra = load_checkpoint(resume)
-            self.checkpoint_extra = extra.get("caller", {})
-            if extra.get("dataset_hash") != self.dataset.content_hash:
-                raise ValueError(f"{resume} was trained on dataset {extra.get('dataset_hash', '?')[:12]}, "
-                                 f"this run has {self.dataset.content_hash[:12]}")
-            self.iteration, self.env_steps = extra["iteration"], extra["env_steps"]
-            self.history = extra.get("history", [])
-            if cfg.anchor > 0 and cfg.warm_start and cfg.algo == "lbm":  # the anchor's labels, from the cache
-                self.anchor_labels = inferred_decisions(cfg, self.dataset)
-            episode_counts = extra.get("collector_episodes", [])
-        else:
-            self.learner = Learner(LAYOUT.size, DecisionSpace().sizes, dataclasses.replace(cfg.learner, algo=cfg.algo),
-                                   seed=cfg.seed)
-            self.learner.norm.update(self.expert_obs)
-            episode_counts = []
-            if cfg.warm_start and cfg.algo == "lbm":
+        self.anchor_labels: InferredLabels | None = None  # the inferred decisions of the warm start, for the anchor
+        self.collectors: list[Collector] = []
+        self.prepared = False
+
+    # ---- preparation: the steps before the first update, in the order prepare() takes them ----
+    def prepare(self) -> "Trainer":
+        """Demonstrations, learner (fresh or restored), inferred decisions and warm start, the
+        environment copies; once (later calls return at once)."""
+        if self.prepared:
+            return self
+        self.out.mkdir(parents=True, exist_ok=True)
+        self.load_demonstrations()
+        if self.resume is None:
+            self.start_learner()
+            if self.cfg.uses_inferred_decisions:
                 self.warm_start()
-        scenarios = expand_scenarios(cfg.scenarios)
-        self.collectors = []
-        if cfg.algo != "bc":
-            for i in range(cfg.envs):
-                c = Collector(scenarios[i % len(scenarios)], self.learner, seed=cfg.seed * 7919 + i, hold=cfg.hold)
-                if i < len(episode_counts):  # resume: continue with the next unused seeds
-                    c.episode = episode_counts[i]
-                    c._start_episode()
-                self.collectors.append(c)
+            first_episodes: list[int] = []
+        else:
+            first_episodes = self.restore(self.resume)
+            if self.cfg.uses_inferred_decisions and self.cfg.anchor > 0:  # the anchor's labels, from the cache
+                self.infer_decisions()
+        self.start_collectors(first_episodes)
+        self.prepared = True
+        return self
+
+    def load_demonstrations(self) -> Dataset:
+        """The expert data (collected first if the demonstrations folder lacks it) and its arrays."""
+        if self.dataset is None:
+            counter = _StageCounter("demonstrations", self.cfg.demo_keep * len(expand_scenarios(self.cfg.scenarios)),
+                                    self.on_progress)
+            self.dataset = load_expert(self.cfg, progress=counter)
+            counter.finish()
+        expert = self.dataset.arrays([v.label for v in expand_scenarios(self.cfg.scenarios)])
+        self.expert_obs, self.expert_u, self.expert_starts = expert.obs, expert.control, expert.episode_start
+        self.expert_windows = control_windows(self.expert_u, self.expert_starts, self.cfg.learner.gail.window)
+        return self.dataset
+
+    def start_learner(self) -> Learner:
+        """A fresh learner, seeded, with the normaliser started on the expert's observations."""
+        learner_cfg = dataclasses.replace(self.cfg.learner, algo=self.cfg.algo)
+        self.learner = Learner(LAYOUT.size, DecisionSpace().sizes, learner_cfg, seed=self.cfg.seed)
+        self.learner.norm.update(self.expert_obs)
+        return self.learner
+
+    def restore(self, path: Path) -> list[int]:
+        """The learner and the run's counts from a checkpoint of this run; returns how many
+        episodes each environment copy had started (they continue with the next seeds)."""
+        self.learner, extra = load_checkpoint(path)
+        if self.learner.algorithm is not self.algorithm:
+            raise ValueError(f"{path} holds a {self.learner.algorithm.name} learner, "
+                             f"this run trains {self.algorithm.name}")
+        self.checkpoint_extra = extra.get("caller", {})
+        if extra.get("dataset_hash") != self.dataset.content_hash:
+            raise ValueError(f"{path} was trained on dataset {extra.get('dataset_hash', '?')[:12]}, "
+                             f"this run has {self.dataset.content_hash[:12]}")
+        self.iteration, self.env_steps = extra["iteration"], extra["env_steps"]
+        self.history = extra.get("history", [])
+        return extra.get("collector_episodes", [])
+
+    def infer_decisions(self) -> InferredLabels:
+        """The decisions behind the demonstrations (inferred once, then read from the dataset's cache)."""
+        counter = _StageCounter("inferring decisions", inference_episodes(self.cfg, self.dataset), self.on_progress)
+        self.anchor_labels = inferred_decisions(self.cfg, self.dataset, progress=counter)
+        counter.finish()
+        return self.anchor_labels
 
     def warm_start(self) -> dict:
         """Pre-train the decision policy on decisions inferred from the demonstrations (cached with
         the dataset); what it reached is kept in warm_start.json."""
-        inferred = inferred_decisions(self.cfg, self.dataset)
-        self.anchor_labels = inferred
-        stats = self.learner.pretrain_decisions(inferred.obs, inferred.decision, inferred.masks, self.cfg.warm_start)
+        inferred = self.infer_decisions()
+        counter = _StageCounter("warm start", self.cfg.warm_start, self.on_progress)
+        stats = self.learner.pretrain_decisions(inferred.obs, inferred.decision, inferred.masks, self.cfg.warm_start,
+                                                on_epoch=counter.update)
+        counter.finish()
         stats.update(labels=len(inferred), epochs=self.cfg.warm_start,
                      label_distribution=[np.bincount(inferred.decision[:, k], minlength=n).tolist()
                                          for k, n in enumerate(self.learner.head_sizes)])
         (self.out / "warm_start.json").write_text(json.dumps(stats, indent=1))
         return stats
 
+    def start_collectors(self, first_episodes: Sequence[int] = ()) -> None:
+        """This process's environment copies (none for an algorithm without rollouts); copy i drives
+        scenario i mod len(scenarios), starting at episode ``first_episodes[i]`` when given."""
+        if not self.algorithm.has_rollouts:
+            return
+        scenarios = expand_scenarios(self.cfg.scenarios)
+        for i in range(self.cfg.envs):
+            self.collectors.append(Collector(scenarios[i % len(scenarios)], self.learner, seed=self.cfg.seed * 7919 + i,
+                                             hold=self.cfg.hold,
+                                             first_episode=first_episodes[i] if i < len(first_episodes) else 0))
+
+    def _require_prepared(self) -> None:
+        if not self.prepared:
+            raise RuntimeError("the trainer is not prepared: call prepare() (train() does) before this")
+
     @property
     def iterations(self) -> int:
-        return self.cfg.steps // self.cfg.batch if self.cfg.algo != "bc" else self.cfg.bc_epochs
+        return self.cfg.steps // self.cfg.batch if self.algorithm.has_rollouts else self.cfg.bc_epochs
 
     def checkpoint(self, name: str = "checkpoint.pt") -> Path:
+        self._require_prepared()
         extra = {"iteration": self.iteration, "env_steps": self.env_steps, "dataset_hash": self.dataset.content_hash,
                  "scenarios": list(self.cfg.scenarios), "algo": self.cfg.algo, "history": self.history,
                  "hold": self.cfg.hold,
@@ -200,8 +320,9 @@ class Trainer:
 
     def step(self) -> dict:
         """One iteration: collect a batch from this process's environment copies, update, log."""
+        self._require_prepared()
         t0 = time.perf_counter()
-        if self.cfg.algo == "bc":
+        if not self.algorithm.has_rollouts:
             return self.learn(None, [], t0)
         per_env = self.cfg.batch // self.cfg.envs
         segments = [c.collect(per_env) for c in self.collectors]
@@ -210,8 +331,9 @@ class Trainer:
     def learn(self, batch: Batch | None, episodes: list[dict], t0: float | None = None) -> dict:
         """The update and its history row, whoever collected the batch (this process's collectors or
         remote actors): the single-process trainer and the distributed learner share it."""
+        self._require_prepared()
         t0 = time.perf_counter() if t0 is None else t0
-        if self.cfg.algo == "bc":
+        if not self.algorithm.has_rollouts:
             stats = self.learner.bc_update(self.expert_obs, self.expert_u)
         else:
             self.env_steps += len(batch.obs)
@@ -235,7 +357,8 @@ class Trainer:
             if isinstance(v, list):
                 for j, x in enumerate(v):
                     row[f"{k}_{j}"] = x
-        if self.cfg.eval_every and self.cfg.algo != "bc":  # the columns in every row: metrics.csv keeps the first row's
+        # the columns in every row: metrics.csv keeps the first row's
+        if self.cfg.eval_every and self.algorithm.has_rollouts:
             due = self.iteration % self.cfg.eval_every == 0
             row.update(self.evaluate() if due else dict.fromkeys(EVAL_KEYS, float("nan")))
         self.history.append(row)
@@ -244,12 +367,8 @@ class Trainer:
     def evaluate(self) -> dict:
         """The current policy on held-out seeds (sampling, as it trains, with an RNG of its own so
         training's random stream is untouched): success and collision rates, mean |jerk|."""
-        from moddec.common.evaluation import policy_runner
-        from moddec.common.models.acting import ActingPolicy
-        from moddec.common.sim.scene import Scene
-
         lr = self.learner
-        runner = policy_runner(ActingPolicy(lr.algo, lr.policy, lr.norm), hold=self.cfg.hold)
+        runner = policy_runner(ActingPolicy(lr.algorithm, lr.policy, lr.norm), hold=self.cfg.hold)
         metrics = []
         for variant in expand_scenarios(self.cfg.scenarios):
             scene = Scene(variant, visuals=False)
@@ -262,6 +381,8 @@ class Trainer:
                                     float(np.nanmean([m["mean_abs_jerk"] for m in metrics])))))
 
     def train(self, progress=None, tensorboard: bool = True) -> list[dict]:
+        """Prepare, then update until ``iterations``; ``progress`` (a tqdm bar) counts the updates."""
+        self.prepare()
         writer = self.open_writer(tensorboard)
         try:
             while self.iteration < self.iterations:
@@ -326,7 +447,7 @@ def plot_learning_curve(history: list[dict], out: Path, cfg: TrainConfig) -> Pat
         if ok.sum() >= 5:  # a 5-point running mean over the iterations that have a value
             ax.plot(np.array(x)[ok][2:-2], np.convolve(y[ok], np.ones(5) / 5, "valid"), lw=1.6)
         ax.set_title(k, fontsize=9)
-        ax.set_xlabel("environment steps" if cfg.algo != "bc" else "epoch", fontsize=8)
+        ax.set_xlabel("environment steps" if cfg.algorithm.has_rollouts else "epoch", fontsize=8)
     fig.suptitle(f"{cfg.algo} on {', '.join(cfg.scenarios)}", fontsize=10)
     return save_figure(fig, out)
 
@@ -377,11 +498,8 @@ def _train_run(cfg) -> int:
 def train_runs(cfgs, parallel: int = 2) -> None:
     """Train several runs, ``parallel`` at a time in worker processes, with one progress bar over
     all their updates (read from each run's metrics.csv)."""
-    import time
     from concurrent.futures import ProcessPoolExecutor
     from multiprocessing import get_context
-
-    from tqdm import tqdm
 
     def done_updates() -> int:  # rows of every run's metrics.csv so far
         n = 0

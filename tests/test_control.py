@@ -15,7 +15,8 @@ from moddec.common.scenarios import get_scenario
 from moddec.common.sim.scene import Scene
 from moddec.common.stack.decision import KEEP, Decision, compute_masks
 from moddec.common.stack.modular import ModularDriver
-from moddec.common.stack.rollout import AgentOutput, generate_traj
+from moddec.common.stack.agent import AgentOutput
+from moddec.common.stack.rollout import generate_traj
 
 # |route d| of the ego (m) while tracking a keep-lane plan; measured maxima in brackets
 STRAIGHT_CROSS_TRACK_MAX = 0.10  # three_lane straight at 30 km/h [0.06]
@@ -60,6 +61,7 @@ def drive(name: str, seed: int, agent: FixedAgent, **overrides):
         scene.close()
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("seed", SEEDS)
 def test_lane_keeping_on_straight_bend_and_turn(seed):
     r, tr, _ = drive("overtake", seed, FixedAgent(), time_limit=15.0)

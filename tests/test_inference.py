@@ -41,6 +41,7 @@ def oracle_dataset(tmp_path_factory):
     return root
 
 
+@pytest.mark.slow
 def test_inference_recovers_the_planted_lateral_and_speed_decisions(oracle_dataset):
     ep = read_episode(next((oracle_dataset / LABEL).glob("*.mcap")), oracle=True)
     labels = infer_episode(ep, InferenceConfig(stride=1))
@@ -60,6 +61,7 @@ def test_a_replay_that_diverges_from_the_recording_is_refused(oracle_dataset):
         infer_episode(ep, InferenceConfig(stride=1))
 
 
+@pytest.mark.slow
 def test_inferred_labels_are_cached_with_the_dataset(oracle_dataset, tmp_path):
     root = tmp_path / "copy"
     shutil.copytree(oracle_dataset, root)
@@ -82,6 +84,7 @@ def test_inferred_labels_are_cached_with_the_dataset(oracle_dataset, tmp_path):
     assert len(list((root / "inferred").glob("*.npz"))) == 2
 
 
+@pytest.mark.slow
 def test_warm_start_pretrains_the_policy_towards_the_inferred_decisions(oracle_dataset, tmp_path):
     cfg = TrainConfig(scenarios=(LABEL,), steps=512, batch=256, envs=2, dataset=str(oracle_dataset),
                       out=str(tmp_path / "ws"), warm_start=300, infer=InferenceConfig(stride=1))
@@ -104,6 +107,7 @@ def test_warm_start_pretrains_the_policy_towards_the_inferred_decisions(oracle_d
     assert speed_agreement > majority  # it learned more than the most frequent class
 
 
+@pytest.mark.slow
 def test_the_anchor_keeps_fitting_the_inferred_decisions_during_gail(oracle_dataset, tmp_path):
     cfg = TrainConfig(scenarios=(LABEL,), steps=768, batch=256, envs=2, dataset=str(oracle_dataset),
                       out=str(tmp_path / "anchor"), warm_start=1, anchor=1.0, anchor_halflife=1,
@@ -128,6 +132,7 @@ class Fastest:
         return AgentOutput((1, 1, int(np.flatnonzero(masks.speed).max())))
 
 
+@pytest.mark.slow
 def test_safety_masks_keep_even_a_reckless_policy_off_the_car_ahead():
     cfg = get_scenario("single_lane_following").model_copy(update={"time_limit": 40.0})
     capped = []

@@ -8,11 +8,13 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from moddec.common.scenarios import get_scenario
+from moddec.common.sim.episode import EpisodeLoop, EpisodeObserver
 from moddec.common.sim.scene import Scene
 from moddec.common.stack.decision import KEEP, DecisionMasks, DecisionSpace, check_decision, compute_masks
 from moddec.common.stack.modular import ModularDriver
 from moddec.common.stack.observation import LAYOUT, LocalMapObserver, validate_observation
-from moddec.common.stack.rollout import AgentOutput, generate_traj
+from moddec.common.stack.agent import AgentOutput
+from moddec.common.stack.rollout import StackDriver, generate_traj
 from moddec.common.stack.rule_based import RuleBasedAgent
 
 SPACE = DecisionSpace()
@@ -116,6 +118,7 @@ def _masks(r, t):
     return DecisionMasks(r.mask_lateral[t], r.mask_distance[t], r.mask_speed[t])
 
 
+@pytest.mark.slow
 @settings(max_examples=20, deadline=None, derandomize=True, suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(name=st.sampled_from(SCENARIOS), seed=st.integers(0, 10_000), hold=st.sampled_from([1, 2, 3, 5]))
 def test_random_legal_agent_never_executes_a_masked_decision(scenes, name, seed, hold):
@@ -240,6 +243,7 @@ def _fresh(scene, seed):
     return scene
 
 
+@pytest.mark.slow
 def test_same_seed_same_rollout(scenes):
     scene = scenes("crossroad_merge@25", 12.0)
     driver, agent = ModularDriver(), RuleBasedAgent()
@@ -258,3 +262,46 @@ def test_same_seed_same_rollout(scenes):
             assert np.array_equal(getattr(a, f), getattr(r, f)), f
         assert r.metrics == a.metrics
     assert not np.array_equal(a.control, d.control)
+
+
+class _Events(EpisodeObserver):
+    """Every hook call, in order."""
+
+    def __init__(self) -> None:
+        self.log: list[tuple] = []
+
+    def on_reset(self, scene, seed) -> None:
+        self.log.append(("reset", seed, scene.time))
+
+    def on_control(self, scene, index, obs, control) -> None:
+        self.log.append(("control", index, scene.time, obs, control))
+
+    def on_tick(self, scene, tick) -> None:
+        self.log.append(("tick", tick.index, scene.time, tick))
+
+    def on_end(self, scene, metrics) -> None:
+        self.log.append(("end", metrics))
+
+
+def test_the_episode_loop_calls_its_hooks_in_order_and_hands_on_the_observation(scenes):
+    scene = scenes("crossroad_merge@25", 3.0)
+    events, stack = _Events(), StackDriver(RuleBasedAgent())
+    loop = EpisodeLoop(scene, stack, [events], observation=LocalMapObserver())
+    metrics = loop.run(4)
+    log = events.log
+    assert log[0] == ("reset", 4, 0.0) and log[-1] == ("end", metrics) and metrics == loop.metrics
+    ticks = log[1:-1]
+    assert len(ticks) == 2 * metrics.ticks == 2 * loop.index
+    for i in range(metrics.ticks):
+        control, tick = ticks[2 * i], ticks[2 * i + 1]
+        assert control[:2] == ("control", i) and tick[:2] == ("tick", i)
+        assert control[2] < tick[2]  # on_control before the step, on_tick after it
+        t = tick[3]
+        assert t.control == control[4] and control[3] is t.obs
+        if i:
+            assert np.array_equal(t.obs, ticks[2 * i - 1][3].next_obs)  # one observation per tick, handed on
+        assert (t.report.termination is not None) == (i == metrics.ticks - 1)
+    assert stack.last.control == ticks[-1][3].control
+    again = generate_traj(scene, RuleBasedAgent(), 4)  # GENERATE-TRAJ is the same loop
+    assert again.metrics == metrics
+    assert np.array_equal(again.control, np.array([e[3].control for e in ticks[1::2]], dtype=np.float32))

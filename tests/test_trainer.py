@@ -25,7 +25,29 @@ def dataset(tmp_path_factory):
 def _trainer(dataset, tmp_path, algo="lbm", steps=512, **kw):
     cfg = TrainConfig(scenarios=(LABEL,), algo=algo, steps=steps, batch=256, envs=2, dataset=str(dataset),
                       out=str(tmp_path / algo), bc_epochs=2, **kw)
-    return Trainer(cfg)
+    return Trainer(cfg).prepare()
+
+
+@pytest.mark.slow
+def test_constructing_a_trainer_is_cheap_and_prepare_does_the_work(dataset, tmp_path):
+    missing = TrainConfig(scenarios=(LABEL,), dataset=str(tmp_path / "nowhere"), out=str(tmp_path / "run"))
+    t = Trainer(missing)  # nothing is read, collected or built yet
+    assert not (tmp_path / "run").exists() and t.learner is None and t.collectors == []
+    with pytest.raises(RuntimeError, match="prepare"):
+        t.learn(None, [])
+    with pytest.raises(ValueError, match="does not exist"):
+        t.prepare()
+    events = []
+    cfg = TrainConfig(scenarios=(LABEL,), algo="e2e", batch=256, envs=2, dataset=str(dataset), out=str(tmp_path / "e2e"))
+    t = Trainer(cfg, on_progress=events.append)
+    try:
+        assert t.prepare() is t and t.prepare() is t  # once
+        assert t.learner.algorithm.name == "e2e" and len(t.collectors) == 2
+        assert events == []  # the dataset was given: nothing to collect; e2e has no warm start
+    finally:
+        t.close()
+    with pytest.raises(ValueError, match="unknown algorithm 'ppo'; valid: lbm, e2e, bc"):
+        TrainConfig(algo="ppo")
 
 
 def _fresh_checkpoint(dataset, tmp_path, algo):
@@ -37,6 +59,7 @@ def _fresh_checkpoint(dataset, tmp_path, algo):
         t.close()
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("algo", ["lbm", "e2e", "bc"])
 def test_save_load_gives_identical_actions(dataset, tmp_path, algo):
     t = _trainer(dataset, tmp_path, algo)
@@ -54,6 +77,7 @@ def test_save_load_gives_identical_actions(dataset, tmp_path, algo):
     assert (tmp_path / algo / "learning_curve.png").exists() and (tmp_path / algo / "metrics.csv").exists()
 
 
+@pytest.mark.slow
 def test_resume_continues_counts_and_state(dataset, tmp_path):
     t = _trainer(dataset, tmp_path, steps=512)
     try:
@@ -61,7 +85,7 @@ def test_resume_continues_counts_and_state(dataset, tmp_path):
     finally:
         t.close()
     cfg = TrainConfig(scenarios=(LABEL,), steps=1024, batch=256, envs=2, dataset=str(dataset), out=str(tmp_path / "lbm"))
-    r = Trainer(cfg, resume=tmp_path / "lbm" / "checkpoint.pt")
+    r = Trainer(cfg, resume=tmp_path / "lbm" / "checkpoint.pt").prepare()
     try:
         assert r.iteration == 2 and r.env_steps == 512 and len(r.history) == 2
         assert [c.episode for c in r.collectors] == [c.episode + 1 for c in t.collectors]  # next unused seeds
@@ -150,6 +174,7 @@ def test_recovery_reports_agreement_per_head_against_the_planted_decisions(datas
     assert r.exit_code == 2 and "not an oracle episode" in r.output
 
 
+@pytest.mark.slow
 def test_report_compares_agents_on_the_same_seeds(dataset, tmp_path):
     ckpt = _fresh_checkpoint(dataset, tmp_path, "bc")
     out = tmp_path / "report"
@@ -162,6 +187,7 @@ def test_report_compares_agents_on_the_same_seeds(dataset, tmp_path):
     assert r.exit_code == 2 and "no checkpoint given for crossroad_merge@25" in r.output
 
 
+@pytest.mark.slow
 def test_held_out_evaluation_is_logged_and_leaves_training_untouched(dataset, tmp_path):
     rows = {}
     for every in (0, 1):
@@ -191,6 +217,7 @@ def test_a_hold_period_trains_the_policy_on_decision_ticks_only(dataset, tmp_pat
         t.close()
 
 
+@pytest.mark.slow
 def test_compare_trains_both_learners_then_reports_and_reuses_finished_runs(dataset, tmp_path):
     out = tmp_path / "compare"
     args = ["compare", "-s", LABEL, "--steps", "512", "--warm-start", "2", "-n", "1", "--eval-every", "1",

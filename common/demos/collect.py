@@ -23,6 +23,7 @@ from moddec.common.demos.drivers import ControlDriver, make_driver
 from moddec.common.demos.format import EpisodeRecorder
 from moddec.common.recording.mcap_file import RecordingError
 from moddec.common.scenarios import ScenarioConfig
+from moddec.common.sim.episode import EpisodeLoop, EpisodeObserver, SceneCallback
 from moddec.common.sim.outcome import EpisodeMetrics
 from moddec.common.sim.scene import Scene
 from moddec.common.stack.observation import LocalMapObserver
@@ -64,33 +65,39 @@ def episode_name(seed: int) -> str:
     return f"ep_{seed:06d}.mcap"
 
 
+class DemoRecorder(EpisodeObserver):
+    """Writes the episode of ``driver`` to ``path`` (an ``EpisodeRecorder``, opened at the reset
+    when the vehicle drawn and the driver's episode description are known): every tick's
+    observation and control, with the state they are applied in, and the oracle's decision."""
+
+    def __init__(self, driver: ControlDriver, path: Path) -> None:
+        self.driver, self.path = driver, path
+        self.rec: EpisodeRecorder | None = None
+
+    def on_reset(self, scene: Scene, seed: int | None) -> None:
+        cfg = scene.config
+        meta = {"scenario": cfg.name, "label": cfg.label, "seed": str(seed), "driver": self.driver.kind,
+                "vehicle": scene.ego.model.name, **self.driver.describe()}
+        self.rec = EpisodeRecorder(self.path, scene, meta, oracle=self.driver.kind == "oracle")
+
+    def on_control(self, scene: Scene, index: int, obs, control) -> None:
+        self.rec.step(index, obs, control, decision=self.driver.decision)
+
+
 def record_episode(scene: Scene, driver: ControlDriver, seed: int, path: Path, keep_only_success: bool = True,
                    observer: LocalMapObserver | None = None, on_tick=None) -> tuple[EpisodeMetrics, Path | None]:
-    """Drive and record one episode; the file is kept (under ``path``) unless it is rejected."""
-    observer = observer or LocalMapObserver()
-    scene.reset(seed)
-    driver.reset(scene, seed)
-    cfg = scene.config
-    meta = {"scenario": cfg.name, "label": cfg.label, "seed": str(seed), "driver": driver.kind,
-            "vehicle": scene.ego.model.name, **driver.describe()}
-    rec = EpisodeRecorder(path, scene, meta, oracle=driver.kind == "oracle")
+    """Drive and record one episode; the file is kept (under ``path``) unless it is rejected.
+    ``on_tick(scene)`` is called after every tick."""
+    recorder = DemoRecorder(driver, path)
+    observers: list[EpisodeObserver] = [recorder] + ([SceneCallback(on_tick, at_reset=False)] if on_tick else [])
+    loop = EpisodeLoop(scene, driver, observers, observation=observer or LocalMapObserver())
     try:
-        tick = 0
-        while True:
-            obs = observer.observe(scene)
-            u = driver.act(scene, obs)
-            rec.step(tick, obs, u, decision=driver.decision)
-            report = scene.step(u)
-            tick += 1
-            if on_tick is not None:
-                on_tick(scene)
-            if report.termination is not None:
-                break
+        metrics = loop.run(seed)
     except BaseException:
-        rec.abandon()  # what was recorded stays in the .partial file
+        if recorder.rec is not None:
+            recorder.rec.abandon()  # what was recorded stays in the .partial file
         raise
-    metrics = scene.metrics()
-    kept = rec.finish(metrics, keep=not keep_only_success or rejection(metrics) is None)
+    kept = recorder.rec.finish(metrics, keep=not keep_only_success or rejection(metrics) is None)
     return metrics, kept
 
 

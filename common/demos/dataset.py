@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from moddec.common.demos.format import Episode, read_episode
+from moddec.common.demos.format import Episode, moddec_version, read_episode
 from moddec.common.recording.mcap_file import RecordingError
 from moddec.common.stack.observation import LAYOUT_VERSION
 
@@ -38,8 +38,6 @@ def content_hash(variants: dict) -> str:
 def write_index(out_dir: Path, configs, results: list[dict], protocol: dict, previous: dict | None = None) -> dict:
     """The dataset's index over ``results``; ``previous`` (variants of an index collected the same
     way) keeps the sub-environments this collection did not touch."""
-    from moddec.common.demos.format import moddec_version
-
     by_label = {c.label: c for c in configs}
     variants = {k: v for k, v in (previous or {}).items() if k not in {r["label"] for r in results}}
     for r in results:

@@ -13,6 +13,8 @@ from typing import Protocol
 
 from moddec.common.experts.scripted import ScriptedExpert
 from moddec.common.sim.scene import Scene
+from moddec.common.stack.rollout import StackDriver
+from moddec.common.stack.rule_based import RuleBasedAgent
 
 
 class ControlDriver(Protocol):
@@ -56,9 +58,6 @@ class OracleDriver:
     kind = "oracle"
 
     def __init__(self, hold: int = 1) -> None:
-        from moddec.common.stack.rollout import StackDriver
-        from moddec.common.stack.rule_based import RuleBasedAgent
-
         self.stack = StackDriver(RuleBasedAgent(), hold=hold)
         self.decision: tuple[tuple[int, int, int], bool, list[list[bool]]] | None = None
 

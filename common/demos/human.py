@@ -9,6 +9,7 @@ driver quits is kept as far as it went (salvaged from its ``.partial`` file).
 from __future__ import annotations
 
 import json
+import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -17,6 +18,8 @@ from pathlib import Path
 from pydantic import Field
 
 from moddec.common.config import Frozen
+from moddec.common.recording.mcap_file import salvage
+from moddec.common.sim.bullet import p
 from moddec.common.sim.scene import Scene
 
 # PyBullet's keyboard codes and state flags (pybullet.B3G_*, KEY_IS_DOWN, KEY_WAS_TRIGGERED)
@@ -174,10 +177,6 @@ class HumanDriver:
 
 def follow_camera(scene: Scene) -> None:
     """Keep the GUI camera behind the ego."""
-    import math
-
-    import pybullet as p
-
     st = scene.state
     p.resetDebugVisualizerCamera(cameraDistance=12.0, cameraYaw=math.degrees(st.yaw) - 90.0, cameraPitch=-25.0,
                                  cameraTargetPosition=[st.x, st.y, 0.5], physicsClientId=scene.client)
@@ -187,8 +186,10 @@ def drive_session(scene: Scene, driver: HumanDriver, out_dir: Path, episodes: in
                   realtime: bool = True, on_tick: Callable[[Scene], None] | None = None) -> list[dict]:
     """Drive ``episodes`` episodes (seeds ``seed``, ``seed + 1``, ...), recording each one; returns
     one summary per episode. Quitting ends the session and keeps the episode as far as it went."""
+    # The recorder comes in only here, when episodes are recorded: it writes the stack's observation
+    # layout and can drive the oracle, and a person's driving must not depend on the stack
+    # (tests/test_experts.py imports this module and checks that no stack module came with it).
     from moddec.common.demos.collect import episode_name, record_episode
-    from moddec.common.recording.mcap_file import salvage
 
     tick = scene.sim.tick
     results = []

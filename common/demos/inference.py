@@ -9,6 +9,9 @@ from exactly the state the driver was in. The labels warm-start the decision pol
 
 The stack's controller keeps state (integrators, previous errors); along the replay it evolves as
 if the stack had driven the inferred decisions, which is the state the policy will later act from.
+The replay runs through the shared episode loop (``moddec.common.sim.episode``) with a driver that
+labels the tick and returns the recorded control; it steps the loop itself, since it stops where
+the replay drifts from the recording.
 """
 
 from __future__ import annotations
@@ -31,6 +34,7 @@ from moddec.common.planning.planner import PlannerConfig
 from moddec.common.demos.format import Episode, read_episode
 from moddec.common.recording.mcap_file import RecordingError
 from moddec.common.scenarios import expand_scenarios
+from moddec.common.sim.episode import EpisodeLoop
 from moddec.common.sim.scene import Scene
 from moddec.common.stack.decision import Decision, DecisionSpace, compute_masks
 from moddec.common.stack.modular import ModularDriver
@@ -86,6 +90,40 @@ def best_decision(driver: ModularDriver, scene: Scene, masks, control: np.ndarra
     return best
 
 
+class ReplayLabeller:
+    """The driver of a demonstration's replay: at every tick it labels the state with the legal
+    decision that fits the recorded control best (every ``stride``-th tick, and whenever the held
+    label becomes illegal; the held label is re-planned in between), lets the stack's controller
+    follow that decision, and returns the control the driver recorded."""
+
+    def __init__(self, ep: Episode, cfg: InferenceConfig) -> None:
+        self.ep, self.cfg = ep, cfg
+        self.driver = ModularDriver()
+        self.weights = np.array([cfg.steer_weight, cfg.throttle_weight])
+        self.rows: dict[str, list] = {k: [] for k in ("obs", "decision", "masks", "error", "planted")}
+
+    def reset(self, scene: Scene, seed: int | None) -> None:
+        self.held: Decision | None = None
+        self.t = 0
+
+    def act(self, scene: Scene, obs: np.ndarray) -> tuple[float, float]:
+        t, ep, driver, rows = self.t, self.ep, self.driver, self.rows
+        masks = compute_masks(driver.space, scene)
+        if t % self.cfg.stride == 0 or self.held is None or not _allowed(self.held, masks):
+            self.held, err, out = best_decision(driver, scene, masks, ep.control[t], self.weights)
+            rows["obs"].append(ep.obs[t])
+            rows["decision"].append(self.held.as_tuple())
+            rows["masks"].append(masks.heads())
+            rows["error"].append(err)
+            if ep.oracle is not None:
+                rows["planted"].append(ep.oracle[t])
+        else:
+            out = driver.preview(driver.target(self.held, scene), scene)
+        driver.commit(out)  # the stack's controller follows the inferred decisions
+        self.t += 1
+        return tuple(float(x) for x in ep.control[t])
+
+
 def infer_episode(ep: Episode, cfg: InferenceConfig) -> InferredLabels:
     """Replay one demonstration and label every ``stride``-th tick with its best-fitting decision."""
     label, seed = ep.meta.get("label"), ep.meta.get("seed")
@@ -93,35 +131,21 @@ def infer_episode(ep: Episode, cfg: InferenceConfig) -> InferredLabels:
         raise RecordingError(f"{ep.path}: no label/seed metadata; the episode cannot be re-created")
     variant = {v.label: v for v in expand_scenarios([label])}[label]
     scene = Scene(variant, visuals=False)
-    driver, observer = ModularDriver(), LocalMapObserver()
-    weights = np.array([cfg.steer_weight, cfg.throttle_weight])
-    rows: dict[str, list] = {k: [] for k in ("obs", "decision", "masks", "error", "planted")}
+    labeller = ReplayLabeller(ep, cfg)
+    loop = EpisodeLoop(scene, labeller, observation=LocalMapObserver())
     try:
-        scene.reset(int(seed))
-        held = None
+        loop.reset(int(seed))
         for t in range(len(ep)):
-            drift = float(np.abs(observer.observe(scene) - ep.obs[t]).max())
+            drift = float(np.abs(loop.obs - ep.obs[t]).max())
             if drift > cfg.replay_tolerance:
                 if t < 20:
                     raise RecordingError(f"{ep.path}: the replay diverged from the recording at tick {t} (observation "
                                          f"differs by {drift:.3g}); the simulator or scenario changed since it was recorded")
                 break  # late drift: label the faithful part only
-            masks = compute_masks(driver.space, scene)
-            if t % cfg.stride == 0 or held is None or not _allowed(held, masks):
-                held, err, out = best_decision(driver, scene, masks, ep.control[t], weights)
-                rows["obs"].append(ep.obs[t])
-                rows["decision"].append(held.as_tuple())
-                rows["masks"].append(masks.heads())
-                rows["error"].append(err)
-                if ep.oracle is not None:
-                    rows["planted"].append(ep.oracle[t])
-            else:
-                out = driver.preview(driver.target(held, scene), scene)
-            driver.commit(out)  # the stack's controller follows the inferred decisions
-            scene.step(tuple(float(x) for x in ep.control[t]))
+            loop.tick()
     finally:
         scene.close()
-    sizes = driver.space.sizes
+    rows, sizes = labeller.rows, labeller.driver.space.sizes
     return InferredLabels(np.array(rows["obs"], dtype=np.float32).reshape(-1, ep.obs.shape[1]),
                           np.array(rows["decision"], dtype=np.int64).reshape(-1, 3),
                           [np.array([m[k] for m in rows["masks"]], dtype=bool).reshape(-1, n) for k, n in enumerate(sizes)],

@@ -1,5 +1,6 @@
-"""GENERATE-TRAJ (the paper's Algorithm 2): observe, decide, plan, control, step — one loop for
-evaluation now and for the actors later.
+"""GENERATE-TRAJ (the paper's Algorithm 2): observe, decide, plan, control, step — the modular
+stack as a driver of the shared episode loop (``moddec.common.sim.episode``), for evaluation,
+the oracle demonstrations and the learner's collectors alike.
 
 Each tick records the observation s, the decision d with its per-head log-probability and the
 masks it was taken under, and the control u that the planner and controller produced; the episode
@@ -10,28 +11,18 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Protocol
 
 import numpy as np
 
+from moddec.common.sim.bench import whole_episode_rate
+from moddec.common.sim.episode import EpisodeLoop, EpisodeObserver, PathRecorder, SceneCallback, Tick, TickCounter
 from moddec.common.sim.outcome import EpisodeMetrics
 from moddec.common.sim.scene import Scene
+from moddec.common.stack.agent import AgentOutput, DecisionAgent
 from moddec.common.stack.decision import Decision, DecisionMasks, check_decision, compute_masks
 from moddec.common.stack.modular import ModularDriver, Target
 from moddec.common.stack.observation import LocalMapObserver, validate_observation
-
-
-@dataclass(frozen=True)
-class AgentOutput:
-    decision: tuple[int, int, int]
-    log_prob: tuple[float, float, float] = (0.0, 0.0, 0.0)
-    """Per-head log-probability of the decision (0 for deterministic agents)."""
-
-
-class DecisionAgent(Protocol):
-    def reset(self, scene: Scene) -> None: ...
-
-    def act(self, obs: np.ndarray, masks: DecisionMasks, scene: Scene) -> AgentOutput: ...
+from moddec.common.stack.rule_based import RuleBasedAgent
 
 
 @dataclass
@@ -69,7 +60,8 @@ class TickRecord:
 class StackDriver:
     """The modular stack as a control-level driver: every tick observe, decide (a new decision
     every ``hold`` ticks, or at once when the masks forbid the held one), plan and control.
-    GENERATE-TRAJ and the oracle demonstration expert both drive through it."""
+    GENERATE-TRAJ, the oracle demonstration expert and the learner's collectors drive through it;
+    as an episode loop's driver (``reset``, ``act``) it keeps the last tick's record in ``last``."""
 
     def __init__(self, agent: DecisionAgent, driver: ModularDriver | None = None,
                  observer: LocalMapObserver | None = None, hold: int = 1) -> None:
@@ -79,12 +71,18 @@ class StackDriver:
         self.driver = driver or ModularDriver()
         self.observer = observer or LocalMapObserver()
 
-    def reset(self, scene: Scene) -> None:
+    def reset(self, scene: Scene, seed: int | None = None) -> None:
         self.driver.reset()
         self.agent.reset(scene)
         self._held: tuple[Decision, Target, AgentOutput] | None = None
         self._tick = 0
         self.fallbacks = 0
+        self.last: TickRecord | None = None
+
+    def act(self, scene: Scene, obs: np.ndarray | None = None) -> tuple[float, float]:
+        """``tick`` as a driver: the control; the record is in ``last``."""
+        self.last = self.tick(scene, obs)
+        return self.last.control
 
     def tick(self, scene: Scene, obs: np.ndarray | None = None) -> TickRecord:
         """One tick's decision and control (the controller state advances; the scene does not)."""
@@ -111,20 +109,18 @@ class StackDriver:
         return TickRecord(obs, masks, d, out, decide, u)
 
 
-def generate_traj(scene: Scene, agent: DecisionAgent, seed: int, driver: ModularDriver | None = None,
-                  observer: LocalMapObserver | None = None, hold: int = 1,
-                  on_tick: Callable[[Scene], None] | None = None, progress=None) -> Rollout:
-    """One episode. A decision is taken every ``hold`` ticks and re-planned from the current state
-    every tick in between; a held decision that the masks now forbid is replaced at once."""
-    stack = StackDriver(agent, driver, observer, hold)
-    scene.reset(seed)
-    stack.reset(scene)
-    rec: dict[str, list] = {k: [] for k in ("obs", "decision", "log_prob", "decided", "ml", "md", "ms", "u")}
-    path = [(scene.state.x, scene.state.y)]
-    if on_tick is not None:
-        on_tick(scene)
-    while True:
-        r = stack.tick(scene)
+class RolloutRecorder(EpisodeObserver):
+    """What GENERATE-TRAJ keeps of every tick: the stack's record (observation, decision, its
+    log-probability, whether it was new, the masks) and the control."""
+
+    def __init__(self, stack: StackDriver) -> None:
+        self.stack = stack
+
+    def on_reset(self, scene: Scene, seed: int | None) -> None:
+        self.rows: dict[str, list] = {k: [] for k in ("obs", "decision", "log_prob", "decided", "ml", "md", "ms", "u")}
+
+    def on_tick(self, scene: Scene, tick: Tick) -> None:
+        r, rec = self.stack.last, self.rows
         rec["obs"].append(r.obs)
         rec["decision"].append(r.decision.as_tuple())
         rec["log_prob"].append(r.output.log_prob)
@@ -133,26 +129,33 @@ def generate_traj(scene: Scene, agent: DecisionAgent, seed: int, driver: Modular
         rec["md"].append(r.masks.distance)
         rec["ms"].append(r.masks.speed)
         rec["u"].append(r.control)
-        report = scene.step(r.control)
-        path.append((scene.state.x, scene.state.y))
-        if progress is not None:
-            progress.update(1)
-        if on_tick is not None:
-            on_tick(scene)
-        if report.termination is not None:
-            break
-    return Rollout(np.array(rec["obs"], dtype=np.float32), np.array(rec["decision"], dtype=np.int64),
-                   np.array(rec["log_prob"], dtype=np.float32), np.array(rec["decided"]),
-                   np.array(rec["ml"]), np.array(rec["md"]), np.array(rec["ms"]),
-                   np.array(rec["u"], dtype=np.float32), np.array(path), scene.metrics(), stack.fallbacks)
+
+    def rollout(self, path: np.ndarray, metrics: EpisodeMetrics) -> Rollout:
+        rec = self.rows
+        return Rollout(np.array(rec["obs"], dtype=np.float32), np.array(rec["decision"], dtype=np.int64),
+                       np.array(rec["log_prob"], dtype=np.float32), np.array(rec["decided"]),
+                       np.array(rec["ml"]), np.array(rec["md"]), np.array(rec["ms"]),
+                       np.array(rec["u"], dtype=np.float32), path, metrics, self.stack.fallbacks)
+
+
+def generate_traj(scene: Scene, agent: DecisionAgent, seed: int, driver: ModularDriver | None = None,
+                  observer: LocalMapObserver | None = None, hold: int = 1,
+                  on_tick: Callable[[Scene], None] | None = None, progress=None) -> Rollout:
+    """One episode. A decision is taken every ``hold`` ticks and re-planned from the current state
+    every tick in between; a held decision that the masks now forbid is replaced at once.
+    ``on_tick`` sees the scene after reset and after every tick; ``progress`` counts the ticks."""
+    stack = StackDriver(agent, driver, observer, hold)
+    recorder, path = RolloutRecorder(stack), PathRecorder()
+    observers: list[EpisodeObserver] = [recorder, path]
+    observers += [TickCounter(progress)] if progress is not None else []
+    observers += [SceneCallback(on_tick)] if on_tick is not None else []
+    metrics = EpisodeLoop(scene, stack, observers).run(seed)
+    return recorder.rollout(path.path, metrics)
 
 
 def bench_loop(scenario, ticks: int = 2000, seed: int = 0) -> tuple[float, int]:
     """Full-loop rate with the rule-based agent (observe, decide, plan, control, step): ticks per
     second over at least ``ticks`` ticks of whole episodes, and the episodes it took."""
-    from moddec.common.sim.bench import whole_episode_rate
-    from moddec.common.stack.rule_based import RuleBasedAgent
-
     scene = Scene(scenario, visuals=False)
     agent, driver = RuleBasedAgent(), ModularDriver()
     try:

@@ -14,7 +14,7 @@ import numpy as np
 from moddec.common.sim.perception import Neighbour, lane_neighbours
 from moddec.common.sim.scene import Scene
 from moddec.common.stack.decision import KEEP, DecisionMasks, DecisionSpace
-from moddec.common.stack.rollout import AgentOutput
+from moddec.common.stack.agent import AgentOutput
 from moddec.common.stack import rss
 
 LEFT, RIGHT = 0, 2

@@ -18,8 +18,9 @@ import msgpack
 import numpy as np
 import torch
 
+from moddec.common.algorithms import get_algorithm
 from moddec.common.batch import Batch
-from moddec.common.models.acting import ActingPolicy, build_policy
+from moddec.common.models.acting import ActingPolicy
 from moddec.common.models.networks import NetConfig
 from moddec.common.models.normalizer import RunningNorm
 from moddec.common.proto import schema
@@ -142,16 +143,16 @@ class TrajChunk:
 
 def encode_chunk(chunk: TrajChunk) -> bytes:
     b = chunk.batch
-    lbm = chunk.algo == "lbm"
+    decisions = get_algorithm(chunk.algo).acts_through_stack  # the actions are decisions: they travel with their masks
     rows = np.flatnonzero(b.dones)
     reasons = [[int(t), b.reasons[t]] for t in range(len(b.obs)) if b.reasons[t]]
     return encode(message(
         "traj_chunk", chunk.run, actor=chunk.id.actor, incarnation=chunk.id.incarnation, seq=chunk.id.seq,
         episode=chunk.episode, policy_version=chunk.policy_version, algo=chunk.algo, scenario=chunk.scenario,
         layout_version=chunk.layout_version, obs=pack_array(b.obs, "<f4"),
-        actions=pack_array(b.actions, "<i4" if lbm else "<f4"), log_prob=pack_array(b.log_prob, "<f4"),
-        masks=pack_array(np.concatenate(b.masks, axis=1), "|u1") if lbm else None,
-        head_sizes=[m.shape[1] for m in b.masks] if lbm else None,
+        actions=pack_array(b.actions, "<i4" if decisions else "<f4"), log_prob=pack_array(b.log_prob, "<f4"),
+        masks=pack_array(np.concatenate(b.masks, axis=1), "|u1") if decisions else None,
+        head_sizes=[m.shape[1] for m in b.masks] if decisions else None,
         decided=pack_array(b.decided, "|u1") if b.decided is not None else None,
         controls=pack_array(b.controls, "<f4"), segment_start=pack_array(b.segment_start, "<i4"),
         dones=pack_array(b.dones, "|u1"), terminated=pack_array(b.terminated, "|u1"), reasons=reasons,
@@ -174,18 +175,22 @@ def _decode_chunk(payload: bytes, obs_size: int, layout_version: str, max_bytes:
     if msg["layout_version"] != layout_version:
         raise WireError("wrong_version", f"chunk observation layout {msg['layout_version']!r}, the learner uses {layout_version!r}")
     algo = msg["algo"]
-    if algo not in ("lbm", "e2e"):
-        raise WireError("invalid", f"chunk algo {algo!r} is not lbm or e2e")
+    try:
+        algorithm = get_algorithm(algo)
+    except ValueError as e:
+        raise WireError("invalid", f"chunk: {e}") from None
+    if not algorithm.has_rollouts:
+        raise WireError("invalid", f"chunk algo {algo!r} collects no experience")
     cid = ChunkId(_str(msg, "actor"), _str(msg, "incarnation"), _int(msg, "seq"))
     obs = unpack_array(msg["obs"], "obs", "<f4", (None, obs_size))
     n = len(obs)
     if n == 0:
         raise WireError("invalid", "chunk has no steps")
-    lbm = algo == "lbm"
-    if lbm:
+    decisions = algorithm.acts_through_stack
+    if decisions:
         sizes = msg["head_sizes"]
         if not isinstance(sizes, list) or not sizes or not all(isinstance(k, int) and k > 0 for k in sizes):
-            raise WireError("invalid", f"lbm chunk head_sizes {sizes!r} invalid")
+            raise WireError("invalid", f"decision chunk head_sizes {sizes!r} invalid")
         actions = unpack_array(msg["actions"], "actions", "<i4", (n, len(sizes)))
         if np.any(actions < 0) or np.any(actions >= np.array(sizes)):
             raise WireError("invalid", "decision index outside its head")
@@ -199,7 +204,7 @@ def _decode_chunk(payload: bytes, obs_size: int, layout_version: str, max_bytes:
             decided = unpack_array(decided, "decided", "|u1", (n,)).astype(bool)
     else:
         if msg["masks"] is not None or msg["head_sizes"] is not None or msg.get("decided") is not None:
-            raise WireError("invalid", "an e2e chunk carries no decision masks, head sizes or decision ticks")
+            raise WireError("invalid", "a chunk of controls carries no decision masks, head sizes or decision ticks")
         decided = None
         actions = unpack_array(msg["actions"], "actions", "<f4", (n, 2))
         masks, lp_cols = None, 2
@@ -231,8 +236,8 @@ def _decode_chunk(payload: bytes, obs_size: int, layout_version: str, max_bytes:
     if not isinstance(msg["episodes"], list) or not all(isinstance(e, dict) for e in msg["episodes"]):
         raise WireError("invalid", "episodes must be a list of metric maps")
     try:
-        batch = Batch(obs, actions.astype(np.int64) if lbm else actions, log_prob, controls, starts.astype(np.int64),
-                      dones, terminated, reasons, final, masks, decided)
+        batch = Batch(obs, actions.astype(np.int64) if decisions else actions, log_prob, controls,
+                      starts.astype(np.int64), dones, terminated, reasons, final, masks, decided)
     except ValueError as e:
         raise WireError("invalid", str(e)) from None
     return TrajChunk(msg["run"], cid, _int(msg, "episode"), _int(msg, "policy_version"), algo, str(msg["scenario"]),
@@ -287,19 +292,20 @@ def _policy_from_weights(msg: dict, layout_version: str, seed: int) -> ActingPol
         raise WireError("checksum", f"weights version {msg.get('version')}: checksum mismatch")
     try:
         net = NetConfig(hidden=tuple(msg["net"]["hidden"]), activation=msg["net"]["activation"])
-        policy = build_policy(msg["algo"], obs_size, sizes, net)
+        algorithm = get_algorithm(msg["algo"])
+        policy = algorithm.make_policy(obs_size, sizes, net)
         shapes = {k: tuple(v.shape) for k, v in policy.state_dict().items()}
         if set(shapes) != set(tensors):
             raise WireError("invalid", f"weights tensors {sorted(tensors)} do not match the policy's {sorted(shapes)}")
         state = {k: torch.from_numpy(unpack_array(tensors[k], k, "<f4", shapes[k]).copy()) for k in shapes}
         policy.load_state_dict(state)
-    except (KeyError, TypeError) as e:
+    except (KeyError, TypeError, ValueError) as e:
         raise WireError("invalid", f"weights message: {e}") from None
     norm = RunningNorm(obs_size, float(norm_msg["clip"]))
     norm.count = int(norm_msg["count"])
     norm.mean = unpack_array(norm_msg["mean"], "norm.mean", "<f8", (obs_size,)).copy()
     norm.m2 = unpack_array(norm_msg["m2"], "norm.m2", "<f8", (obs_size,)).copy()
-    return ActingPolicy(msg["algo"], policy, norm, seed=seed, version=_int(msg, "version"))
+    return ActingPolicy(algorithm, policy, norm, seed=seed, version=_int(msg, "version"))
 
 
 def command_callback(handlers: dict[str, Callable[[], object]], log) -> Callable:

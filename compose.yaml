@@ -7,17 +7,34 @@
 #
 # Settings come from the environment or .env (documented defaults in .env.example). Every service
 # uses the host's network, so all traffic stays on 127.0.0.1 unless MODDEC_LISTEN says otherwise.
+# Each service reads its settings as environment variables, the MODDEC_* names of its command's
+# options (`moddec learner --help` lists them); the defaults here are the configs' own
+# (tests/test_defaults.py compares them), so every service gets every setting.
 name: moddec
+
+x-settings: &settings
+  MODDEC_RUN: ${MODDEC_RUN:-default}
+  MODDEC_SCENARIO: ${MODDEC_SCENARIO:-single_lane_following}
+  MODDEC_ALGO: ${MODDEC_ALGO:-lbm}
+  MODDEC_STEPS: ${MODDEC_STEPS:-50000}
+  MODDEC_SEED: ${MODDEC_SEED:-0}
+  MODDEC_WINDOW: ${MODDEC_WINDOW:-1}
+  MODDEC_HOLD: ${MODDEC_HOLD:-1}
+  MODDEC_DEMO_KEEP: ${MODDEC_DEMO_KEEP:-100}
+  MODDEC_DATASET: ${MODDEC_DATASET:-}          # empty: collect expert demonstrations on first use
+  MODDEC_ACTORS: ${MODDEC_ACTORS:-2}             # the actor replicas (the Docker watchdog finds them itself)
+  MODDEC_CHUNK_STEPS: ${MODDEC_CHUNK_STEPS:-128}
+  MODDEC_HANG_TIMEOUT: ${MODDEC_HANG_TIMEOUT:-30}
+  MODDEC_ROUTER: ${MODDEC_ROUTER:-tcp/127.0.0.1:7447}
+  MODDEC_LISTEN: ${MODDEC_LISTEN:-tcp/127.0.0.1:7447}
+  MODDEC_CONNECT_TIMEOUT: ${MODDEC_CONNECT_TIMEOUT:-60}
+  MODDEC_LOG_DIR: /data/logs
 
 x-moddec: &moddec
   image: ${MODDEC_IMAGE:-moddec:latest}
   network_mode: host
   init: true              # a small init as PID 1 forwards signals (and reaps), so SIGTERM always arrives
-  environment:
-    MODDEC_RUN: ${MODDEC_RUN:-default}
-    MODDEC_ROUTER: ${MODDEC_ROUTER:-tcp/127.0.0.1:7447}
-    MODDEC_CONNECT_TIMEOUT: ${MODDEC_CONNECT_TIMEOUT:-60}
-    MODDEC_LOG_DIR: /data/logs
+  environment: *settings
   volumes:
     - logs:/data/logs
 
@@ -30,7 +47,7 @@ services:
       network: host
       args:
         BASE_IMAGE: ${MODDEC_BASE_IMAGE:-python:3.11-slim-bookworm}
-    command: ["router", "--listen", "${MODDEC_LISTEN:-tcp/127.0.0.1:7447}"]
+    command: ["router"]
     healthcheck:
       test: ["CMD", "moddec", "status", "router"]
       interval: 5s
@@ -40,15 +57,9 @@ services:
 
   learner:
     <<: *moddec
-    command: ["learner", "-s", "${MODDEC_SCENARIO:-single_lane_following}", "--algo", "${MODDEC_ALGO:-lbm}",
-              "--steps", "${MODDEC_STEPS:-50000}", "--seed", "${MODDEC_SEED:-0}", "--window", "${MODDEC_WINDOW:-1}",
-              "--hold", "${MODDEC_HOLD:-1}", "--out", "/data/checkpoints/${MODDEC_RUN:-default}"]
+    command: ["learner", "--out", "/data/checkpoints/${MODDEC_RUN:-default}"]
     environment:
-      MODDEC_RUN: ${MODDEC_RUN:-default}
-      MODDEC_ROUTER: ${MODDEC_ROUTER:-tcp/127.0.0.1:7447}
-      MODDEC_CONNECT_TIMEOUT: ${MODDEC_CONNECT_TIMEOUT:-60}
-      MODDEC_LOG_DIR: /data/logs
-      MODDEC_DATASET: ${MODDEC_DATASET:-}          # empty: collect expert demonstrations on first use
+      <<: *settings
       MODDEC_DEMOS_DIR: /data/datasets/expert
     volumes:
       - datasets:/data/datasets
@@ -60,15 +71,14 @@ services:
       test: ["CMD", "moddec", "status", "learner"]
       interval: 10s
       timeout: 8s
-      retries: 60           # collecting demonstrations on first use takes minutes
+      retries: 6            # it answers from its start, while it collects demonstrations too
       start_period: 30s
     stop_grace_period: 60s  # SIGTERM: finish the update in hand, write the checkpoint
     restart: on-failure:5   # a configuration error stops after 5 tries, its message in the log
 
   actor:
     <<: *moddec
-    command: ["actor", "-s", "${MODDEC_SCENARIO:-single_lane_following}", "--seed", "${MODDEC_SEED:-0}",
-              "--chunk-steps", "${MODDEC_CHUNK_STEPS:-128}", "--hold", "${MODDEC_HOLD:-1}"]
+    command: ["actor"]
     deploy:
       replicas: ${MODDEC_ACTORS:-2}
     depends_on:
@@ -85,12 +95,9 @@ services:
   watchdog:
     <<: *moddec
     user: "0:0"             # the Docker socket belongs to root
-    command: ["watchdog", "--backend", "docker", "--hang-timeout", "${MODDEC_HANG_TIMEOUT:-30}"]
+    command: ["watchdog", "--backend", "docker"]
     environment:
-      MODDEC_RUN: ${MODDEC_RUN:-default}
-      MODDEC_ROUTER: ${MODDEC_ROUTER:-tcp/127.0.0.1:7447}
-      MODDEC_CONNECT_TIMEOUT: ${MODDEC_CONNECT_TIMEOUT:-60}
-      MODDEC_LOG_DIR: /data/logs
+      <<: *settings
       MODDEC_COMPOSE_PROJECT: ${COMPOSE_PROJECT_NAME:-moddec}
     volumes:
       - /var/run/docker.sock:/var/run/docker.sock

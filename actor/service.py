@@ -5,11 +5,14 @@ so a chunk is exactly a segment the single-process trainer would have collected.
 fetched from the learner's queryable on start and then taken from pushes, only between chunks,
 so every step of a chunk is stamped with the one version it was collected with. Heartbeats go out
 from the simulation loop itself: a loop that stops stops them, which is how the watchdog tells a
-hung actor from a live one.
+hung actor from a live one. Each heartbeat carries the actor's state (``STATES``, in order): the
+watchdog judges start-up (connecting, waiting for the learner's first weights, building the scene)
+by time-outs of its own and only the ``running`` state by simulation progress.
 """
 
 from __future__ import annotations
 
+import json
 import logging
 import os
 import secrets
@@ -24,7 +27,7 @@ from moddec.common.collector import Collector
 from moddec.common.models.acting import ActingPolicy
 from moddec.common.scenarios import expand_scenarios
 from moddec.common.stack.observation import LAYOUT_VERSION
-from moddec.common.wire.keys import Keys, check_name
+from moddec.common.wire.keys import DEFAULT_RUN, Keys, check_name
 from moddec.common.wire.messages import (ChunkId, TrajChunk, WireError, command_callback, decode, encode, encode_chunk,
                                   message, now, policy_from_weights)
 from moddec.common.wire.session import SessionConfig, open_session
@@ -32,21 +35,29 @@ from moddec.common.wire.signals import stop_on_signals
 
 log = logging.getLogger("moddec.actor")
 
+# what an actor reports in its heartbeats, in the order it passes through them
+STATES = ("starting", "waiting_weights", "building_scene", "running", "stopping")
+
 
 @dataclass(frozen=True)
 class ActorConfig:
-    run: str = "default"
+    run: str = DEFAULT_RUN
     actor_id: str = "actor-0"
-    index: int = 0                     # which scenario of the mix, and part of the episode seeds
+    index: int = field(default=0, metadata={"help": "Which scenario of the mix this actor drives; part of its episode seeds."})
     restart: int = 0                   # how many times this actor slot was restarted (seeds, incarnation)
     scenarios: tuple[str, ...] = ("single_lane_following",)
     seed: int = 0
-    chunk_steps: int = 128             # steps per published chunk (a segment of the trainer's kind)
-    hold: int = 1                      # LBM: a new decision every `hold` ticks (TrainConfig.hold)
-    max_chunks: int | None = None      # stop after this many chunks (tests, benchmarks)
-    weights_retry_s: float = 0.5
+    chunk_steps: int = field(default=128, metadata={"help": "Steps per published chunk (a segment of the trainer's kind)."})
+    hold: int = field(default=1, metadata={"help": "LBM: a new decision every N ticks (the learner's --hold)."})
+    max_chunks: int | None = field(default=None, metadata={"help": "Stop after this many chunks (tests, benchmarks)."})
+    weights_query_s: float = 2.0       # while waiting for the first weights: how long one query waits for the
+    weights_retry_s: float = 0.5       # learner's answer (a busy host answers late), and the pause between queries
     heartbeat_s: float = 1.0           # at most this long between heartbeats while running
-    health_file: str | None = None     # touched with every heartbeat (a container healthcheck reads its age)
+    debug_commands: bool = field(default=False, metadata={
+        "help": "Obey the `hang` command: the simulation loop blocks while the process and its Zenoh session live on "
+                "(fault-injection tests and `moddec soak`; never in production)."})
+    health_file: str | None = field(default="/tmp/moddec-actor.alive", metadata={
+        "help": "Rewritten with every heartbeat, with the state (container healthchecks, `moddec status actor`)."})
     session: SessionConfig = field(default_factory=SessionConfig)
 
     def __post_init__(self) -> None:
@@ -67,19 +78,29 @@ class Actor:
         self.keys = Keys(cfg.run)
         self.incarnation = f"{cfg.restart}.{secrets.token_hex(4)}"
         self.stop = threading.Event()
+        self.hang = threading.Event()     # set by the `hang` debug command
         self.state = "starting"
         self.sim_steps = self.chunks_sent = self.episodes = 0
         self.policy: ActingPolicy | None = None
 
     # ---- messages -----------------------------------------------------------------------------
     def _heartbeat(self) -> None:
-        self.hb_pub.put(encode(message(
+        msg = message(
             "heartbeat", self.cfg.run, actor=self.cfg.actor_id, incarnation=self.incarnation, pid=os.getpid(),
             state=self.state, sim_steps=self.sim_steps, chunks_sent=self.chunks_sent, last_seq=self.chunks_sent - 1,
-            episodes=self.episodes, policy_version=self.policy.version if self.policy else -1, time=now())))
+            episodes=self.episodes, policy_version=self.policy.version if self.policy else -1, time=now())
+        self.hb_pub.put(encode(msg))
         self._last_beat = time.monotonic()
-        if self.cfg.health_file:
-            Path(self.cfg.health_file).touch()
+        if self.cfg.health_file:  # its age says the loop lives, its content what it does (`moddec status actor`)
+            tmp = Path(f"{self.cfg.health_file}.{os.getpid()}.tmp")  # local actors may share one file
+            tmp.write_text(json.dumps({k: msg[k] for k in ("actor", "state", "sim_steps", "chunks_sent", "policy_version")}))
+            tmp.replace(self.cfg.health_file)
+
+    def _enter(self, state: str) -> None:
+        """A new state, announced at once: the watchdog's clock for it starts with this heartbeat."""
+        self.state = state
+        self._heartbeat()
+        log.info("%s: %s", self.cfg.actor_id, state.replace("_", " "))
 
     def _policy_from(self, payload: bytes) -> ActingPolicy | None:
         try:
@@ -90,10 +111,10 @@ class Actor:
 
     def _fetch_weights(self) -> ActingPolicy:
         """The learner's latest weights, asking again until it answers (it may start after us)."""
-        self.state = "waiting_weights"
+        self._enter("waiting_weights")
         while not self.stop.is_set():
             self._heartbeat()
-            for reply in self.session.get(self.keys.weights, timeout=2.0):
+            for reply in self.session.get(self.keys.weights, timeout=self.cfg.weights_query_s):
                 if reply.ok is not None and (p := self._policy_from(reply.ok.payload.to_bytes())) is not None:
                     return p
             self.stop.wait(self.cfg.weights_retry_s)
@@ -108,6 +129,9 @@ class Actor:
 
     def _tick(self) -> None:
         """After every simulation step: count it, and beat about once a second even within a long chunk."""
+        if self.hang.is_set():   # a stuck simulation loop: no step, no heartbeat, the session and token live on
+            log.warning("%s: hanging on command", self.cfg.actor_id)
+            self.stop.wait()
         self.sim_steps += 1
         if time.monotonic() - self._last_beat > self.cfg.heartbeat_s:
             self._heartbeat()
@@ -121,17 +145,19 @@ class Actor:
         try:
             self.token = self.session.liveliness().declare_token(self.keys.alive(cfg.actor_id))
             self.hb_pub = self.session.declare_publisher(self.keys.heartbeat(cfg.actor_id))
+            self._enter("starting")
             traj_pub = self.session.declare_publisher(self.keys.traj(cfg.actor_id),
                                                       congestion_control=zenoh.CongestionControl.BLOCK)
             # only the newest push matters: a ring of one never blocks Zenoh's thread
             self.weights_sub = self.session.declare_subscriber(self.keys.weights, zenoh.handlers.RingChannel(1))
-            on_command = command_callback({"stop": self.stop.set}, log)
+            on_command = command_callback({"stop": self.stop.set, **({"hang": self.hang.set} if cfg.debug_commands else {})},
+                                          log)
             subs = [self.session.declare_subscriber(self.keys.control(t), on_command)
                     for t in ("actors", cfg.actor_id)]
             self.policy = self._fetch_weights()
+            self._enter("building_scene")   # one blocking call: no heartbeat until it returns
             collector = Collector(scenario, self.policy, seed=cfg.episode_seed, hold=cfg.hold)
-            self.state = "running"
-            self._heartbeat()
+            self._enter("running")
             log.info("%s (%s) driving %s with weights v%d", cfg.actor_id, self.incarnation, scenario.label, self.policy.version)
             while not self.stop.is_set() and (cfg.max_chunks is None or self.chunks_sent < cfg.max_chunks):
                 self._newest_pushed()
@@ -139,13 +165,12 @@ class Actor:
                 segment = collector.collect(cfg.chunk_steps, on_tick=self._tick)
                 self.episodes += len(segment.episodes)
                 chunk = TrajChunk(cfg.run, ChunkId(cfg.actor_id, self.incarnation, self.chunks_sent), episode,
-                                  self.policy.version, self.policy.algo, scenario.label, LAYOUT_VERSION,
+                                  self.policy.version, self.policy.algorithm.name, scenario.label, LAYOUT_VERSION,
                                   segment.batch, segment.episodes)
                 traj_pub.put(encode_chunk(chunk))
                 self.chunks_sent += 1
                 self._heartbeat()
-            self.state = "stopping"
-            self._heartbeat()
+            self._enter("stopping")
             collector.close()
             for s in subs:
                 s.undeclare()

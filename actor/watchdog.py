@@ -4,7 +4,11 @@ Dead: the backend says the process or container exited (a vanished liveliness to
 the exit or the missing heartbeats then decide).
 Hung: alive but not progressing, which liveliness cannot see (Zenoh's own threads keep a stuck
 process's session and token up): no heartbeat for ``hang_timeout_s``, or heartbeats whose
-simulation step counter has not moved for that long while the actor says it is running. Restarts
+simulation step counter has not moved for that long while the actor says it is running. Start-up
+is judged by its own clocks, each started when the actor enters the state (its heartbeat says
+which): ``start_grace_s`` to the first heartbeat, ``scene_timeout_s`` to build the scene (one call
+without heartbeats), ``weights_timeout_s`` to get the learner's first weights (heartbeats go on
+meanwhile; by default it may wait as long as the learner takes). Restarts
 back off exponentially, and after ``max_restarts`` within ``restart_window_s`` a circuit breaker
 stops restarting that actor. Every event is logged and published; the status is served.
 """
@@ -20,7 +24,7 @@ from typing import Protocol
 
 import zenoh
 
-from moddec.common.wire.keys import Keys
+from moddec.common.wire.keys import DEFAULT_RUN, Keys
 from moddec.common.wire.messages import WireError, decode, encode, message, now
 from moddec.common.wire.session import SessionConfig, open_session
 
@@ -29,13 +33,26 @@ log = logging.getLogger("moddec.watchdog")
 
 @dataclass(frozen=True)
 class WatchdogConfig:
-    run: str = "default"
-    hang_timeout_s: float = 10.0        # no heartbeat, or no simulation progress while running, for this long
-    start_grace_s: float = 60.0         # a (re)started actor may take this long to send its first heartbeat
+    run: str = DEFAULT_RUN
+    actors: int = field(default=2, metadata={"help": "local backend: how many actors to run."})
+    # 30 s: a running actor beats every second, so only a stuck loop stays silent that long, while a
+    # false restart costs the actor's unfinished episode (the learner drops it) and a restart (imports,
+    # scene) on a host whose cores the learner's updates share. A hang costs one actor's share for 30 s.
+    hang_timeout_s: float = field(default=30.0, metadata={
+        "help": "Seconds a running actor may go without a heartbeat or without simulation progress."})
+    # above the connect time-out services are given in compose (60 s) plus the imports: an actor that
+    # cannot reach the router exits with its own message before the watchdog would restart it
+    start_grace_s: float = field(default=120.0, metadata={
+        "help": "Seconds a (re)started actor has to send its first heartbeat (imports, connecting to the router)."})
+    scene_timeout_s: float = field(default=120.0, metadata={
+        "help": "Seconds an actor may take to build its scene (it sends no heartbeat meanwhile)."})
+    weights_timeout_s: float | None = field(default=None, metadata={
+        "help": "Seconds an actor may wait for the learner's first weights while it sends heartbeats (default: "
+                "no limit; the learner may collect demonstrations for many minutes)."})
     poll_s: float = 0.2
     backoff_initial_s: float = 0.0      # the first restart is immediate
     backoff_max_s: float = 30.0
-    max_restarts: int = 5               # within restart_window_s, then the circuit opens
+    max_restarts: int = field(default=5, metadata={"help": "Restarts of one actor within 5 minutes before its circuit opens."})
     restart_window_s: float = 300.0
     discover_s: float = 10.0            # backends that can (Docker) are asked this often for new actors
     session: SessionConfig = field(default_factory=SessionConfig)
@@ -53,6 +70,7 @@ class Slot:
     sim_steps: int = -1
     incarnation: str = ""
     state: str = "starting"
+    state_since: float = 0.0               # when the actor entered its state (the state's own clock)
     restart_times: list = field(default_factory=list)
     next_start_at: float | None = None     # a scheduled restart (back-off)
     dead_incarnations: set = field(default_factory=set)  # late heartbeats of killed processes are ignored
@@ -96,9 +114,12 @@ class Watchdog:
             if slot is None or hb["incarnation"] in slot.dead_incarnations:
                 return
             t = time.monotonic()
-            if hb["incarnation"] != slot.incarnation:   # a new process of this slot
-                slot.incarnation, slot.sim_steps, slot.last_progress_at = hb["incarnation"], -1, t
-            slot.last_beat_at, slot.state = t, hb["state"]
+            new = hb["incarnation"] != slot.incarnation
+            if new:   # a new process of this slot
+                slot.incarnation, slot.sim_steps = hb["incarnation"], -1
+            if new or hb["state"] != slot.state:   # the progress clock starts when the actor starts running
+                slot.state, slot.state_since, slot.last_progress_at = hb["state"], t, t
+            slot.last_beat_at = t
             if hb["sim_steps"] > slot.sim_steps:
                 slot.sim_steps, slot.last_progress_at = hb["sim_steps"], t
 
@@ -122,14 +143,19 @@ class Watchdog:
             return f"exited with status {code}"
         if slot.last_beat_at is None or slot.last_beat_at < slot.started_at:
             return f"no heartbeat {t - slot.started_at:.1f} s after start" if t - slot.started_at > self.cfg.start_grace_s else None
-        if t - slot.last_beat_at > self.cfg.hang_timeout_s:
-            return f"no heartbeat for {t - slot.last_beat_at:.1f} s"
-        if slot.state == "running" and t - slot.last_progress_at > self.cfg.hang_timeout_s:
+        cfg = self.cfg
+        silent = t - slot.last_beat_at
+        if silent > (cfg.scene_timeout_s if slot.state == "building_scene" else cfg.hang_timeout_s):
+            return f"no heartbeat for {silent:.1f} s ({slot.state.replace('_', ' ')})"
+        if slot.state == "running" and t - slot.last_progress_at > cfg.hang_timeout_s:
             return f"no simulation progress for {t - slot.last_progress_at:.1f} s (step {slot.sim_steps})"
+        if slot.state == "waiting_weights" and cfg.weights_timeout_s and t - slot.state_since > cfg.weights_timeout_s:
+            return f"no weights from the learner in {t - slot.state_since:.0f} s"
         return None
 
     def _start(self, slot: Slot, t: float) -> None:
         slot.started_at, slot.last_beat_at, slot.next_start_at, slot.state = t, None, None, "starting"
+        slot.state_since = slot.last_progress_at = t
         self.backend.start(slot)
 
     def _check(self, slot: Slot, t: float) -> None:
@@ -174,8 +200,10 @@ class Watchdog:
 
     def status(self) -> dict:
         with self._lock:
+            t = time.monotonic()
             actors = {a: {"restarts": s.restarts, "state": s.state, "sim_steps": s.sim_steps,
-                          "circuit_open": s.circuit_open, "finished": s.finished} for a, s in self.slots.items()}
+                          "circuit_open": s.circuit_open, "finished": s.finished,
+                          "state_s": round(t - s.state_since, 1)} for a, s in self.slots.items()}
         return message("watchdog_status", self.cfg.run, actors=actors, events=len(self.events), time=now())
 
     @property

@@ -22,7 +22,7 @@ def _rate(history: list[dict]) -> float:
 
 
 def single_process(cfg: TrainConfig) -> float:
-    trainer = Trainer(cfg)
+    trainer = Trainer(cfg).prepare()
     history = []
     try:
         while trainer.iteration < trainer.iterations:

@@ -8,29 +8,9 @@ import sys
 from pathlib import Path
 
 import click
-import numpy as np
 
-
-class ModdecError(click.ClickException):
-    """A user-facing error: printed as one line, exit code 2, no traceback."""
-
-    exit_code = 2
-
-
-def _scenario_list(name: str, speed: float | None):
-    from moddec.common.scenarios import all_variants, get_scenario
-
-    try:
-        if name == "all":
-            return all_variants()
-        cfg = get_scenario(name)
-        if speed is not None:
-            return [cfg.variant(speed)]
-        if "@" in name or not cfg.speed_envs:
-            return [cfg]
-        return [cfg.variant(v) for v in cfg.speed_envs]
-    except (KeyError, ValueError) as e:
-        raise ModdecError(str(e).strip('"')) from None
+from moddec import demos_cli, services_cli, train_cli
+from moddec.errors import ModdecError, scenario_list
 
 
 @click.group(context_settings={"help_option_names": ["-h", "--help"]})
@@ -76,8 +56,7 @@ def scenarios(as_json: bool) -> None:
 @click.option("--gui", is_flag=True, help="Show the PyBullet GUI (needs a display).")
 def sim(name, speed, seed, episodes, out, video, camera, fps, time_limit, agent, gui) -> None:
     """Drive scenarios with an agent; write videos, path plots and per-episode metrics."""
-    from tqdm import tqdm
-
+    from moddec.common.progress import progress
     from moddec.common.evaluation import AGENTS, make_runner
     from moddec.common.sim.plots import plot_paths
     from moddec.common.sim.render import VideoWriter, annotate, birdseye_frame, chase_frame
@@ -89,7 +68,7 @@ def sim(name, speed, seed, episodes, out, video, camera, fps, time_limit, agent,
         raise ModdecError("--fps must be between 1 and 20")
     if time_limit is not None and time_limit <= 0:
         raise ModdecError("--time-limit must be positive")
-    configs = _scenario_list(name, speed)
+    configs = scenario_list(name, speed)
     if time_limit is not None:
         configs = [c.model_copy(update={"time_limit": time_limit}) for c in configs]
     if agent not in AGENTS:
@@ -116,8 +95,8 @@ def sim(name, speed, seed, episodes, out, video, camera, fps, time_limit, agent,
                          else chase_frame(sc.client, st.x, st.y, st.yaw))
                 writer.add(annotate(frame, [cfg.title, f"t {sc.time:5.1f} s  v {st.speed * 3.6:4.1f} km/h"]))
 
-            with tqdm(total=round(cfg.time_limit / scene.sim.tick), desc=f"{cfg.label} ep{ep}", unit="tick",
-                      leave=False, disable=None) as bar:
+            with progress(total=round(cfg.time_limit / scene.sim.tick), desc=f"{cfg.label} ep{ep}", unit="tick",
+                      leave=False) as bar:
                 try:
                     metrics, path = runner(scene, seed + ep, on_tick=record, progress=bar)
                 except BaseException:
@@ -158,7 +137,8 @@ def sim(name, speed, seed, episodes, out, video, camera, fps, time_limit, agent,
               help="Output folder (default outputs/eval/AGENT).")
 def evaluate(agent, checkpoint, greedy, name, all_, episodes, seed, workers, out) -> None:
     """Evaluate an agent: one JSON row per episode, the paper's summary table, plots."""
-    from tqdm import tqdm
+    from moddec.common.progress import progress
+    import numpy as np
 
     from moddec.common.evaluation import AGENTS, evaluate as run_eval, plan_jobs, plot_summary, summarise, summary_markdown, write_rows
     from moddec.common.road.maps import build_map
@@ -175,10 +155,10 @@ def evaluate(agent, checkpoint, greedy, name, all_, episodes, seed, workers, out
             AGENTS[agent](checkpoint)  # fail here, once, rather than in every worker
         except (CheckpointError, ValueError) as e:
             raise ModdecError(str(e)) from None
-    configs = _scenario_list("all" if all_ else name, None)
+    configs = scenario_list("all" if all_ else name, None)
     out = out or Path("outputs/eval") / agent
     jobs = plan_jobs(agent, configs, episodes, seed, checkpoint=checkpoint, greedy=greedy)
-    with tqdm(total=len(configs) * episodes, desc=f"evaluate {agent}", unit="episode", disable=None) as bar:
+    with progress(total=len(configs) * episodes, desc=f"evaluate {agent}", unit="episode") as bar:
         results = run_eval(jobs, workers, progress=bar)
     rows = [r for r, _ in results]
     write_rows(rows, out / "episodes.jsonl")
@@ -214,7 +194,7 @@ def bench_sim(ticks: int, zombies: str, name: str) -> None:
     except ValueError:
         raise ModdecError(f"--zombies must be comma-separated integers, got {zombies!r}") from None
     click.echo(f"{'scenario':28} {'zombies':>7} {'ticks/s':>9} {'ms/tick':>8} {'episodes':>8}")
-    for cfg in _scenario_list(name, None):
+    for cfg in scenario_list(name, None):
         r = bench_scenario(cfg, ticks)
         click.echo(f"{r.label:28} {r.zombies:7d} {r.ticks_per_s:9.0f} {r.ms_per_tick:8.3f} {r.episodes:8d}")
     if counts:
@@ -249,12 +229,16 @@ def bench_loop_cmd(ticks: int, name: str) -> None:
 
     click.echo(f"pinned to core {pin_to_one_core()}; whole episodes, resets included")
     click.echo(f"{'scenario':28} {'ticks/s':>9} {'episodes':>8}")
-    for cfg in _scenario_list(name, None):
+    for cfg in scenario_list(name, None):
         rate, episodes = bench_loop(cfg, ticks)
         click.echo(f"{cfg.label:28} {rate:9.0f} {episodes:8d}")
 
 
-from moddec import demos_cli, services_cli, train_cli  # noqa: E402,F401  (register their commands)
+# the other modules' commands, added explicitly (they import nothing from this module)
+for command in (*train_cli.COMMANDS, *demos_cli.COMMANDS, *services_cli.COMMANDS):
+    main.add_command(command)
+for command in (*train_cli.BENCH_COMMANDS, *demos_cli.BENCH_COMMANDS, *services_cli.BENCH_COMMANDS):
+    bench.add_command(command)
 
 if __name__ == "__main__":
     sys.exit(main())

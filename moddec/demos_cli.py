@@ -7,12 +7,12 @@ from pathlib import Path
 
 import click
 
-from moddec.cli import ModdecError, _scenario_list, bench, main
+from moddec.errors import ModdecError, scenario_list
 
 DEFAULT_DATASET = Path("outputs/demos/expert")
 
 
-@main.group()
+@click.group()
 def demos() -> None:
     """Driver demonstrations: collect, statistics, salvage."""
 
@@ -30,8 +30,7 @@ def demos() -> None:
               help="Dataset folder (default outputs/demos/DRIVER).")
 def collect(name, all_, episodes, keep, seed, driver, workers, out) -> None:
     """Run episodes, reject collisions, rule violations and failures, keep the requested number."""
-    from tqdm import tqdm
-
+    from moddec.common.progress import progress
     from moddec.common.demos.collect import CollectConfig, collect as run_collect
     from moddec.common.demos.dataset import Dataset
     from moddec.common.demos.stats import dataset_stats, stats_table
@@ -42,9 +41,9 @@ def collect(name, all_, episodes, keep, seed, driver, workers, out) -> None:
         cfg = CollectConfig(episodes=episodes, keep=keep, seed=seed, driver=driver, workers=workers)
     except ValueError as e:
         raise ModdecError(str(e)) from None
-    configs = _scenario_list("all" if all_ else name, None)
+    configs = scenario_list("all" if all_ else name, None)
     out = out or Path("outputs/demos") / driver
-    with tqdm(total=keep * len(configs), desc=f"collect {driver}", unit="episode", disable=None) as bar:
+    with progress(total=keep * len(configs), desc=f"collect {driver}", unit="episode") as bar:
         index = run_collect(configs, out, cfg, progress=bar)
     rows, _ = dataset_stats(Dataset(out))
     click.echo(stats_table(rows))
@@ -94,7 +93,7 @@ def salvage(files) -> None:
         click.echo(f"{f} -> {out}: {n} messages recovered")
 
 
-@main.command()
+@click.command()
 @click.option("--scenario", "-s", "name", required=True, help="Scenario name or NAME@SPEED.")
 @click.option("--input", "device", type=click.Choice(["keyboard", "joystick"]), default="keyboard", show_default=True)
 @click.option("--mapping", default="gamepad", show_default=True, help="Joystick axis mapping preset: gamepad or g29.")
@@ -105,12 +104,12 @@ def drive(name, device, mapping, episodes, seed, out) -> None:
     """Drive a scenario yourself in the PyBullet window; every episode is recorded.
 
     Keyboard: arrow keys steer, throttle and brake; q quits. Joystick: see --mapping."""
-    import pybullet as p
+    from moddec.common.sim.bullet import p
 
     from moddec.common.demos.human import HumanDriver, JoystickInput, KeyboardInput, drive_session, follow_camera, get_mapping
     from moddec.common.sim.scene import Scene
 
-    configs = _scenario_list(name, None)
+    configs = scenario_list(name, None)
     if len(configs) != 1:
         raise ModdecError(f"{name} has several speed sub-environments; pick one as NAME@SPEED")
     try:
@@ -132,7 +131,7 @@ def drive(name, device, mapping, episodes, seed, out) -> None:
         click.echo(json.dumps(r))
 
 
-@bench.command("collect")
+@click.command("collect")
 @click.option("--ticks", type=int, default=3000, show_default=True, help="At least this many ticks per scenario.")
 @click.option("--scenario", "-s", "name", default="all", show_default=True)
 def bench_collect(ticks: int, name: str) -> None:
@@ -142,6 +141,10 @@ def bench_collect(ticks: int, name: str) -> None:
 
     click.echo(f"pinned to core {pin_to_one_core()}; whole episodes recorded to MCAP; target >= 20x real time")
     click.echo(f"{'scenario':28} {'ticks/s':>9} {'x real time':>11} {'episodes':>8}")
-    for cfg in _scenario_list(name, None):
+    for cfg in scenario_list(name, None):
         rate, realtime, n = run(cfg, ticks)
         click.echo(f"{cfg.label:28} {rate:9.0f} {realtime:11.1f} {n:8d}")
+
+
+COMMANDS = (demos, drive)
+BENCH_COMMANDS = (bench_collect,)

@@ -13,25 +13,31 @@ import subprocess
 import sys
 import threading
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import click
 
 from moddec.actor.backends import die_with_parent
+from moddec.actor.service import ActorConfig
+from moddec.actor.watchdog import WatchdogConfig
+from moddec.common.wire.keys import DEFAULT_RUN
+from moddec.common.wire.session import DEFAULT_ENDPOINT
+from moddec.learner.service import LearnerServiceConfig
 from moddec.learner.trainer import TrainConfig
 
 
 @dataclass(frozen=True)
 class Launch:
-    train: TrainConfig
-    actors: int = 2
-    run: str = "default"
-    port: int = 7447
-    chunk_steps: int = 128
+    """A single-host run; every default is the one of the service it configures."""
+    train: TrainConfig = field(default_factory=TrainConfig)
+    actors: int = WatchdogConfig.actors
+    run: str = DEFAULT_RUN
+    port: int = int(DEFAULT_ENDPOINT.rpartition(":")[2])
+    chunk_steps: int = ActorConfig.chunk_steps
     record: bool = True
-    hang_timeout_s: float = 10.0
-    max_lag: int = 3
+    watchdog: WatchdogConfig = field(default_factory=WatchdogConfig)
+    max_lag: int = LearnerServiceConfig.max_lag
 
     @property
     def endpoint(self) -> str:
@@ -92,23 +98,23 @@ class Processes:
 
 
 def launch_single_host(launch: Launch) -> int:
-    from tqdm import tqdm
-
+    from moddec.common.progress import progress
     from moddec.common.wire.keys import Keys
     from moddec.common.wire.messages import WireError, decode
     from moddec.common.wire.session import SessionConfig, open_session
 
     from moddec.common.scenarios import expand_scenarios
-    from moddec.learner.trainer import inferred_decisions, load_expert
+    from moddec.learner.trainer import inference_episodes, inferred_decisions, load_expert
 
     cfg = launch.train
     out = Path(cfg.out)
     # demonstrations first, in this process with a progress bar (every service then finds them)
-    with tqdm(total=cfg.demo_keep * len(expand_scenarios(cfg.scenarios)), desc="demonstrations", unit="episode", disable=None) as bar:
+    with progress(total=cfg.demo_keep * len(expand_scenarios(cfg.scenarios)), desc="demonstrations", unit="episode") as bar:
         dataset = load_expert(cfg, progress=bar)
     cfg = dataclasses.replace(cfg, dataset=str(dataset.root))
-    if cfg.algo == "lbm" and cfg.warm_start:
-        inferred_decisions(cfg, dataset)  # here, with a progress bar; the learner then reads the cache
+    if cfg.uses_inferred_decisions:
+        with progress(total=inference_episodes(cfg, dataset), desc="inferring decisions", unit="episode") as bar:
+            inferred_decisions(cfg, dataset, progress=bar)  # here, with its progress; the learner then reads the cache
     procs = Processes(out / "logs")
     common = ["--run", launch.run, "--router", launch.endpoint]
     stop = threading.Event()
@@ -126,7 +132,7 @@ def launch_single_host(launch: Launch) -> int:
         actor_args += [f"--actor-arg=--seed={cfg.seed}", f"--actor-arg=--chunk-steps={launch.chunk_steps}",
                        f"--actor-arg=--hold={cfg.hold}"]
         procs.start("watchdog", ["watchdog", *common, "--actors", str(launch.actors), "--log-dir", str(out / "logs"),
-                                 "--hang-timeout", str(launch.hang_timeout_s), *actor_args])
+                                 "--hang-timeout", str(launch.watchdog.hang_timeout_s), *actor_args])
         session = open_session(SessionConfig(connect=(launch.endpoint,)))
         status: dict = {}
 
@@ -137,8 +143,20 @@ def launch_single_host(launch: Launch) -> int:
                 pass
 
         sub = session.declare_subscriber(Keys(launch.run).status("learner"), on_status)
-        with tqdm(total=cfg.steps, desc=f"train {cfg.algo} ({launch.actors} actors)", unit="step", disable=None) as bar:
+        with progress(total=cfg.steps, desc=f"train {cfg.algo} ({launch.actors} actors)", unit="step") as bar:
+            asked = 0.0
             while not stop.is_set():
+                if not status and time.monotonic() - asked > 1.0:   # preparing: it serves its phase, puts nothing
+                    asked = time.monotonic()
+                    for reply in session.get(Keys(launch.run).status("learner"), timeout=0.5):
+                        if reply.ok is not None:
+                            try:
+                                phase = decode(reply.ok.payload.to_bytes(), "learner_status").get("phase") or {}
+                            except WireError:
+                                continue
+                            left = f", about {phase['eta_s']:.0f} s left" if phase.get("eta_s") is not None else ""
+                            bar.set_postfix_str(f"learner {phase.get('name', 'starting').replace('_', ' ')}"
+                                                + (f" {phase['done']}/{phase['total']}" if phase.get("total") else "") + left)
                 if status:
                     bar.n = min(status["env_steps"], cfg.steps)
                     rej = sum(status["rejected"].values())

@@ -16,20 +16,29 @@ from pathlib import Path
 
 import click
 
-from moddec.cli import ModdecError, bench, main
+from moddec.errors import ModdecError
+from moddec.options import config_option
 from moddec.train_cli import train_config, train_options
+
+SESSION = "moddec.common.wire.session:SessionConfig"
+ACTOR = "moddec.actor.service:ActorConfig"
+WATCHDOG = "moddec.actor.watchdog:WatchdogConfig"
+LEARNER = "moddec.learner.service:LearnerServiceConfig"
+RECORDER = "moddec.common.recording.recorder:RecorderConfig"
+
 
 def client_options(f):
     """--run, --router, --zenoh-config and --connect-timeout (each with its MODDEC_ variable) become
     ``run_id`` and a ``session`` for the command; an unreachable router becomes a one-line error."""
-    @click.option("--run", "run_id", envvar="MODDEC_RUN", default="default", show_default=True,
-                  help="Run id: part of every key expression (env MODDEC_RUN).")
-    @click.option("--router", "routers", multiple=True, envvar="MODDEC_ROUTER",
-                  help="Router endpoint(s) to connect to (env MODDEC_ROUTER, default tcp/127.0.0.1:7447).")
+    @config_option("--run", "run_id", envvar="MODDEC_RUN", source="moddec.common.wire.keys:DEFAULT_RUN",
+                   help="Run id: part of every key expression.")
+    @config_option("--router", "routers", multiple=True, envvar="MODDEC_ROUTER",
+                   source="moddec.common.wire.session:DEFAULT_ENDPOINTS",
+                   help="Router endpoint(s) to connect to (several: comma-separated or repeated).")
     @click.option("--zenoh-config", type=click.Path(dir_okay=False), envvar="MODDEC_ZENOH_CONFIG", default=None,
-                  help="A Zenoh JSON5 config file for TLS, authentication and the like (env MODDEC_ZENOH_CONFIG).")
-    @click.option("--connect-timeout", type=float, envvar="MODDEC_CONNECT_TIMEOUT", default=None,
-                  help="Give up on the router after this many seconds (env MODDEC_CONNECT_TIMEOUT; default: wait).")
+                  show_envvar=True, help="A Zenoh JSON5 config file for TLS, authentication and the like.")
+    @config_option("--connect-timeout", type=float, envvar="MODDEC_CONNECT_TIMEOUT", source=f"{SESSION}.connect_timeout_s",
+                   help="Give up on the router after this many seconds (exit status 2; 0: wait).")
     @functools.wraps(f)
     def wrapper(run_id, routers, zenoh_config, connect_timeout, **kw):
         from moddec.common.wire.keys import check_name
@@ -61,9 +70,8 @@ def _logging(role: str) -> None:
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s", handlers=handlers)
 
 
-@main.command()
-@click.option("--listen", multiple=True, default=("tcp/127.0.0.1:7447",), show_default=True,
-              help="Endpoint(s) to listen on (tcp/0.0.0.0:7447 for other hosts).")
+@click.command()
+@config_option("--listen", multiple=True, envvar="MODDEC_LISTEN", source="moddec.common.wire.session:RouterConfig.listen")
 @click.option("--zenoh-config", type=click.Path(dir_okay=False), envvar="MODDEC_ZENOH_CONFIG", default=None,
               help="A Zenoh JSON5 config file for TLS, authentication and the like (env MODDEC_ZENOH_CONFIG).")
 def router(listen, zenoh_config) -> None:
@@ -86,13 +94,14 @@ def router(listen, zenoh_config) -> None:
     session.close()
 
 
-@main.command()
+@click.command()
 @train_options
 @client_options
-@click.option("--max-lag", type=int, default=3, show_default=True, help="Policy versions a chunk may lag and still be used.")
-@click.option("--checkpoint-every", type=int, default=1, show_default=True, help="Updates between checkpoints.")
-@click.option("--no-resume", is_flag=True, help="Start afresh even if the run folder has a checkpoint.")
-def learner(run_id, session, max_lag, checkpoint_every, no_resume, **opts) -> None:
+@config_option("--max-lag", envvar="MODDEC_MAX_LAG", source=f"{LEARNER}.max_lag")
+@config_option("--checkpoint-every", envvar="MODDEC_CHECKPOINT_EVERY", source=f"{LEARNER}.train.checkpoint_every",
+               help="Updates between checkpoints (each before the weights it holds are published).")
+@config_option("--resume/--no-resume", source=f"{LEARNER}.resume")
+def learner(run_id, session, max_lag, checkpoint_every, resume, **opts) -> None:
     """The distributed learner: updates from actors' chunks, publishes weights (resumes by default)."""
     import torch
 
@@ -104,7 +113,7 @@ def learner(run_id, session, max_lag, checkpoint_every, no_resume, **opts) -> No
     torch.set_num_threads(1)
     try:
         cfg = LearnerServiceConfig(train=train_config(envs=0, checkpoint_every=checkpoint_every, **opts), run=run_id,
-                                   max_lag=max_lag, resume=not no_resume, session=session)
+                                   max_lag=max_lag, resume=resume, session=session)
         code = run_learner(cfg)
     except (KeyError, ValueError, RecordingError, CheckpointError, FileNotFoundError) as e:
         raise ModdecError(str(e).strip('"')) from None
@@ -113,23 +122,25 @@ def learner(run_id, session, max_lag, checkpoint_every, no_resume, **opts) -> No
     raise SystemExit(code)
 
 
-@main.command()
+@click.command()
 @client_options
 @click.option("--actor-id", envvar="MODDEC_ACTOR_ID", default=None,
               help="Default: the container's id inside Docker, else this host's name.")
-@click.option("--index", type=int, envvar="MODDEC_ACTOR_INDEX", default=None,
-              help="Which scenario of the mix this actor drives; part of its episode seeds.")
+@click.option("--index", type=int, envvar="MODDEC_ACTOR_INDEX", default=None, show_envvar=True,
+              help="Which scenario of the mix this actor drives; part of its episode seeds (default: from the actor id).")
 @click.option("--restart", type=int, default=None,
               help="Restart count, part of the episode seeds (the local watchdog sets it; default: a random one, so "
                    "that a container restarted by Docker never replays its episodes).")
-@click.option("--scenario", "-s", "scenarios", multiple=True, default=("single_lane_following",), show_default=True)
-@click.option("--seed", type=int, default=0, show_default=True)
-@click.option("--chunk-steps", type=int, default=128, show_default=True)
-@click.option("--hold", type=int, default=1, show_default=True, help="LBM: a new decision every N ticks.")
-@click.option("--max-chunks", type=int, default=None, help="Stop after this many chunks.")
-@click.option("--health-file", type=click.Path(dir_okay=False), envvar="MODDEC_HEALTH_FILE",
-              default="/tmp/moddec-actor.alive", show_default=True, help="Touched with every heartbeat (container healthchecks).")
-def actor(run_id, session, actor_id, index, restart, scenarios, seed, chunk_steps, hold, max_chunks, health_file) -> None:
+@config_option("--scenario", "-s", "scenarios", multiple=True, envvar="MODDEC_SCENARIO", source=f"{ACTOR}.scenarios",
+               help="Scenario name or NAME@SPEED (repeatable): actor i drives the i-th of the mix.")
+@config_option("--seed", envvar="MODDEC_SEED", source=f"{ACTOR}.seed", help="Part of the episode seeds (the learner's --seed).")
+@config_option("--chunk-steps", envvar="MODDEC_CHUNK_STEPS", source=f"{ACTOR}.chunk_steps")
+@config_option("--hold", envvar="MODDEC_HOLD", source=f"{ACTOR}.hold")
+@config_option("--max-chunks", type=int, source=f"{ACTOR}.max_chunks")
+@config_option("--health-file", type=click.Path(dir_okay=False), envvar="MODDEC_HEALTH_FILE", source=f"{ACTOR}.health_file")
+@config_option("--debug-commands/--no-debug-commands", source=f"{ACTOR}.debug_commands")
+def actor(run_id, session, actor_id, index, restart, scenarios, seed, chunk_steps, hold, max_chunks, health_file,
+          debug_commands) -> None:
     """One actor: a PyBullet scene driven through the modular stack by the latest weights."""
     import torch
 
@@ -148,34 +159,47 @@ def actor(run_id, session, actor_id, index, restart, scenarios, seed, chunk_step
     try:
         cfg = ActorConfig(run=run_id, actor_id=actor_id, index=index, restart=restart, scenarios=tuple(scenarios),
                           seed=seed, chunk_steps=chunk_steps, hold=hold, max_chunks=max_chunks, health_file=health_file,
-                          session=session)
+                          debug_commands=debug_commands, session=session)
     except (KeyError, ValueError) as e:
         raise ModdecError(str(e).strip('"')) from None
     raise SystemExit(run_actor(cfg))
 
 
-@main.command()
+@click.command()
 @client_options
 @click.option("--backend", type=click.Choice(["local", "docker"]), default="local", show_default=True,
               help="local: start N actor processes itself; docker: watch the compose project's actor containers.")
-@click.option("--actors", type=int, default=2, show_default=True, help="local: how many actors.")
-@click.option("--hang-timeout", type=float, default=10.0, show_default=True, help="Seconds without heartbeat or progress.")
-@click.option("--start-grace", type=float, default=60.0, show_default=True, help="Seconds a started actor has to report.")
-@click.option("--max-restarts", type=int, default=5, show_default=True, help="Within 5 minutes, then the circuit opens.")
+@config_option("--actors", envvar="MODDEC_ACTORS", source=f"{WATCHDOG}.actors")
+@config_option("--hang-timeout", envvar="MODDEC_HANG_TIMEOUT", source=f"{WATCHDOG}.hang_timeout_s")
+@config_option("--start-grace", envvar="MODDEC_START_GRACE", source=f"{WATCHDOG}.start_grace_s")
+@config_option("--scene-timeout", envvar="MODDEC_SCENE_TIMEOUT", source=f"{WATCHDOG}.scene_timeout_s")
+@config_option("--weights-timeout", type=float, envvar="MODDEC_WEIGHTS_TIMEOUT", source=f"{WATCHDOG}.weights_timeout_s")
+@config_option("--max-restarts", envvar="MODDEC_MAX_RESTARTS", source=f"{WATCHDOG}.max_restarts")
 @click.option("--log-dir", type=click.Path(file_okay=False, path_type=Path), default=None, help="local: actors' logs.")
 @click.option("--actor-arg", "actor_args", multiple=True, help="local: an argument passed on to every actor (repeat).")
-def watchdog(run_id, session, backend, actors, hang_timeout, start_grace, max_restarts, log_dir,
-             actor_args) -> None:
+@click.option("--actor-zenoh-config", default=None, metavar="TEMPLATE",
+              help="local: each actor's own Zenoh config file, '{actor}' standing for its id "
+                   "(e.g. access/{actor}.json5 from `moddec access`: every actor logs in as itself).")
+def watchdog(run_id, session, backend, actors, hang_timeout, start_grace, scene_timeout, weights_timeout, max_restarts,
+             log_dir, actor_args, actor_zenoh_config) -> None:
     """Restart dead and hung actors (local processes or Docker containers)."""
     from moddec.actor.backends import DockerBackend, LocalProcessBackend, actor_command
     from moddec.actor.watchdog import Slot, Watchdog, WatchdogConfig, run_watchdog
 
     _logging("watchdog")
-    cfg = WatchdogConfig(run=run_id, hang_timeout_s=hang_timeout, start_grace_s=start_grace, max_restarts=max_restarts,
-                         session=session)
+    cfg = WatchdogConfig(run=run_id, actors=actors, hang_timeout_s=hang_timeout, start_grace_s=start_grace,
+                         scene_timeout_s=scene_timeout, weights_timeout_s=weights_timeout or None,
+                         max_restarts=max_restarts, session=session)
     if backend == "local":
         passed = ["--run", run_id, *[a for r in session.connect for a in ("--router", r)], *actor_args]
-        be = LocalProcessBackend(lambda slot: actor_command(slot, passed), log_dir)
+        if actor_zenoh_config is not None and "{actor}" not in actor_zenoh_config:
+            raise ModdecError("--actor-zenoh-config needs '{actor}' where each actor's id goes")
+
+        def command(slot):
+            own = [] if actor_zenoh_config is None else ["--zenoh-config", actor_zenoh_config.replace("{actor}", slot.actor_id)]
+            return actor_command(slot, passed + own)
+
+        be = LocalProcessBackend(command, log_dir)
         slots = [Slot(actor_id=f"actor-{i}", index=i) for i in range(actors)]
     else:
         try:
@@ -196,11 +220,11 @@ def watchdog(run_id, session, backend, actors, hang_timeout, start_grace, max_re
     raise SystemExit(run_watchdog(Watchdog(cfg, be, slots)))
 
 
-@main.command()
+@click.command()
 @client_options
-@click.option("--out", type=click.Path(file_okay=False), default="outputs/recordings", show_default=True)
-@click.option("--rotate-mb", type=int, default=256, show_default=True, help="Start a new file after this many MB.")
-@click.option("--rotate-s", type=float, default=600.0, show_default=True, help="... or after this many seconds.")
+@config_option("--out", type=click.Path(file_okay=False), source=f"{RECORDER}.out")
+@config_option("--rotate-mb", source=f"{RECORDER}.rotate_mb", help="Start a new file after this many MB ...")
+@config_option("--rotate-s", source=f"{RECORDER}.rotate_s")
 def recorder(run_id, session, out, rotate_mb, rotate_s) -> None:
     """Record a run (chunks, weights, updates, status, events, heartbeats) to rotating MCAP files."""
     import signal
@@ -218,14 +242,13 @@ def recorder(run_id, session, out, rotate_mb, rotate_s) -> None:
     raise SystemExit(code)
 
 
-@main.command()
+@click.command()
 @click.argument("recording", type=click.Path(exists=True, path_type=Path))
 @train_options
 def replay(recording, **opts) -> None:
     """Feed a recorded run to a fresh learner with the run's options and compare every update's weights."""
     import torch
-    from tqdm import tqdm
-
+    from moddec.common.progress import progress
     from moddec.common.recording.mcap_file import RecordingError
     from moddec.learner.replay import replay as run_replay
 
@@ -233,7 +256,7 @@ def replay(recording, **opts) -> None:
     try:
         opts["out"] = opts["out"] or Path("outputs/replay")
         cfg = train_config(envs=0, **opts)
-        with tqdm(desc="replay", unit="update", disable=None) as bar:
+        with progress(desc="replay", unit="update") as bar:
             r = run_replay(recording, cfg, progress=bar)
     except (KeyError, ValueError, RecordingError) as e:
         raise ModdecError(str(e).strip('"')) from None
@@ -244,11 +267,11 @@ def replay(recording, **opts) -> None:
         raise SystemExit(1)
 
 
-@bench.command("distributed")
+@click.command("distributed")
 @click.option("--scenario", "-s", default="crossroad_merge@25", show_default=True)
 @click.option("--steps", type=int, default=16384, show_default=True, help="Environment steps per run.")
-@click.option("--actors", type=int, default=2, show_default=True)
-@click.option("--chunk-steps", type=int, default=128, show_default=True)
+@config_option("--actors", source=f"{WATCHDOG}.actors")
+@config_option("--chunk-steps", source=f"{ACTOR}.chunk_steps")
 @click.option("--port", type=int, default=17461, show_default=True)
 def bench_distributed(scenario, steps, actors, chunk_steps, port) -> None:
     """Steps/s into learner updates: N actors over Zenoh vs the single-process trainer; weight-broadcast latency."""
@@ -260,13 +283,13 @@ def bench_distributed(scenario, steps, actors, chunk_steps, port) -> None:
     run_bench(scenario, steps, actors, chunk_steps, port)
 
 
-@main.command()
+@click.command()
 @click.argument("service", type=click.Choice(["router", "learner", "watchdog", "actor"]))
 @client_options
 @click.option("--timeout", type=float, default=5.0, show_default=True, help="Seconds to wait for an answer.")
 @click.option("--max-age", type=float, default=60.0, show_default=True,
               help="actor: the health file must be younger than this (seconds).")
-@click.option("--health-file", envvar="MODDEC_HEALTH_FILE", default="/tmp/moddec-actor.alive", show_default=True)
+@config_option("--health-file", envvar="MODDEC_HEALTH_FILE", source=f"{ACTOR}.health_file")
 def status(service, run_id, session, timeout, max_age, health_file) -> None:
     """Is a service up? router: its port answers; learner, watchdog: their status (printed as JSON);
     actor (inside its container): its heartbeat file is fresh. Exit 0 if so, 1 if not (healthchecks)."""
@@ -274,7 +297,11 @@ def status(service, run_id, session, timeout, max_age, health_file) -> None:
 
     if service == "actor":
         age = time.time() - os.path.getmtime(health_file) if os.path.exists(health_file) else float("inf")
-        click.echo(f"last heartbeat {age:.1f} s ago")
+        try:
+            last = json.loads(Path(health_file).read_text())   # the heartbeat's state, steps, chunks, version
+        except (OSError, ValueError):
+            last = None
+        click.echo(f"last heartbeat {age:.1f} s ago" + (f": {json.dumps(last)}" if last else ""))
         raise SystemExit(0 if age < max_age else 1)
     if service == "router":
         endpoint = session.endpoints()[0]
@@ -289,7 +316,7 @@ def status(service, run_id, session, timeout, max_age, health_file) -> None:
     from moddec.common.wire.keys import Keys
     from moddec.common.wire.session import open_session
 
-    s = open_session(session if session.connect_timeout_s else dataclasses.replace(session, connect_timeout_s=timeout))
+    s = open_session(dataclasses.replace(session, connect_timeout_s=timeout))  # a probe waits --timeout, no longer
     try:
         replies = list(s.get(Keys(run_id).status(service), timeout=timeout))
     finally:
@@ -303,3 +330,33 @@ def status(service, run_id, session, timeout, max_age, health_file) -> None:
             return
     click.echo(f"no answer from the {service} of run {run_id!r} within {timeout:g} s")
     raise SystemExit(1)
+
+
+@click.command()
+@config_option("--run", "run_id", envvar="MODDEC_RUN", source="moddec.common.wire.keys:DEFAULT_RUN", help="Run id.")
+@click.option("--actors", type=click.IntRange(min=0), default=2, show_default=True,
+              help="Actor users actor-0 .. actor-(N-1), the ids the watchdog gives its actors.")
+@click.option("--actor-id", "actor_ids", multiple=True, help="An actor user with this id instead (repeatable).")
+@click.option("--out", type=click.Path(file_okay=False, path_type=Path), default=Path("access"), show_default=True)
+def access(run_id, actors, actor_ids, out) -> None:
+    """Credentials and access rules for a run that spans hosts: users.txt, the router's
+    router.json5 (user/password login, deny-by-default rules: each actor publishes only on its own
+    keys, only the learner publishes weights) and one client file per user (USER.json5)."""
+    from moddec.common.wire.access import write_access_files
+
+    ids = tuple(actor_ids) or tuple(f"actor-{i}" for i in range(actors))
+    try:
+        paths = write_access_files(out, run_id, ids)
+    except ValueError as e:
+        raise ModdecError(str(e)) from None
+    click.echo(f"wrote {', '.join(p.name for p in paths.values())} to {out}/ (secrets: mode 0600)")
+    click.echo(f"  moddec router --listen tcp/0.0.0.0:7447 --zenoh-config {out}/router.json5")
+    click.echo(f"  moddec learner --run {run_id} --router tcp/HOST:7447 --zenoh-config {out}/learner.json5 ...")
+    click.echo(f"  moddec watchdog --run {run_id} --router tcp/HOST:7447 --zenoh-config {out}/watchdog.json5 "
+               f"--actor-zenoh-config '{out}/{{actor}}.json5' ...")
+    click.echo(f"  moddec recorder --run {run_id} --router tcp/HOST:7447 --zenoh-config {out}/recorder.json5")
+    click.echo(f"  moddec status learner --run {run_id} --router tcp/HOST:7447 --zenoh-config {out}/operator.json5")
+
+
+COMMANDS = (router, learner, actor, watchdog, recorder, replay, status, access)
+BENCH_COMMANDS = (bench_distributed,)

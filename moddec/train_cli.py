@@ -6,49 +6,54 @@ from pathlib import Path
 
 import click
 
-from moddec.cli import ModdecError, bench, main
+from moddec.errors import ModdecError, scenario_list
+from moddec.options import config_option
+
+
+TC = "moddec.learner.trainer:TrainConfig"   # the defaults of every training option
+
+
+def _train_option(flag: str, field: str, help: str, *decls, env: bool = True, **kw):
+    """An option of TrainConfig's ``field`` (dotted into nested configs); env var MODDEC_<FLAG>."""
+    envvar = "MODDEC_" + flag.lstrip("-").replace("-", "_").upper() if env else None
+    return config_option(flag, *decls, source=f"{TC}.{field}", help=help, envvar=envvar, **kw)
 
 
 TRAIN_OPTIONS = [
-    click.option("--scenario", "-s", "scenarios", multiple=True, default=("single_lane_following",), show_default=True,
-                 help="Scenario name or NAME@SPEED; repeat to mix several into one policy (distillation)."),
-    click.option("--algo", type=click.Choice(["lbm", "e2e", "bc"]), default="lbm", show_default=True,
-                 help="lbm: GAIL through the planner and controller; e2e: GAIL on controls; bc: behaviour cloning."),
-    click.option("--steps", type=int, default=50_000, show_default=True, help="Environment steps (bc: ignored)."),
-    click.option("--batch", type=int, default=512, show_default=True, help="Steps per update."),
-    click.option("--seed", type=int, default=0, show_default=True),
-    click.option("--dataset", type=click.Path(file_okay=False), default=None, envvar="MODDEC_DATASET",
-                 help="An existing demonstration dataset (env MODDEC_DATASET; default: the one in --demos-dir)."),
-    click.option("--demos-dir", type=click.Path(file_okay=False), default="outputs/demos/expert", show_default=True,
-                 envvar="MODDEC_DEMOS_DIR", help="Where demonstrations are collected on first use and then reused."),
-    click.option("--demo-keep", type=int, default=100, show_default=True, envvar="MODDEC_DEMO_KEEP",
-                 help="Demonstrations per sub-environment when collecting (the paper: 100 of 1000)."),
+    _train_option("--scenario", "scenarios", "Scenario name or NAME@SPEED; repeat to mix several into one policy "
+                  "(distillation).", "-s", "scenarios", multiple=True),
+    _train_option("--algo", "algo", "lbm: GAIL through the planner and controller; e2e: GAIL on controls; "
+                  "bc: behaviour cloning.", type=click.Choice(["lbm", "e2e", "bc"])),
+    _train_option("--steps", "steps", "Environment steps (bc: ignored)."),
+    _train_option("--batch", "batch", "Steps per update."),
+    _train_option("--seed", "seed", "Training seed."),
+    _train_option("--dataset", "dataset", "An existing demonstration dataset (default: the one in --demos-dir).",
+                  type=click.Path(file_okay=False)),
+    _train_option("--demos-dir", "demos_dir", "Where demonstrations are collected on first use and then reused.",
+                  type=click.Path(file_okay=False)),
+    _train_option("--demo-keep", "demo_keep", "Demonstrations per sub-environment when collecting (the paper: 100 of 1000)."),
     click.option("--out", type=click.Path(file_okay=False, path_type=Path), default=None,
                  help="Run folder (default outputs/train/ALGO_SCENARIOS)."),
-    click.option("--window", type=int, default=1, show_default=True,
-                 help="Controls the discriminator sees (the last N); > 1 helps it tell goal distances apart."),
-    click.option("--grad-penalty", type=float, default=None,
-                 help="Weight of the discriminator's zero-centred gradient penalty (default: GAILConfig's, 0.05; "
-                      "larger: a smoother, weaker D)."),
-    click.option("--optimizer", type=click.Choice(["ppo", "trpo"]), default="ppo", show_default=True,
-                 help="Policy step: PPO (clipped, default) or TRPO (the paper's; KL limit 0.01)."),
-    click.option("--eval-every", type=int, default=0, show_default=True,
-                 help="Updates between held-out evaluations (success, collisions, jerk in metrics.csv; 0: none)."),
-    click.option("--eval-episodes", type=int, default=5, show_default=True, help="Episodes per sub-environment per evaluation."),
-    click.option("--warm-start", type=int, default=None,
-                 help="LBM: epochs of pre-training on decisions inferred from the demonstrations before GAIL "
-                      "(default: TrainConfig's, 20; 0: none)."),
-    click.option("--anchor", type=float, default=None,
-                 help="LBM with warm start: weight of the inferred decisions' likelihood after each update, "
-                      "halved every 25 updates down to --anchor-floor (behaviour cloning as a regulariser; default: "
-                      "TrainConfig's, 1.0; 0: none)."),
-    click.option("--anchor-floor", type=float, default=None,
-                 help="The fraction of --anchor that its halving stops at (default: TrainConfig's, 1.0: constant; 0: fades out)."),
-    click.option("--hold", type=int, default=1, show_default=True,
-                 help="LBM: a new decision every N ticks (re-planned every tick in between; held ticks train the value only)."),
-    click.option("--infer-episodes", type=int, default=None,
-                 help="Warm start: demonstrations per sub-environment to infer decisions from "
-                      "(default: InferenceConfig's, 30; 0: all; cached)."),
+    _train_option("--window", "learner.gail.window",
+                  "Controls the discriminator sees (the last N); > 1 helps it tell goal distances apart."),
+    _train_option("--grad-penalty", "learner.gail.grad_penalty",
+                  "Weight of the discriminator's zero-centred gradient penalty (larger: a smoother, weaker D)."),
+    _train_option("--optimizer", "learner.optimizer", "Policy step: PPO (clipped) or TRPO (the paper's; KL limit 0.01).",
+                  type=click.Choice(["ppo", "trpo"])),
+    _train_option("--eval-every", "eval_every",
+                  "Updates between held-out evaluations (success, collisions, jerk in metrics.csv; 0: none)."),
+    _train_option("--eval-episodes", "eval_episodes", "Episodes per sub-environment per evaluation."),
+    _train_option("--warm-start", "warm_start",
+                  "LBM: epochs of pre-training on decisions inferred from the demonstrations before GAIL (0: none)."),
+    _train_option("--anchor", "anchor",
+                  "LBM with warm start: weight of the inferred decisions' likelihood after each update, halved every "
+                  "25 updates down to --anchor-floor (behaviour cloning as a regulariser; 0: none)."),
+    _train_option("--anchor-floor", "anchor_floor",
+                  "The fraction of --anchor that its halving stops at (1: constant; 0: fades out)."),
+    _train_option("--hold", "hold",
+                  "LBM: a new decision every N ticks (re-planned every tick in between; held ticks train the value only)."),
+    _train_option("--infer-episodes", "infer.max_episodes",
+                  "Warm start: demonstrations per sub-environment to infer decisions from (0: all; cached)."),
 ]
 
 
@@ -70,12 +75,11 @@ def train_config(scenarios, algo, steps, batch, seed, dataset, demos_dir, demo_k
     if window < 1:
         raise ValueError(f"--window must be at least 1, got {window}")
     out = out or Path("outputs/train") / f"{algo}_{'+'.join(s.replace('@', '_') for s in scenarios)}"
-    gail = GAILConfig(window=window, **_given(grad_penalty=grad_penalty))  # the configs validate the values
+    gail = GAILConfig(window=window, grad_penalty=grad_penalty)  # the configs validate the values
     return TrainConfig(scenarios=tuple(scenarios), algo=algo, steps=steps, batch=batch, seed=seed, dataset=dataset or None,
                        demos_dir=demos_dir, demo_keep=demo_keep, eval_every=eval_every, eval_episodes=eval_episodes,
-                       infer=InferenceConfig(**_given(max_episodes=infer_episodes)),
-                       **_given(anchor=anchor, anchor_floor=anchor_floor, warm_start=warm_start),
-                       out=str(out), learner=LearnerConfig(gail=gail, optimizer=optimizer), **rest)
+                       infer=InferenceConfig(max_episodes=infer_episodes), anchor=anchor, anchor_floor=anchor_floor,
+                       warm_start=warm_start, out=str(out), learner=LearnerConfig(gail=gail, optimizer=optimizer), **rest)
 
 
 def _given(**options) -> dict:
@@ -83,25 +87,27 @@ def _given(**options) -> dict:
     return {k: v for k, v in options.items() if v is not None}
 
 
-@main.command()
+@click.command()
 @train_options
-@click.option("--envs", type=int, default=2, show_default=True, help="Environment copies in this process.")
-@click.option("--epochs", type=int, default=50, show_default=True, help="bc: passes over the demonstrations.")
+@config_option("--envs", source=f"{TC}.envs", help="Environment copies in this process.")
+@config_option("--epochs", source=f"{TC}.bc_epochs", help="bc: passes over the demonstrations.")
 @click.option("--resume", type=click.Path(dir_okay=False, path_type=Path), default=None, help="Checkpoint to continue from.")
-@click.option("--checkpoint-every", type=int, default=10, show_default=True, help="Iterations between checkpoints.")
+@config_option("--checkpoint-every", source=f"{TC}.checkpoint_every", help="Iterations between checkpoints.")
 @click.option("--actors", type=int, default=0, show_default=True,
               help="Distributed on this host: router, learner, N actor processes, watchdog and recorder over Zenoh.")
-@click.option("--run", "run_id", default="default", show_default=True, help="Run id (distributed: part of every key).")
-@click.option("--port", type=int, default=7447, show_default=True, help="Distributed: the router's port on 127.0.0.1.")
-@click.option("--chunk-steps", type=int, default=128, show_default=True, help="Distributed: steps per published chunk.")
-def train(envs, epochs, resume, checkpoint_every, actors, run_id, port, chunk_steps, **opts) -> None:
+@config_option("--run", "run_id", source="moddec.launch:Launch.run", help="Run id (distributed: part of every key).")
+@config_option("--port", source="moddec.launch:Launch.port", help="Distributed: the router's port on 127.0.0.1.")
+@config_option("--chunk-steps", source="moddec.launch:Launch.chunk_steps", help="Distributed: steps per published chunk.")
+@config_option("--hang-timeout", source="moddec.launch:Launch.watchdog.hang_timeout_s",
+               help="Distributed: seconds a running actor may go without heartbeat or progress before its restart.")
+def train(envs, epochs, resume, checkpoint_every, actors, run_id, port, chunk_steps, hang_timeout, **opts) -> None:
     """Train a policy from demonstrations; checkpoints, metrics.csv, TensorBoard and a learning curve.
 
     With --actors N the same training runs as a distributed system on this host (the learner
     resumes from the run folder's checkpoint if there is one)."""
     import torch
-    from tqdm import tqdm
 
+    from moddec.common.progress import Stages, progress
     from moddec.common.recording.mcap_file import RecordingError
     from moddec.learner.checkpoint import CheckpointError
     from moddec.learner.trainer import Trainer
@@ -112,19 +118,21 @@ def train(envs, epochs, resume, checkpoint_every, actors, run_id, port, chunk_st
         if actors:
             from moddec.launch import Launch, launch_single_host
 
-            if cfg.algo == "bc":
-                raise ValueError("--actors: behaviour cloning has no rollouts to distribute; train it without --actors")
+            if not cfg.algorithm.has_rollouts:
+                raise ValueError(f"--actors: {cfg.algo} has no rollouts to distribute; train it without --actors")
             if resume is not None:
                 raise ValueError("--actors resumes from the run folder's checkpoint by itself; leave out --resume")
-            code = launch_single_host(Launch(cfg, actors=actors, run=run_id, port=port, chunk_steps=chunk_steps))
+            from moddec.actor.watchdog import WatchdogConfig
+
+            code = launch_single_host(Launch(cfg, actors=actors, run=run_id, port=port, chunk_steps=chunk_steps,
+                                             watchdog=WatchdogConfig(hang_timeout_s=hang_timeout)))
             raise SystemExit(code)
-        trainer = Trainer(cfg, resume=resume)
+        trainer = Trainer(cfg, resume=resume, on_progress=Stages(units={"warm start": "epoch"})).prepare()
     except (KeyError, ValueError, RecordingError, CheckpointError) as e:
         raise ModdecError(str(e).strip('"')) from None
     out = Path(cfg.out)
     try:
-        with tqdm(total=trainer.iterations, initial=trainer.iteration, desc=f"train {cfg.algo}", unit="update",
-                  disable=None) as bar:
+        with progress(total=trainer.iterations, initial=trainer.iteration, desc=f"train {cfg.algo}", unit="update") as bar:
             history = trainer.train(progress=bar)
     except (FloatingPointError, CheckpointError) as e:
         raise ModdecError(f"training stopped: {e}") from None
@@ -136,7 +144,7 @@ def train(envs, epochs, resume, checkpoint_every, actors, run_id, port, chunk_st
     click.echo(f"wrote {out / 'checkpoint.pt'}, metrics.csv, tb/ and learning_curve.png in {out}/")
 
 
-@main.command()
+@click.command()
 @click.argument("runs", nargs=-1, required=True, type=click.Path(exists=True, file_okay=False, path_type=Path))
 @click.option("--out", type=click.Path(dir_okay=False, path_type=Path), default=Path("outputs/curves.png"), show_default=True)
 def curves(runs, out) -> None:
@@ -149,7 +157,7 @@ def curves(runs, out) -> None:
     click.echo(f"wrote {plot_runs({r.name: r for r in runs}, out)}")
 
 
-@bench.command("update")
+@click.command("update")
 @click.option("--batch", type=int, default=512, show_default=True)
 @click.option("--repeats", type=int, default=5, show_default=True)
 def bench_update(batch: int, repeats: int) -> None:
@@ -172,15 +180,16 @@ def bench_update(batch: int, repeats: int) -> None:
     sizes = DecisionSpace().sizes
     for algo in ("lbm", "e2e"):
         learner = Learner(LAYOUT.size, sizes, LearnerConfig(algo=algo))
+        decides = learner.algorithm.acts_through_stack
         obs = rng.standard_normal((batch, LAYOUT.size)).astype(np.float32)
         expert = rng.standard_normal((4 * batch, LAYOUT.size)).astype(np.float32)
         expert_u = rng.uniform(-1, 1, (4 * batch, 2)).astype(np.float32)
-        actions = np.stack([rng.integers(0, k, batch) for k in sizes], 1) if algo == "lbm" else rng.standard_normal((batch, 2))
-        lp = np.full((batch, 3 if algo == "lbm" else 2), -1.0, np.float32)
+        actions = np.stack([rng.integers(0, k, batch) for k in sizes], 1) if decides else rng.standard_normal((batch, 2))
+        lp = np.full((batch, 3 if decides else 2), -1.0, np.float32)
         dones = np.zeros(batch, bool)
         dones[-1] = True
         b = Batch(obs, actions, lp, rng.uniform(-1, 1, (batch, 2)).astype(np.float32), np.array([0]), dones,
-                  np.zeros(batch, bool), [""] * batch, obs, [np.ones((batch, k), bool) for k in sizes] if algo == "lbm" else None)
+                  np.zeros(batch, bool), [""] * batch, obs, [np.ones((batch, k), bool) for k in sizes] if decides else None)
         learner.update(b, expert, expert_u, np.array([0]))
         times = []
         for _ in range(repeats):
@@ -190,7 +199,7 @@ def bench_update(batch: int, repeats: int) -> None:
         click.echo(f"{algo}: median {1000 * np.median(times):.0f} ms per update (min {1000 * min(times):.0f})")
 
 
-@main.command()
+@click.command()
 @click.option("--scenario", "-s", "scenarios", multiple=True, required=True, help="Scenario name or NAME@SPEED (repeatable).")
 @click.option("--lbm", multiple=True, help="LBM checkpoint: PATH for every scenario, or SCENARIO=PATH (repeatable).")
 @click.option("--e2e", multiple=True, help="End-to-end GAIL checkpoint(s), as --lbm.")
@@ -212,15 +221,13 @@ def report(scenarios, lbm, e2e, bc, episodes, seed, workers, out, greedy) -> Non
 
 
 def _configs(scenarios):
-    from moddec.cli import _scenario_list
-
-    return [c for name in scenarios for c in _scenario_list(name, None)]
+    return [c for name in scenarios for c in scenario_list(name, None)]
 
 
 def write_report(configs, agents: dict, episodes: int, seed: int, workers: int, out: Path, greedy: bool = False) -> dict:
     """Evaluate the given learned agents with the rule-based module and the expert on the same
     seeds; comparison.md, comparison.png and trajectory figures in ``out``."""
-    from tqdm import tqdm
+    from moddec.common.progress import progress
 
     from moddec.common.evaluation import AGENTS
     from moddec.common.report import checkpoint_for, comparison_markdown, plot_comparison, plot_trajectories, run_agents
@@ -233,7 +240,7 @@ def write_report(configs, agents: dict, episodes: int, seed: int, workers: int, 
         except (CheckpointError, ValueError, KeyError) as e:
             raise ModdecError(str(e).strip('"')) from None
     agents = {**agents, "rule-based": None, "expert": None}
-    with tqdm(total=len(agents) * len(configs) * episodes, desc="report", unit="episode", disable=None) as bar:
+    with progress(total=len(agents) * len(configs) * episodes, desc="report", unit="episode") as bar:
         runs = run_agents(agents, configs, episodes, seed, workers, progress=bar, greedy=greedy)
     table = (f"Learned policies {'take their most likely action' if greedy else 'sample their actions (seeded per episode)'}; "
              f"{episodes} episodes per sub-environment, seeds {seed}..{seed + episodes - 1}.\n\n" + comparison_markdown(runs))
@@ -247,7 +254,7 @@ def write_report(configs, agents: dict, episodes: int, seed: int, workers: int, 
     return runs
 
 
-@main.command()
+@click.command()
 @click.option("--checkpoint", type=click.Path(dir_okay=False), required=True, help="An LBM checkpoint.")
 @click.option("--dataset", type=click.Path(file_okay=False), required=True,
               help="Held-out oracle demonstrations (`moddec demos collect --driver oracle --seed ...`).")
@@ -275,7 +282,7 @@ def recovery(checkpoint, dataset, labels) -> None:
     (Path(checkpoint).parent / "recovery.json").write_text(json.dumps(result, indent=1))
 
 
-@main.command()
+@click.command()
 @click.option("--scenario", "-s", "scenarios", multiple=True, default=("single_lane_following", "crossroad_merge"),
               show_default=True, help="Scenario name (repeatable); each is trained on all its speed sub-environments.")
 @click.option("--steps", type=int, default=50_000, show_default=True, help="Environment steps per training run.")
@@ -351,3 +358,6 @@ def plot_runs_with_target(runs: dict[str, Path], target: float, out: Path) -> Pa
 
     return plot_runs(runs, out, window=1, target={"eval_success_rate": target})
 
+
+COMMANDS = (train, curves, report, recovery, compare)
+BENCH_COMMANDS = (bench_update,)

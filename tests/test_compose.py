@@ -100,6 +100,8 @@ def test_training_progresses_and_the_recorder_writes(stack):
     m = stack["monitor"]
     wait_for(lambda: m.version() >= 3, 600, "three weight versions from the learner in its container")
     wait_for(lambda: len(m.heartbeats) >= 2, 60, "heartbeats of both actor containers")
+    restarts = {a: s["restarts"] for a, s in m.query("watchdog")["actors"].items()}
+    assert len(restarts) == 2 and set(restarts.values()) == {0}, restarts   # start-up restarted nobody
     v = m.version()
     wait_for(lambda: m.version() >= v + 2, 120, "more updates")
     wait_for(lambda: list((volume_path("recordings") / RUN).glob("*.mcap.partial")), 60, "an MCAP file being recorded")

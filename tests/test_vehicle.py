@@ -16,8 +16,8 @@ from moddec.common.sim.vehicle import (
     VehicleState,
     bicycle_steer_angle,
     create_ground,
-    measure_tick_cost,
 )
+from moddec.common.sim.bench import measure_tick_cost
 
 SIM = SimConfig()
 KMH = 1.0 / 3.6

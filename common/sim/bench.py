@@ -12,9 +12,14 @@ import statistics
 import time
 from dataclasses import dataclass
 
+from moddec.common.sim.bullet import p
+
+from moddec.common.config import VEHICLE_MODELS, SimConfig, VehicleModel
 from moddec.common.scenarios import SCENARIOS, ScenarioConfig, ZombieGroup
+from moddec.common.sim import bullet
 from moddec.common.sim.autopilot import Autopilot
 from moddec.common.sim.scene import Scene
+from moddec.common.sim.vehicle import EgoVehicle, create_ground
 
 
 @dataclass(frozen=True)
@@ -105,3 +110,28 @@ def traffic_scaling_config(n: int) -> ScenarioConfig:
 
 def bench_traffic(counts: tuple[int, ...], ticks: int) -> list[BenchResult]:
     return [bench_scenario(traffic_scaling_config(n), ticks) for n in counts]
+
+
+def measure_tick_cost(n_ticks: int = 2000, model: VehicleModel | None = None, sim: SimConfig | None = None) -> float:
+    """Seconds per tick (apply_control + sub-steps + state) for one ego on a plane, in a fresh client: the
+    bare physics that every scene step contains, the reference ``moddec bench sim`` reports ratios against."""
+    model = model or VEHICLE_MODELS[0]
+    sim = sim or SimConfig()
+    client = bullet.connect()
+    try:
+        bullet.configure(client, sim)
+        create_ground(client)
+        ego = EgoVehicle(client, model, sim)
+        ego.reset(0.0, 0.0, 0.0, 15.0)
+        substeps = sim.physics_substeps
+        start = time.perf_counter()
+        for i in range(n_ticks):
+            # a gentle weave at part throttle: contacts, motors and steering all active
+            ego.apply_control(0.3 * math.sin(0.02 * i), 0.3)
+            for _ in range(substeps):
+                ego.before_substep()
+                p.stepSimulation(physicsClientId=client)
+            ego.state()
+        return (time.perf_counter() - start) / n_ticks
+    finally:
+        bullet.disconnect(client)

@@ -15,7 +15,7 @@ from types import MappingProxyType
 from typing import Sequence
 
 import numpy as np
-import pybullet as p
+from moddec.common.sim.bullet import p
 from PIL import Image, ImageDraw, ImageFont
 
 # --- cameras --------------------------------------------------------------------------------------

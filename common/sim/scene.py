@@ -11,7 +11,7 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-import pybullet as p
+from moddec.common.sim.bullet import p
 
 from moddec.common.config import VEHICLE_MODELS, SimConfig, VehicleModel
 from moddec.common.road.maps import build_map

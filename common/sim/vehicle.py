@@ -58,13 +58,11 @@ re-created (that would cost ~1.8 ms and change ``body_id``; ``reset`` costs ~13 
 from __future__ import annotations
 
 import math
-import time
 from dataclasses import dataclass
 
-import pybullet as p
+from moddec.common.sim.bullet import p
 
-from moddec.common.config import VEHICLE_MODELS, SimConfig, VehicleModel
-from moddec.common.sim import bullet
+from moddec.common.config import SimConfig, VehicleModel
 
 GROUND_CLEARANCE = 0.15
 """Gap between the chassis box bottom and the ground, m (sets the centre-of-mass height)."""
@@ -377,27 +375,3 @@ class EgoVehicle:
         p.setJointMotorControlArray(self._body, _WHEELS, p.VELOCITY_CONTROL,
                                     targetVelocities=(target_omega,) * 4, forces=(f, f, r, r),
                                     physicsClientId=self._client)
-
-
-def measure_tick_cost(n_ticks: int = 2000, model: VehicleModel | None = None, sim: SimConfig | None = None) -> float:
-    """Seconds per tick (apply_control + sub-steps + state) for one ego on a plane, in a fresh client."""
-    model = model or VEHICLE_MODELS[0]
-    sim = sim or SimConfig()
-    client = bullet.connect()
-    try:
-        bullet.configure(client, sim)
-        create_ground(client)
-        ego = EgoVehicle(client, model, sim)
-        ego.reset(0.0, 0.0, 0.0, 15.0)
-        substeps = sim.physics_substeps
-        start = time.perf_counter()
-        for i in range(n_ticks):
-            # a gentle weave at part throttle: contacts, motors and steering all active
-            ego.apply_control(0.3 * math.sin(0.02 * i), 0.3)
-            for _ in range(substeps):
-                ego.before_substep()
-                p.stepSimulation(physicsClientId=client)
-            ego.state()
-        return (time.perf_counter() - start) / n_ticks
-    finally:
-        bullet.disconnect(client)

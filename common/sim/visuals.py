@@ -18,7 +18,7 @@ from types import MappingProxyType
 from typing import Literal, Sequence
 
 import numpy as np
-import pybullet as p
+from moddec.common.sim.bullet import p
 
 # --- colours (RGBA, 0..1) -----------------------------------------------------------------------
 ASPHALT_RGBA = (0.23, 0.23, 0.25, 1.0)

@@ -25,6 +25,9 @@ def check_name(kind: str, name: str) -> str:
     return name
 
 
+DEFAULT_RUN = "default"   # the run id of every service that is given none
+
+
 @dataclass(frozen=True)
 class Keys:
     run: str

@@ -5,12 +5,13 @@ from __future__ import annotations
 
 import json
 import os
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import zenoh
 
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
+DEFAULT_ENDPOINTS = (DEFAULT_ENDPOINT,)   # where clients connect unless told otherwise
 ROUTER_ENV = "MODDEC_ROUTER"         # endpoint(s), comma-separated, overriding the default
 ZENOH_CONFIG_ENV = "MODDEC_ZENOH_CONFIG"  # a Zenoh JSON5 config file merged first (TLS, authentication)
 
@@ -21,13 +22,16 @@ class SessionConfig:
     connect: tuple[str, ...] = ()        # default: $MODDEC_ROUTER or DEFAULT_ENDPOINT (clients)
     listen: tuple[str, ...] = ()         # routers: where to listen
     config_file: str | None = None       # a Zenoh config file for what moddec does not set (TLS, users)
-    connect_timeout_s: float | None = None  # clients: give up on the router after this long (None: wait)
+    # clients: give up on the router after this long (None: wait). 60 s rather than waiting forever: a
+    # service whose router is not there says so and exits (status 2) instead of hanging silently
+    connect_timeout_s: float | None = field(default=60.0, metadata={
+        "help": "Give up on the router after this many seconds (exit status 2 with a message)."})
 
     def endpoints(self) -> tuple[str, ...]:
         if self.connect:
             return self.connect
         env = os.environ.get(ROUTER_ENV, "")
-        return tuple(e.strip() for e in env.split(",") if e.strip()) or (DEFAULT_ENDPOINT,)
+        return tuple(e.strip() for e in env.split(",") if e.strip()) or DEFAULT_ENDPOINTS
 
 
 def zenoh_config(cfg: SessionConfig) -> zenoh.Config:
@@ -51,6 +55,14 @@ def zenoh_config(cfg: SessionConfig) -> zenoh.Config:
         zc.insert_json5("connect/exit_on_failure", "false")
         zc.insert_json5("connect/retry", "{period_init_ms: 200, period_max_ms: 2000, period_increase_factor: 2}")
     return zc
+
+
+@dataclass(frozen=True)
+class RouterConfig:
+    """``moddec router``: a Zenoh router in Python."""
+    listen: tuple[str, ...] = field(default=(DEFAULT_ENDPOINT,), metadata={
+        "help": "Endpoint(s) to listen on (tcp/0.0.0.0:7447 for other hosts)."})
+    config_file: str | None = None
 
 
 class RouterUnreachable(ConnectionError):

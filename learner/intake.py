@@ -1,6 +1,13 @@
 """What the learner does with incoming chunks before they reach an update: validate, de-duplicate,
 reject stale ones, count everything, and hand out batches. Pure Python, no transport, so every
 rule here is tested without Zenoh and the distributed learner and the replay share it.
+
+Nothing a chunk says about itself is believed beyond what the learner knows: its sender must be
+the actor its key names (``key_mismatch``), its policy version one the learner has published
+(``future_version``: a forged or confused version never moves the learner), and everything a
+stream of messages could make grow — the de-duplication state, the backlog, the sequence numbers
+ahead of the contiguous mark — has a cap from ``IntakeConfig`` (``capacity``, ``backlog``,
+``seq_jump``).
 """
 
 from __future__ import annotations
@@ -23,14 +30,33 @@ class ActorCounts:
 
 
 @dataclass
+class SeqWindow:
+    """The sequence numbers received from one actor incarnation: all below ``next``, and ``above``."""
+    next: int = 0
+    above: set = field(default_factory=set)
+
+    def add(self, seq: int) -> bool:
+        """Record ``seq``; False if it was received before."""
+        if seq < self.next or seq in self.above:
+            return False
+        self.above.add(seq)
+        while self.next in self.above:
+            self.above.remove(self.next)
+            self.next += 1
+        return True
+
+
+@dataclass
 class IntakeConfig:
     obs_size: int
     layout_version: str
     algo: str
     run: str
     max_lag: int = 3                  # a chunk collected with weights older than version - max_lag is dropped
-    max_version_jump: int = 10_000    # chunks from at most this many versions ahead can make the learner jump
     max_message_bytes: int = MAX_MESSAGE_BYTES
+    max_streams: int = 1024           # actor incarnations whose sequence numbers are tracked at once
+    max_seq_ahead: int = 4096         # a sequence number this far past an incarnation's contiguous mark is refused
+    max_pending_steps: int = 65_536   # steps waiting for an update (about 140 MB of observations)
 
 
 @dataclass
@@ -43,10 +69,9 @@ class ChunkIntake:
 
     def __post_init__(self) -> None:
         self._pending: list[TrajChunk] = []
-        self._seen: set[tuple[str, str, int]] = set()
+        self._seen: dict[tuple[str, str], SeqWindow] = {}
         self._lock = threading.Lock()
         self.floor = 0           # chunks collected with versions below this are stale whatever the lag
-        self.future_max = -1     # the highest version seen that this learner never published
 
     @property
     def pending_steps(self) -> int:
@@ -77,12 +102,23 @@ class ChunkIntake:
             if chunk.algo != self.cfg.algo:
                 self._reject("other_algo")
                 return None
-            key = (chunk.id.actor, chunk.id.incarnation, chunk.id.seq)
-            if key in self._seen:
+            if chunk.policy_version > version:
+                self._reject("future_version")   # weights this learner never published: believed by no one
+                return None
+            window = self._window(chunk.id.actor, chunk.id.incarnation)
+            if window is None:
+                self._reject("capacity")
+                return None
+            if chunk.id.seq - window.next > self.cfg.max_seq_ahead:
+                self._reject("seq_jump")
+                return None
+            n = len(chunk.batch.obs)
+            if self._pending_steps() + n > self.cfg.max_pending_steps:
+                self._reject("backlog")           # not recorded as received: a resend is not a duplicate
+                return None
+            if not window.add(chunk.id.seq):
                 self._reject("duplicate")
                 return None
-            self._seen.add(key)
-            n = len(chunk.batch.obs)
             counts = self.actors[chunk.id.actor]
             counts.chunks += 1             # received: whether or not it is fresh enough to use
             counts.steps += n
@@ -96,12 +132,27 @@ class ChunkIntake:
             self._pending.append(chunk)
             return chunk
 
+    def _window(self, actor: str, incarnation: str) -> SeqWindow | None:
+        """The incarnation's sequence window; a new one only while fewer than ``max_streams`` are
+        tracked, after forgetting, when full, the incarnations that are no longer their actor's latest
+        (this one counting as its actor's latest)."""
+        key = (actor, incarnation)
+        if key in self._seen:
+            return self._seen[key]
+        if len(self._seen) >= self.cfg.max_streams:
+            current = {(a, c.incarnation) for a, c in self.actors.items() if a != actor} | {key}
+            self._seen = {k: w for k, w in self._seen.items() if k in current}
+            if len(self._seen) >= self.cfg.max_streams:
+                return None
+        self._seen[key] = window = SeqWindow()
+        return window
+
+    def acknowledged(self) -> dict[tuple[str, str], int]:
+        """Per (actor, incarnation): the highest sequence number up to which every chunk was received (-1: none)."""
+        with self._lock:
+            return {k: w.next - 1 for k, w in self._seen.items()}
+
     def _fresh(self, chunk: TrajChunk, version: int) -> bool:
-        if chunk.policy_version > version:
-            self._reject("unknown_version")   # weights this learner never published (updates lost in a crash)
-            if chunk.policy_version - version <= self.cfg.max_version_jump:  # farther is no lost update: ignore
-                self.future_max = max(self.future_max, chunk.policy_version)
-            return False
         if version - chunk.policy_version > self.cfg.max_lag or chunk.policy_version < self.floor:
             self._reject("stale")
             return False

@@ -30,9 +30,9 @@ def wait_for(predicate, timeout: float, what: str, poll: float = 0.1):
 class Monitor:
     """A client of the run that keeps every event, the latest heartbeat per actor and the learner status."""
 
-    def __init__(self, endpoint: str, run: str) -> None:
+    def __init__(self, endpoint: str, run: str, config_file: str | None = None) -> None:
         self.keys = Keys(run)
-        self.session = open_session(SessionConfig(connect=(endpoint,)))
+        self.session = open_session(SessionConfig(connect=(endpoint,), config_file=config_file))
         self.events, self.heartbeats, self.status, self.versions = [], {}, {}, []
         self.subs = [self.session.declare_subscriber(self.keys.events(), self._event),
                      self.session.declare_subscriber(self.keys.heartbeat(), self._beat),
@@ -56,5 +56,38 @@ class Monitor:
     def version(self) -> int:
         return self.status.get("version", -1)
 
+    def query(self, service: str, timeout: float = 5.0) -> dict | None:
+        """The status a service serves on its queryable (None: no answer)."""
+        for reply in self.session.get(self.keys.status(service), timeout=timeout):
+            if reply.ok is not None:
+                return decode(reply.ok.payload.to_bytes(), f"{service}_status")
+        return None
+
     def close(self):
         self.session.close()
+
+
+def synthetic_chunk(run: str, actor: str, seq: int, version: int = 0, algo: str = "e2e", steps: int = 8,
+                    incarnation: str = "0.x", seed: int = 0) -> bytes:
+    """A well-formed chunk of random steps (what an intruder who knows the format could send)."""
+    import numpy as np
+
+    from moddec.common.batch import Batch
+    from moddec.common.stack.decision import DecisionSpace
+    from moddec.common.stack.observation import LAYOUT, LAYOUT_VERSION
+    from moddec.common.wire.messages import ChunkId, TrajChunk, encode_chunk
+
+    rng = np.random.default_rng(seed)
+    obs = rng.standard_normal((steps, LAYOUT.size)).astype(np.float32)
+    dones = np.zeros(steps, bool)
+    dones[-1] = True
+    if algo == "lbm":
+        sizes = DecisionSpace().sizes
+        actions = np.stack([rng.integers(0, k, steps) for k in sizes], 1)
+        log_prob, masks = np.full((steps, len(sizes)), -1.0, np.float32), [np.ones((steps, k), bool) for k in sizes]
+    else:
+        actions, log_prob, masks = rng.uniform(-1, 1, (steps, 2)).astype(np.float32), np.full((steps, 2), -1.0, np.float32), None
+    batch = Batch(obs, actions, log_prob, rng.uniform(-1, 1, (steps, 2)).astype(np.float32), np.array([0]), dones,
+                  np.zeros(steps, bool), [""] * steps, obs, masks)
+    return encode_chunk(TrajChunk(run, ChunkId(actor, incarnation, seq), 0, version, algo, "crossroad_merge@25",
+                                  LAYOUT_VERSION, batch, []))

@@ -49,6 +49,7 @@ def test_the_files_are_secrets_and_every_user_has_its_own_password(router):
     assert client["transport"]["auth"]["usrpwd"] == {"user": "actor-1", "password": users["actor-1"]}
 
 
+@pytest.mark.slow
 def test_a_client_without_credentials_or_with_a_wrong_password_is_refused(router, tmp_path):
     endpoint, paths = router
     with pytest.raises(RouterUnreachable):
@@ -94,3 +95,51 @@ def test_grants_refuse_an_actor_named_like_a_service_and_rules_name_every_user()
     acl = router_access(RUN, grants(RUN, ("a",)))
     assert acl["default_permission"] == "deny"
     assert {p["id"] for p in acl["policies"]} >= {"everyone", "user-a", "user-learner", "user-watchdog", "user-operator"}
+
+
+@pytest.mark.slow
+def test_a_run_whose_every_process_logs_in_as_itself_trains_under_the_access_rules(tmp_path):
+    from helpers import Monitor
+
+    from moddec.common.demos.collect import CollectConfig, collect
+    from moddec.common.scenarios import get_scenario
+
+    run, label = "aclrun", "crossroad_merge@25"
+    paths = write_access_files(tmp_path / "access", run, ("actor-0", "actor-1"))
+    collect([get_scenario(label)], tmp_path / "demos", CollectConfig(episodes=3, keep=2))
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    common = ["--run", run, "--router", endpoint]
+    logs = tmp_path / "logs"
+    logs.mkdir()
+
+    def start(name, *args):
+        with open(logs / f"{name}.log", "ab") as out:
+            return subprocess.Popen([sys.executable, "-m", "moddec", *args], stdout=out, stderr=subprocess.STDOUT)
+
+    procs = [start("router", "router", "--listen", endpoint, "--zenoh-config", str(paths["router"]))]
+    try:
+        procs.append(start("learner", "learner", "-s", label, "--algo", "e2e", "--steps", "100000", "--batch", "256",
+                           "--dataset", str(tmp_path / "demos"), "--out", str(tmp_path / "run"), *common,
+                           "--zenoh-config", str(paths["learner"])))
+        procs.append(start("watchdog", "watchdog", *common, "--actors", "2", "--log-dir", str(logs),
+                           "--zenoh-config", str(paths["watchdog"]),
+                           "--actor-zenoh-config", str(tmp_path / "access" / "{actor}.json5"),
+                           "--actor-arg=-s", f"--actor-arg={label}", "--actor-arg=--chunk-steps=64"))
+        m = Monitor(endpoint, run, config_file=str(paths["recorder"]))   # a reader: the recorder's rights
+        try:
+            wait_for(lambda: m.version() >= 3, 180, "three updates from two actors under the access rules")
+            assert set(m.status["actors"]) == {"actor-0", "actor-1"}
+            assert m.status["rejected"] == {}
+            assert {hb["state"] for hb in m.heartbeats.values()} == {"running"}
+            assert m.event("actor_restarted") is None
+        finally:
+            m.close()
+    finally:
+        for p in reversed(procs):
+            p.terminate()
+            try:
+                p.wait(timeout=30)
+            except subprocess.TimeoutExpired:
+                p.kill()
+        for f in sorted(logs.glob("*.log")):
+            print(f"==== {f.name}\n" + f.read_text()[-2000:])

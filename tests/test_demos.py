@@ -183,6 +183,7 @@ def test_writer_killed_mid_episode_is_salvaged_up_to_its_last_complete_chunk(tmp
     assert partial.stat().st_size - out.stat().st_size < 3 * 64 * 1024
 
 
+@pytest.mark.slow
 def test_collection_keeps_the_first_successes_in_seed_order_whatever_the_worker_count(tmp_path):
     variants = [_short("crossroad_merge@25", 40.0)]
     one = collect(variants, tmp_path / "one", CollectConfig(episodes=6, keep=3, workers=1))
@@ -241,6 +242,7 @@ def test_oracle_records_its_planted_decisions_in_a_separate_channel(tmp_path):
         assert "/oracle/decision" in {c.topic for c in make_reader(fh).get_summary().channels.values()}
 
 
+@pytest.mark.slow
 def test_cli_collect_stats_and_salvage(tmp_path):
     runner = CliRunner()
     out = tmp_path / "ds"
@@ -271,6 +273,7 @@ def test_schemas_in_proto_are_valid_json_schema():
     assert STEP.schema_file == "demo_step.v1.schema.json"
 
 
+@pytest.mark.slow
 def test_ensure_dataset_collects_once_then_reuses_and_rebuilds_when_tampered(tmp_path):
     from moddec.common.demos.collect import ensure_dataset
 
@@ -287,6 +290,7 @@ def test_ensure_dataset_collects_once_then_reuses_and_rebuilds_when_tampered(tmp
     rebuilt.verify()
 
 
+@pytest.mark.slow
 def test_a_new_sub_environment_is_added_to_the_dataset_without_dropping_the_others(tmp_path):
     from moddec.common.demos.collect import ensure_dataset
 

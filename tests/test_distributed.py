@@ -11,7 +11,7 @@ from pathlib import Path
 
 import pytest
 import zenoh
-from helpers import Monitor, free_port, wait_for
+from helpers import Monitor, free_port, synthetic_chunk, wait_for
 
 from moddec.common.demos.collect import CollectConfig, collect
 from moddec.common.scenarios import get_scenario
@@ -19,7 +19,7 @@ from moddec.common.wire.messages import encode, message
 
 LABEL = "crossroad_merge@25"
 RUN = "dist-test"
-HANG_TIMEOUT = 3.0
+HANG_TIMEOUT = 6.0   # short, so hangs are found fast, yet above the stalls of a busy 2-core host
 pytestmark = pytest.mark.slow
 
 
@@ -43,7 +43,7 @@ def system(tmp_path_factory):
     procs["learner"] = moddec(*learner_args, log=root / "learner.log")
     procs["watchdog"] = moddec("watchdog", *common, "--actors", "2", "--hang-timeout", str(HANG_TIMEOUT),
                                "--log-dir", str(root / "logs"), "--actor-arg=-s", f"--actor-arg={LABEL}",
-                               "--actor-arg=--chunk-steps=64", log=root / "watchdog.log")
+                               "--actor-arg=--chunk-steps=64", "--actor-arg=--debug-commands", log=root / "watchdog.log")
     monitor = Monitor(endpoint, RUN)
     sys_ = {"root": root, "procs": procs, "monitor": monitor, "endpoint": endpoint, "common": common,
             "learner_args": learner_args}
@@ -69,12 +69,17 @@ def _running(monitor, actor, incarnation=None):
     return hb is not None and hb["state"] == "running" and (incarnation is None or hb["incarnation"] != incarnation)
 
 
-def test_training_progresses_with_two_actors(system):
+def test_training_progresses_with_two_actors_and_no_restart(system):
     m = system["monitor"]
     wait_for(lambda: _running(m, "actor-0") and _running(m, "actor-1"), 60, "both actors running")
     v = m.version()
     wait_for(lambda: m.version() >= v + 2, 60, "two more updates")
     assert set(m.status["actors"]) == {"actor-0", "actor-1"}
+    # no fault injected yet: waiting for the learner's first weights (it infers decisions first) and
+    # building the scene took far longer than the hang time-out, and restarted nobody
+    watchdog = m.query("watchdog")
+    assert {a: s["restarts"] for a, s in watchdog["actors"].items()} == {"actor-0": 0, "actor-1": 0}
+    assert [e for _, e in m.events if e["event"] in ("actor_hung", "actor_dead", "actor_restarted")] == []
 
 
 def test_sigkilled_actor_is_restarted_within_5_s_and_training_goes_on(system):
@@ -88,6 +93,25 @@ def test_sigkilled_actor_is_restarted_within_5_s_and_training_goes_on(system):
     v = m.version()
     wait_for(lambda: m.version() >= v + 2, 60, "updates after the restart")
     assert procs["learner"].poll() is None
+
+
+def test_a_blocked_simulation_loop_in_a_live_process_is_found_within_the_hang_timeout_and_restarted(system):
+    """The case a liveliness token cannot show: the process and its Zenoh session live on (token
+    held), only the simulation loop is stuck; the watchdog must see the heartbeats stop."""
+    m = system["monitor"]
+    wait_for(lambda: _running(m, "actor-0"), 60, "actor-0 running")
+    hb = m.heartbeats["actor-0"]
+    alive = []
+    token_sub = m.session.liveliness().declare_subscriber(m.keys.alive("actor-0"), lambda s: alive.append((time.monotonic(), s.kind)))
+    m.session.put(m.keys.control("actor-0"), encode(message("command", RUN, command="hang", target="actor-0", time=0.0)))
+    t0 = time.monotonic()
+    hung = wait_for(lambda: m.event("actor_hung", "actor-0", after=t0), HANG_TIMEOUT + 10, "the hang of actor-0")
+    assert hung - t0 < HANG_TIMEOUT + 2.0 + 1.0   # the hang time-out plus 2 s, from the last heartbeat (<= 1 s before)
+    # the token lived on until the watchdog killed the process
+    assert all(t >= hung for t, kind in alive if kind == zenoh.SampleKind.DELETE)
+    token_sub.undeclare()
+    wait_for(lambda: m.event("actor_restarted", "actor-0", after=t0), 10, "the restart of actor-0")
+    wait_for(lambda: _running(m, "actor-0", hb["incarnation"]), 60, "actor-0's new incarnation running")
 
 
 def test_sigstopped_actor_is_found_by_heartbeat_progress_and_restarted(system):
@@ -125,9 +149,32 @@ def test_garbage_on_the_trajectory_keys_is_counted_while_training_goes_on(system
     pub.undeclare()
 
 
+def test_a_forged_chunk_changes_nothing_in_the_learner_but_its_rejection_counters(system):
+    m = system["monitor"]
+    wait_for(lambda: m.status.get("state") == "training", 60, "training")
+    before, v = dict(m.status["rejected"]), m.version()
+    pub = m.session.declare_publisher(m.keys.traj("intruder"), congestion_control=zenoh.CongestionControl.BLOCK)
+    forged = {"future_version": [synthetic_chunk(RUN, "intruder", 0, version=v + 90, algo="lbm")],   # a version never published
+              "key_mismatch": [synthetic_chunk(RUN, "actor-1", 10 ** 6, version=v, algo="lbm")]}    # posing as actor-1
+    for payloads in forged.values():
+        for p in payloads:
+            pub.put(p)
+
+    def counted():
+        got = m.status["rejected"]
+        return all(got.get(r, 0) - before.get(r, 0) >= len(p) for r, p in forged.items())
+
+    wait_for(counted, 30, f"rejections {list(forged)} in the learner status")
+    wait_for(lambda: m.version() >= v + 2, 60, "updates after the forgeries")
+    assert max(ver for _, ver in m.versions) < v + 90             # no jump towards the forged version
+    assert "intruder" not in m.status["actors"]
+    assert m.status["actors"]["actor-1"]["chunks"] < 10 ** 6 and m.event("version_jump") is None
+    pub.undeclare()
+
+
 def test_learner_killed_and_restarted_resumes_and_actors_follow(system):
-    """The learner checkpoints every 5 updates here, so a kill loses up to 4: the actors then hold
-    weights the resumed learner never had, and their chunks must make it jump past those versions."""
+    """The learner checkpoints every 5 updates here, so a kill loses up to 4: its journal of published
+    versions makes the resumed learner continue past them, and chunks collected with them are stale."""
     m, procs, root = system["monitor"], system["procs"], system["root"]
     incarnations = {a: m.heartbeats[a]["incarnation"] for a in ("actor-0", "actor-1")}
     wait_for(lambda: m.version() % 5 != 0, 30, "a version between checkpoints")
@@ -188,6 +235,9 @@ def test_single_host_mode_runs_to_completion(tmp_path):
                         "--port", str(free_port()), "--run", "complete"], capture_output=True, text=True, timeout=300)
     assert r.returncode == 0 and "done:" in r.stdout, r.stdout + r.stderr
     assert len((out / "metrics.csv").read_text().splitlines()) == 1 + 4 and (out / "learning_curve.png").exists()
+    watchdog_log = (out / "logs" / "watchdog.log").read_text()
+    assert "actor_started actor-1" in watchdog_log
+    assert not any(e in watchdog_log for e in ("actor_hung", "actor_dead", "actor_restarted")), watchdog_log
     assert _orphans(str(out)) == []
 
 
@@ -215,3 +265,58 @@ def test_single_host_mode_stops_cleanly_on_ctrl_c_and_its_recording_replays(tmp_
     assert replay.returncode == 0, replay.stdout + replay.stderr
     assert "reproduced the recorded weights exactly" in replay.stdout
 
+
+
+class _Sample:
+    def __init__(self, msg: dict) -> None:
+        self.payload = type("Payload", (), {"to_bytes": staticmethod(lambda: encode(msg))})
+
+
+class _IdleBackend:
+    def start(self, slot): pass
+
+    def exit_code(self, slot): return None
+
+    def kill(self, slot): pass
+
+    def close(self): pass
+
+
+def test_start_up_states_have_their_own_clocks_and_only_running_is_judged_by_progress(monkeypatch):
+    from moddec.actor import watchdog as wd
+
+    clock = [100.0]
+    monkeypatch.setattr(wd.time, "monotonic", lambda: clock[0])
+    dog = wd.Watchdog(wd.WatchdogConfig(hang_timeout_s=3.0, scene_timeout_s=20.0, weights_timeout_s=None),
+                      _IdleBackend(), [wd.Slot("a", 0)])
+    slot = dog.slots["a"]
+    dog._start(slot, clock[0])
+
+    def beat(state, steps, after, incarnation="0.x"):
+        clock[0] += after
+        dog._on_heartbeat(_Sample(message("heartbeat", "default", actor="a", incarnation=incarnation, pid=1, state=state,
+                                          sim_steps=steps, chunks_sent=0, last_seq=-1, episodes=0, policy_version=-1,
+                                          time=0.0)))
+        return dog.problem(slot, clock[0], None)
+
+    def silent(seconds):
+        clock[0] += seconds
+        return dog.problem(slot, clock[0], None)
+
+    assert beat("starting", 0, 30.0) is None                  # imports and connecting: within the start grace
+    assert [beat("waiting_weights", 0, 1.0) for _ in range(300)] == [None] * 300  # the learner collects for 5 minutes
+    assert beat("building_scene", 0, 1.0) is None
+    assert silent(15.0) is None                                # no heartbeat while building: its own time-out
+    assert beat("running", 0, 0.0) is None                     # the progress clock starts here
+    assert [beat("running", 20 * i, 1.0) for i in range(1, 10)] == [None] * 9
+    assert beat("running", 180, 2.0) is None
+    assert "no simulation progress" in beat("running", 180, 1.5)   # a stuck loop that still beats
+    # a new incarnation starts afresh; silence while running is a hang, while building the scene not yet
+    assert beat("building_scene", 0, 0.0, incarnation="1.y") is None
+    assert silent(19.0) is None and "no heartbeat" in silent(2.0)
+    assert beat("running", 0, 0.0, incarnation="2.z") is None and "no heartbeat" in silent(3.5)
+    # an explicit limit on waiting for weights
+    dog.cfg = wd.WatchdogConfig(hang_timeout_s=3.0, weights_timeout_s=60.0)
+    assert beat("waiting_weights", 0, 0.0, incarnation="3.w") is None
+    assert [beat("waiting_weights", 0, 1.0, "3.w") for _ in range(59)] == [None] * 59
+    assert "no weights" in beat("waiting_weights", 0, 2.0, "3.w")

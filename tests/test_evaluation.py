@@ -25,6 +25,7 @@ def test_plan_jobs_gives_every_scenario_the_same_seeds_in_chunks():
     assert {j.agent for j in jobs} == {"rule-based"}
 
 
+@pytest.mark.slow
 def test_serial_and_parallel_runs_give_identical_rows():
     cfg = get_scenario("crossroad_merge@25").model_copy(update={"time_limit": 3.0})
     serial = evaluate(plan_jobs("rule-based", [cfg], 2, seed=4), workers=1)           # one job, one driver
@@ -89,6 +90,7 @@ def test_write_rows_round_trips(tmp_path):
     assert not list(tmp_path.rglob("*.tmp"))
 
 
+@pytest.mark.slow
 def test_cli_evaluate_writes_rows_summary_and_plots(tmp_path):
     out = tmp_path / "eval"
     result = subprocess.run([sys.executable, "-m", "moddec.cli", "evaluate", "-a", "rule-based", "-s",

@@ -69,6 +69,7 @@ def test_controls_stay_in_range_and_use_the_brake():
     assert m.reason == "success"
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("seed", [0, 1])
 def test_car_following_keeps_a_gap_and_succeeds(seed):
     gaps = []
@@ -90,6 +91,7 @@ def test_overtake_changes_lane_passes_and_returns():
     assert m.time_taken < 70.0  # the slow leader alone would take far longer
 
 
+@pytest.mark.slow
 def test_turning_left_across_continuous_traffic_accepts_gaps_without_collisions():
     outcomes = [_drive("crossroad_turn_left@26", seed)[2].reason for seed in range(4)]
     assert "collision" not in outcomes, outcomes

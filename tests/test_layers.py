@@ -138,8 +138,15 @@ def test_the_built_wheel_holds_only_the_moddec_namespace_with_its_schemas(tmp_pa
     import sys
     import zipfile
 
-    subprocess.run([sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation", "--quiet", str(ROOT),
-                    "-w", str(tmp_path / "dist")], check=True, capture_output=True, cwd=tmp_path)
+    import shutil
+
+    had_build = (ROOT / "build").exists()
+    try:
+        subprocess.run([sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation", "--quiet", str(ROOT),
+                        "-w", str(tmp_path / "dist")], check=True, capture_output=True, cwd=tmp_path)
+    finally:
+        if not had_build:  # setuptools builds in the source tree: leave no stale copies of the modules there
+            shutil.rmtree(ROOT / "build", ignore_errors=True)
     (wheel,) = (tmp_path / "dist").glob("moddec-*.whl")
     with zipfile.ZipFile(wheel) as z:
         names = z.namelist()

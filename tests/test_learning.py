@@ -70,6 +70,7 @@ def _identity_task(update, iterations: int = 40, seed: int = 0):
     return (greedy == planted(test)).mean(axis=0), results
 
 
+@pytest.mark.slow
 def test_ppo_learns_a_multi_head_identity_task():
     cfg = PPOConfig(entropy_coef=0.001, minibatch=128, epochs=4)
     state = {}
@@ -84,6 +85,7 @@ def test_ppo_learns_a_multi_head_identity_task():
     assert accuracy[0] > 0.9 and accuracy[1] > 0.85, accuracy
 
 
+@pytest.mark.slow
 def test_trpo_learns_a_multi_head_identity_task_within_its_kl_limit():
     ppo, cfg = PPOConfig(entropy_coef=0.001, epochs=2), TRPOConfig(max_kl=0.05)
     state = {}
@@ -107,6 +109,7 @@ def test_masked_decisions_are_never_sampled_and_carry_no_probability():
     assert torch.allclose(out.log_prob[:, 1], torch.zeros(500))
 
 
+@pytest.mark.slow
 def test_discriminator_loss_falls_on_a_fixed_batch():
     torch.manual_seed(0)
     disc = Discriminator(6, 2)
@@ -141,6 +144,7 @@ def _train_tiny_gail(seed, iterations):
     return learner, curve, rng
 
 
+@pytest.mark.slow
 def test_gail_through_a_stand_in_planner_recovers_the_planted_decisions():
     learner, curve, rng = _train_tiny_gail(0, 100)
     held_out = rng.standard_normal((2000, 6)).astype(np.float32)

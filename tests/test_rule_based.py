@@ -45,6 +45,7 @@ def episode(name: str, seed: int):
     return _cache[name, seed]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", ["single_lane_following", "two_lane_following", "overtake"])
 @pytest.mark.parametrize("seed", SEEDS)
 def test_reaches_the_goal_without_collision(name, seed):
@@ -106,6 +107,7 @@ def test_closer_than_the_rss_distance_holds_until_the_gap_has_opened_by_the_rele
     assert at(0.4 * d_min) == (0.0, True)       # below half of it: stop
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name,seed", [("crossroad_merge@21", 0), ("crossroad_merge@25", 1)])
 def test_yields_at_the_stop_line_and_merges_safely(name, seed):
     """The ego approaches the stop line slowly, enters only when the RSS gap to the car that will

@@ -27,6 +27,7 @@ def _certificates(d):
     (d / "client.json5").write_text(f'{{transport: {{link: {{tls: {{root_ca_certificate: "{d}/ca.pem"}}}}}}}}')
 
 
+@pytest.mark.slow
 def test_clients_talk_through_a_tls_router_and_strangers_are_refused(tmp_path):
     _certificates(tmp_path)
     endpoint = f"tls/localhost:{free_port()}"

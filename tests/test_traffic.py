@@ -304,6 +304,7 @@ def test_the_same_car_further_back_stops_at_its_stop_line_instead():
     assert t.s[minor] > 120.0 + 19.0  # and crossed once the major car was through
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("speed, least", [(26.0, (3, 3)), (42.0, (3, 3))])
 def test_through_scene_crossroad_turn_left_traffic_keeps_flowing_on_both_streams(speed, least):
     """60 s of the scenario's continuous traffic (the ego waits at its stop line): no deadlock, no two

@@ -19,6 +19,7 @@ from moddec.common.wire.messages import (MAX_MESSAGE_BYTES, ChunkId, TrajChunk, 
                                   encode_chunk, message, pack_array, policy_from_weights, weights_message)
 from moddec.learner.algo import Learner, LearnerConfig
 from moddec.learner.intake import ChunkIntake, IntakeConfig
+from moddec.actor.service import STATES
 
 RUN = "t"
 
@@ -103,11 +104,12 @@ def test_every_message_matches_its_schema(segments):
     algo, segs = segments
     _validate("traj_chunk", msgpack.unpackb(encode_chunk(_chunk(algo, segs[0], 0)), raw=False))
     _validate("weights", _weights(_learner(algo)))
-    _validate("heartbeat", message("heartbeat", RUN, actor="a0", incarnation="0.x", pid=1, state="running", sim_steps=9,
-                                   chunks_sent=1, last_seq=0, episodes=0, policy_version=0, time=1.0))
+    for state in STATES:
+        _validate("heartbeat", message("heartbeat", RUN, actor="a0", incarnation="0.x", pid=1, state=state, sim_steps=9,
+                                       chunks_sent=1, last_seq=0, episodes=0, policy_version=0, time=1.0))
     _validate("command", message("command", RUN, command="stop", target="actors", time=1.0))
     _validate("watchdog_status", message("watchdog_status", RUN, actors={"a0": {"restarts": 1, "state": "running",
-              "sim_steps": 5, "circuit_open": False, "finished": False}}, events=2, time=1.0))
+              "sim_steps": 5, "circuit_open": False, "finished": False, "state_s": 1.5}}, events=2, time=1.0))
     _validate("event", message("event", RUN, source="watchdog", event="actor_dead", actor="a0", detail="", time=1.0))
     _validate("update", message("update", RUN, version=1, chunks=[["a0", "0.x", 0]], steps=48, checksum="0" * 64,
                                 stats={"x": 1.0}, time=1.0))
@@ -189,13 +191,15 @@ def test_duplicated_and_reordered_chunks_are_used_exactly_once(segments):
     assert intake.steps_received == 4 * 48
 
 
-def test_stale_and_unknown_versions_are_dropped(segments):
+def test_stale_and_future_versions_are_dropped(segments):
     algo, segs = segments
     intake = _intake(algo, max_lag=2)
     assert intake.offer(encode_chunk(_chunk(algo, segs[0], 0, version=1)), version=5) is None
     assert intake.offer(encode_chunk(_chunk(algo, segs[1], 1, version=9)), version=5) is None
     assert intake.offer(encode_chunk(_chunk(algo, segs[2], 2, version=4)), version=5) is not None
-    assert intake.rejected["stale"] == 1 and intake.rejected["unknown_version"] == 1
+    assert intake.rejected["stale"] == 1 and intake.rejected["future_version"] == 1
+    # a version the learner never published is not even counted as received
+    assert intake.steps_received == len(segs[0].batch.obs) + len(segs[2].batch.obs)
     # a pending chunk that goes stale while waiting for a batch is dropped when batches are taken
     assert intake.take(10_000, version=9) is None and intake.rejected["stale"] == 2 and intake.pending_steps == 0
 
@@ -253,3 +257,63 @@ def test_a_chunk_naming_another_actor_than_its_key_changes_nothing_but_the_rejec
     # the same bytes on actor-1's own key are actor-1's chunk
     assert intake.offer(forged, version=0, key=keys.traj("actor-1")) is not None
     assert intake.actors["actor-1"].chunks == 1
+
+
+def test_the_learner_status_names_its_phase_from_the_start_and_matches_its_schema(tmp_path):
+    """Before it is prepared (no demonstrations yet, nothing collected) the learner's status already
+    validates: state starting, version -1 and the phase; each preparation stage it is told about
+    becomes the phase, with its count and an estimate of the time left."""
+    from moddec.learner.service import LearnerService, LearnerServiceConfig
+    from moddec.learner.trainer import TrainConfig
+
+    svc = LearnerService(LearnerServiceConfig(train=TrainConfig(out=str(tmp_path / "run"), envs=0), run=RUN))
+    st = svc.status()
+    _validate("learner_status", st)
+    assert st["state"] == "starting" and st["version"] == -1 and st["phase"]["name"] == "preparing"
+    assert not (tmp_path / "run").exists()   # constructing the service did none of the slow work
+
+    class Stage:
+        def __init__(self, stage, done, total):
+            self.stage, self.done, self.total, self.detail = stage, done, total, ""
+
+    svc.stages(Stage("demonstrations", 0, 200))
+    svc.stages.bars["demonstrations"].started -= 10.0       # 10 s in ...
+    svc.stages(Stage("demonstrations", 50, 200))            # ... a quarter done: about 30 s left
+    st = svc.status()
+    _validate("learner_status", st)
+    phase = st["phase"]
+    assert (phase["name"], phase["done"], phase["total"], phase["unit"]) == ("collecting_demonstrations", 50, 200, "episode")
+    assert 25.0 < phase["eta_s"] < 35.0
+    svc.stages(Stage("demonstrations", 200, 200))
+    svc.stages(Stage("warm start", 3, 20))
+    assert svc.status()["phase"]["name"] == "pre_training" and svc.status()["phase"]["unit"] == "epoch"
+
+
+def test_what_a_stream_of_messages_can_make_grow_is_capped(segments):
+    algo, segs = segments
+    payload = lambda seg, seq, actor="a0", inc="0.x": encode_chunk(_chunk(algo, seg, seq, actor=actor, incarnation=inc))  # noqa: E731
+    intake = ChunkIntake(IntakeConfig(LAYOUT.size, LAYOUT_VERSION, algo, RUN, max_streams=2, max_seq_ahead=10,
+                                      max_pending_steps=2 * 48))
+    assert intake.offer(payload(segs[0], 11), version=0) is None            # too far past the contiguous mark
+    assert intake.rejected["seq_jump"] == 1
+    assert intake.offer(payload(segs[0], 0), version=0) is not None
+    assert intake.offer(payload(segs[1], 0, actor="a1"), version=0) is not None
+    assert intake.offer(payload(segs[2], 0, actor="a2"), version=0) is None   # a third stream: over max_streams
+    assert intake.rejected["capacity"] == 1
+    intake.take(2 * 48, version=0)
+    # a new incarnation of a0 replaces its old one's window instead of needing a new place
+    assert intake.offer(payload(segs[2], 0, inc="1.y"), version=0) is not None
+    assert intake.offer(payload(segs[3], 1, inc="1.y"), version=0) is not None
+    assert intake.offer(payload(segs[1], 2, inc="1.y"), version=0) is None    # the backlog is full (2 chunks)
+    assert intake.rejected["backlog"] == 1
+    assert intake.acknowledged() == {("a0", "1.y"): 1, ("a1", "0.x"): 0}
+
+
+def test_acknowledged_is_the_highest_contiguous_sequence_received(segments):
+    algo, segs = segments
+    intake = _intake(algo)
+    for seq in (1, 0, 3):
+        intake.offer(encode_chunk(_chunk(algo, segs[seq % 4], seq)), version=0)
+    assert intake.acknowledged() == {("a0", "0.x"): 1}      # 2 is missing
+    intake.offer(encode_chunk(_chunk(algo, segs[2], 2)), version=0)
+    assert intake.acknowledged() == {("a0", "0.x"): 3}

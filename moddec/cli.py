@@ -185,7 +185,7 @@ def bench() -> None:
 @click.option("--scenario", "-s", "name", default="all", show_default=True)
 def bench_sim(ticks: int, zombies: str, name: str) -> None:
     """Scene step rate per scenario on one core, and its growth with the number of zombies."""
-    from moddec.common.sim.bench import bench_scenario, bench_traffic, pin_to_one_core
+    from moddec.common.sim.bench import bench_scenario, bench_traffic, measure_tick_cost, pin_to_one_core
 
     core = pin_to_one_core()
     click.echo(f"pinned to core {core}; median of 3 runs of {ticks} ticks each; only Scene.step is timed")
@@ -193,10 +193,14 @@ def bench_sim(ticks: int, zombies: str, name: str) -> None:
         counts = tuple(int(z) for z in zombies.split(",") if z.strip())
     except ValueError:
         raise ModdecError(f"--zombies must be comma-separated integers, got {zombies!r}") from None
-    click.echo(f"{'scenario':28} {'zombies':>7} {'ticks/s':>9} {'ms/tick':>8} {'episodes':>8}")
+    # the reference measured in this run (machine speed varies from day to day): the ego's physics alone
+    bare = measure_tick_cost(ticks)
+    click.echo(f"reference: the ego car's physics alone on a plane, {1 / bare:.0f} ticks/s ({1000 * bare:.3f} ms/tick)")
+    click.echo(f"{'scenario':28} {'zombies':>7} {'ticks/s':>9} {'ms/tick':>8} {'episodes':>8} {'x physics':>9}")
     for cfg in scenario_list(name, None):
         r = bench_scenario(cfg, ticks)
-        click.echo(f"{r.label:28} {r.zombies:7d} {r.ticks_per_s:9.0f} {r.ms_per_tick:8.3f} {r.episodes:8d}")
+        click.echo(f"{r.label:28} {r.zombies:7d} {r.ticks_per_s:9.0f} {r.ms_per_tick:8.3f} {r.episodes:8d}"
+                   f" {r.ms_per_tick / (1000 * bare):9.2f}")
     if counts:
         click.echo("\ntraffic scaling on roundabout_merge (zombies queued on the other three entries):")
         results = bench_traffic(counts, ticks)
@@ -224,14 +228,16 @@ def bench_plan(calls: int, repeats: int) -> None:
 @click.option("--scenario", "-s", "name", default="all", show_default=True)
 def bench_loop_cmd(ticks: int, name: str) -> None:
     """Full-loop ticks/s with the rule-based agent: observe, decide, plan, control, step."""
-    from moddec.common.sim.bench import pin_to_one_core
+    from moddec.common.sim.bench import bench_scenario, pin_to_one_core
     from moddec.common.stack.rollout import bench_loop
 
-    click.echo(f"pinned to core {pin_to_one_core()}; whole episodes, resets included")
-    click.echo(f"{'scenario':28} {'ticks/s':>9} {'episodes':>8}")
+    click.echo(f"pinned to core {pin_to_one_core()}; whole episodes, resets included; the bare scene step "
+               "(Scene.step alone, the same scenario) is measured in the same run as the reference")
+    click.echo(f"{'scenario':28} {'ticks/s':>9} {'episodes':>8} {'scene step/s':>12} {'loop/scene':>10}")
     for cfg in scenario_list(name, None):
         rate, episodes = bench_loop(cfg, ticks)
-        click.echo(f"{cfg.label:28} {rate:9.0f} {episodes:8d}")
+        scene = bench_scenario(cfg, ticks).ticks_per_s
+        click.echo(f"{cfg.label:28} {rate:9.0f} {episodes:8d} {scene:12.0f} {rate / scene:10.0%}")
 
 
 # the other modules' commands, added explicitly (they import nothing from this module)

@@ -34,7 +34,7 @@ from moddec.common.wire.session import SessionConfig, open_session
 from moddec.common.wire.signals import exit_on_signals, stop_on_signals
 from moddec.learner.intake import ChunkIntake, IntakeConfig
 from moddec.learner.journal import VersionJournal
-from moddec.learner.trainer import Trainer, TrainConfig
+from moddec.learner.trainer import Trainer, TrainConfig, check_dataset
 
 log = logging.getLogger("moddec.learner")
 
@@ -73,6 +73,7 @@ class LearnerService:
         # cheap: the slow preparation (demonstrations, inferred decisions, warm start) runs in run(),
         # with the status already served, its stages reported through self.stages
         self.stages = Stages(units=STAGE_UNITS)
+        check_dataset(cfg.train)   # a missing or incomplete --dataset is an error now, not after connecting
         self.trainer = Trainer(cfg.train, resume=ckpt if self.resumed else None, on_progress=self.stages)
         self.intake = ChunkIntake(IntakeConfig(LAYOUT.size, LAYOUT_VERSION, cfg.train.algo, cfg.run, cfg.max_lag))
         self.journal = VersionJournal(Path(cfg.train.out) / "versions.jsonl")

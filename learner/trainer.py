@@ -126,18 +126,26 @@ def sample_efficiency(metrics_csv: Path, target: float, key: str = "eval_success
     return None
 
 
+def check_dataset(cfg: TrainConfig) -> Dataset | None:
+    """The given dataset (``cfg.dataset``), checked cheaply (its index only) for what the run needs:
+    a clear error at start-up, before any connection or collection; None when the run collects its own."""
+    if not cfg.dataset:
+        return None
+    root = Path(cfg.dataset)
+    if not root.exists():
+        raise ValueError(f"dataset {root} does not exist; collect one with `moddec demos collect --out {root}`, "
+                         "or leave out --dataset to collect demonstrations on first use")
+    ds = Dataset(root)
+    missing = [v.label for v in expand_scenarios(cfg.scenarios) if v.label not in ds.labels]
+    if missing:
+        raise ValueError(f"dataset {root} has no demonstrations for {', '.join(missing)} (it has {', '.join(ds.labels)})")
+    return ds
+
+
 def load_expert(cfg: TrainConfig, progress=None) -> Dataset:
     variants = expand_scenarios(cfg.scenarios)
     if cfg.dataset:
-        root = Path(cfg.dataset)
-        if not root.exists():
-            raise ValueError(f"dataset {root} does not exist; collect one with `moddec demos collect --out {root}`, "
-                             "or leave out --dataset to collect demonstrations on first use")
-        ds = Dataset(root)
-        missing = [v.label for v in variants if v.label not in ds.labels]
-        if missing:
-            raise ValueError(f"dataset {root} has no demonstrations for {', '.join(missing)} (it has {', '.join(ds.labels)})")
-        return ds
+        return check_dataset(cfg)
     return ensure_dataset(variants, Path(cfg.demos_dir),
                           CollectConfig(episodes=cfg.demo_attempts, keep=cfg.demo_keep, workers=2), progress=progress)
 

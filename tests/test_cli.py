@@ -1,11 +1,11 @@
 """The moddec command line, run as a user runs it."""
 
-import pytest
 import json
 import subprocess
 import sys
 
 import imageio.v3 as iio
+import pytest
 from click.testing import CliRunner
 
 from moddec.common.scenarios import SCENARIOS
@@ -89,3 +89,11 @@ def test_progress_in_logs_is_lines_with_the_rate_and_the_time_left(monkeypatch):
     assert any(line.startswith("collecting: 20/100 episode (20 %)") and "about 0:40 left" in line for line in lines)
     assert any("40/100 episode (40 %)" in line and "2 episode/s" in line for line in lines)
     assert lines[-1].endswith("— done") and len(lines) <= 8
+
+
+def test_the_learner_refuses_a_missing_dataset_before_it_connects(tmp_path):
+    # no router listens on port 1: the dataset error must come first, not after the connect time-out
+    r = subprocess.run([sys.executable, "-m", "moddec", "learner", "--dataset", str(tmp_path / "nowhere"),
+                        "--router", "tcp/127.0.0.1:1", "--connect-timeout", "30", "--out", str(tmp_path / "run")],
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2 and "nowhere does not exist" in r.stderr and "router" not in r.stderr, r.stderr

@@ -10,14 +10,14 @@ import subprocess
 import msgpack
 import numpy as np
 import pytest
+from helpers import synthetic_chunk
 from jsonschema import Draft202012Validator
 
-from moddec.common.batch import Batch
 from moddec.common.recording.mcap_file import read_all, salvage
 from moddec.common.recording.recorder import Recorder, RecorderConfig
 from moddec.common.stack.observation import LAYOUT, LAYOUT_VERSION
 from moddec.common.wire.keys import Keys
-from moddec.common.wire.messages import ChunkId, TrajChunk, decode_chunk, encode, encode_chunk, message
+from moddec.common.wire.messages import decode_chunk, encode, message
 
 RUN = "t"
 KEYS = Keys(RUN)
@@ -30,16 +30,8 @@ def _status(i, run=RUN):
 
 
 def _chunk(i, steps, actor="a0", run=RUN):
-    """A valid end-to-end chunk of ``steps`` random steps (about 1.1 kB each)."""
-    rng = np.random.default_rng(i)
-    obs = rng.standard_normal((steps, LAYOUT.size)).astype(np.float32)
-    dones = np.zeros(steps, bool)
-    dones[-1] = True
-    batch = Batch(obs, rng.uniform(-1, 1, (steps, 2)).astype(np.float32), np.full((steps, 2), -1.0, np.float32),
-                  rng.uniform(-1, 1, (steps, 2)).astype(np.float32), np.array([0]), dones, np.zeros(steps, bool),
-                  [""] * steps, obs)
-    return encode_chunk(TrajChunk(run, ChunkId(actor, "0.x", i), 0, 0, "e2e", "crossroad_merge@25", LAYOUT_VERSION,
-                                  batch, []))
+    """A valid end-to-end chunk of ``steps`` random steps (about 2.2 kB each)."""
+    return synthetic_chunk(run, actor, i, steps=steps, seed=i)
 
 
 def _feed(rec, items):

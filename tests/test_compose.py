@@ -102,6 +102,9 @@ def test_training_progresses_and_the_recorder_writes(stack):
     wait_for(lambda: len(m.heartbeats) >= 2, 60, "heartbeats of both actor containers")
     restarts = {a: s["restarts"] for a, s in m.query("watchdog")["actors"].items()}
     assert len(restarts) == 2 and set(restarts.values()) == {0}, restarts   # start-up restarted nobody
+    # the learner collected the small dataset the test asked for (MODDEC_DEMO_KEEP reaches its container)
+    index = json.loads((volume_path("datasets") / "expert" / "index.json").read_text())
+    assert {v["episodes"] for v in index["variants"].values()} == {2}, index["variants"]
     v = m.version()
     wait_for(lambda: m.version() >= v + 2, 120, "more updates")
     wait_for(lambda: list((volume_path("recordings") / RUN).glob("*.mcap.partial")), 60, "an MCAP file being recorded")

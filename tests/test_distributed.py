@@ -133,19 +133,24 @@ def test_garbage_on_the_trajectory_keys_is_counted_while_training_goes_on(system
     m = system["monitor"]
     before = dict(m.status["rejected"])
     v = m.version()
-    pub = m.session.declare_publisher(m.keys.traj("intruder"), congestion_control=zenoh.CongestionControl.BLOCK)
     bad = {"malformed": [b"\xc1garbage", b"\x85\xa1v"], "oversized": [b"\x00" * (17 * 1024 * 1024)],
            "wrong_version": [encode({"v": 99, "type": "traj_chunk"})], "invalid": [encode(message("traj_chunk", RUN))]}
-    for payloads in bad.values():
+    _send_and_see_rejected(m, before, bad)
+    wait_for(lambda: m.version() >= v + 2, 60, "updates after the garbage")
+
+
+def _send_and_see_rejected(m, before: dict, payloads_by_reason: dict) -> None:
+    """Put the payloads on an intruder's trajectory key; wait until the learner counts each under its reason."""
+    pub = m.session.declare_publisher(m.keys.traj("intruder"), congestion_control=zenoh.CongestionControl.BLOCK)
+    for payloads in payloads_by_reason.values():
         for p in payloads:
             pub.put(p)
 
     def counted():
         got = m.status["rejected"]
-        return all(got.get(r, 0) - before.get(r, 0) >= len(p) for r, p in bad.items())
+        return all(got.get(r, 0) - before.get(r, 0) >= len(p) for r, p in payloads_by_reason.items())
 
-    wait_for(counted, 30, f"rejections {bad.keys()} in the learner status")
-    wait_for(lambda: m.version() >= v + 2, 60, "updates after the garbage")
+    wait_for(counted, 30, f"rejections {list(payloads_by_reason)} in the learner status")
     pub.undeclare()
 
 
@@ -153,23 +158,13 @@ def test_a_forged_chunk_changes_nothing_in_the_learner_but_its_rejection_counter
     m = system["monitor"]
     wait_for(lambda: m.status.get("state") == "training", 60, "training")
     before, v = dict(m.status["rejected"]), m.version()
-    pub = m.session.declare_publisher(m.keys.traj("intruder"), congestion_control=zenoh.CongestionControl.BLOCK)
     forged = {"future_version": [synthetic_chunk(RUN, "intruder", 0, version=v + 90, algo="lbm")],   # a version never published
               "key_mismatch": [synthetic_chunk(RUN, "actor-1", 10 ** 6, version=v, algo="lbm")]}    # posing as actor-1
-    for payloads in forged.values():
-        for p in payloads:
-            pub.put(p)
-
-    def counted():
-        got = m.status["rejected"]
-        return all(got.get(r, 0) - before.get(r, 0) >= len(p) for r, p in forged.items())
-
-    wait_for(counted, 30, f"rejections {list(forged)} in the learner status")
+    _send_and_see_rejected(m, before, forged)
     wait_for(lambda: m.version() >= v + 2, 60, "updates after the forgeries")
     assert max(ver for _, ver in m.versions) < v + 90             # no jump towards the forged version
     assert "intruder" not in m.status["actors"]
     assert m.status["actors"]["actor-1"]["chunks"] < 10 ** 6 and m.event("version_jump") is None
-    pub.undeclare()
 
 
 def test_learner_killed_and_restarted_resumes_and_actors_follow(system):

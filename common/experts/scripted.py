@@ -48,7 +48,7 @@ class ScriptedExpert:
         delay = max(1, round(self.style.reaction_delay / scene.sim.tick))
         self._accel_queue: deque[float] = deque([0.0] * delay, maxlen=delay)
         self._steer_noise = self._pedal_noise = 0.0
-        self._lat_from, self._lat_to, self._lat_s0, self._lat_len = 0.0, 0.0, 0.0, 1.0
+        self._lat_from, self._lat_to, self._lat_start, self._lat_len = 0.0, 0.0, 0.0, 1.0
         self._stage = "cruise"   # overtake: cruise -> left -> pass -> right -> cruise
         self._overtaken: int | None = None
         self._committed: set[str] = set()
@@ -57,12 +57,12 @@ class ScriptedExpert:
 
     # ---- lateral: where the wheel points ----------------------------------------------------------
     def _lateral_offset(self, s: float) -> float:
-        return self._lat_from + (self._lat_to - self._lat_from) * _smoothstep((s - self._lat_s0) / self._lat_len)
+        return self._lat_from + (self._lat_to - self._lat_from) * _smoothstep((s - self._lat_start) / self._lat_len)
 
     def _change_lane(self, scene: Scene, to: float) -> None:
         s = scene.route_pos.s
         self._lat_from, self._lat_to = self._lateral_offset(s), to
-        self._lat_s0, self._lat_len = s, max(15.0, scene.state.speed * self.style.lane_change_time)
+        self._lat_start, self._lat_len = s, max(15.0, scene.state.speed * self.style.lane_change_time)
 
     def _steer(self, scene: Scene) -> float:
         st, m, route = scene.state, scene.ego.model, scene.route

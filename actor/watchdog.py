@@ -11,6 +11,8 @@ without heartbeats), ``weights_timeout_s`` to get the learner's first weights (h
 meanwhile; by default it may wait as long as the learner takes). Restarts
 back off exponentially, and after ``max_restarts`` within ``restart_window_s`` a circuit breaker
 stops restarting that actor. Every event is logged and published; the status is served.
+While the watchdog has lost its router it cannot hear anyone: its clocks of heartbeats and
+progress stand still, so a router restart makes no actor look hung.
 """
 
 from __future__ import annotations
@@ -198,6 +200,12 @@ class Watchdog:
         else:
             self._check(slot, t)
 
+    def _hold_clocks(self, t: float) -> None:
+        with self._lock:
+            for slot in self.slots.values():
+                if slot.last_beat_at is not None:
+                    slot.last_beat_at = slot.last_progress_at = t
+
     def status(self) -> dict:
         with self._lock:
             t = time.monotonic()
@@ -228,6 +236,8 @@ class Watchdog:
             last_discovery = time.monotonic()
             while not self.stop.is_set() and not self.all_finished:
                 t = time.monotonic()
+                if not s.info.routers_zid():   # deaf, not facing silence: the clocks stand still
+                    self._hold_clocks(t)
                 if hasattr(self.backend, "discover") and t - last_discovery > self.cfg.discover_s:
                     last_discovery = t
                     for slot in self.backend.discover():

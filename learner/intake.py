@@ -8,6 +8,14 @@ the actor its key names (``key_mismatch``), its policy version one the learner h
 stream of messages could make grow — the de-duplication state, the backlog, the sequence numbers
 ahead of the contiguous mark — has a cap from ``IntakeConfig`` (``capacity``, ``backlog``,
 ``seq_jump``).
+
+Delivery is at least once, use exactly once: the intake tracks per actor incarnation which
+sequence numbers it has *received* (so a resent chunk counts once) and which it is *done with*
+(used in an update, stale, dropped, or surplus after training ended). The service checkpoints the
+done-with windows (``state``) and acknowledges them only once written, so an acknowledgement
+survives a learner crash; chunks received but not yet used are lost with a crash and, never
+acknowledged, are resent by their actors to the restarted learner, whose received windows start
+from the checkpoint's (``restore``).
 """
 
 from __future__ import annotations
@@ -34,6 +42,17 @@ class SeqWindow:
     """The sequence numbers received from one actor incarnation: all below ``next``, and ``above``."""
     next: int = 0
     above: set = field(default_factory=set)
+
+    def mark(self) -> int:
+        """The highest sequence number up to which every one is in the window (-1: none)."""
+        return self.next - 1
+
+    def as_list(self) -> list:
+        return [self.next, sorted(self.above)]
+
+    @classmethod
+    def from_list(cls, x: list) -> "SeqWindow":
+        return cls(int(x[0]), set(int(v) for v in x[1]))
 
     def add(self, seq: int) -> bool:
         """Record ``seq``; False if it was received before."""
@@ -69,9 +88,14 @@ class ChunkIntake:
 
     def __post_init__(self) -> None:
         self._pending: list[TrajChunk] = []
-        self._seen: dict[tuple[str, str], SeqWindow] = {}
+        self._seen: dict[tuple[str, str], SeqWindow] = {}      # received
+        self._settled: dict[tuple[str, str], SeqWindow] = {}   # received and done with
         self._lock = threading.Lock()
         self.floor = 0           # chunks collected with versions below this are stale whatever the lag
+        self.closed = False      # training has ended: what still arrives is acknowledged as surplus
+        self.surplus_steps = 0
+        self.used_steps = 0
+        self.discarded_steps: Counter = Counter()   # received, never used: stale, unfinished_episode
 
     @property
     def pending_steps(self) -> int:
@@ -127,10 +151,23 @@ class ChunkIntake:
             counts.episodes += len(chunk.episodes)
             counts.open_episode = max(counts.open_episode, chunk.episode + len(chunk.episodes))
             self.steps_received += n
+            if self.closed:
+                self.surplus_steps += n
+                self._settle(chunk)
+                return None
             if not self._fresh(chunk, version):
+                self._discard(chunk, "stale")
                 return None
             self._pending.append(chunk)
             return chunk
+
+    def _discard(self, chunk: TrajChunk, reason: str) -> None:
+        self.discarded_steps[reason] += len(chunk.batch.obs)
+        self._settle(chunk)
+
+    def _settle(self, chunk: TrajChunk) -> None:
+        key = (chunk.id.actor, chunk.id.incarnation)
+        self._settled.setdefault(key, SeqWindow()).add(chunk.id.seq)
 
     def _window(self, actor: str, incarnation: str) -> SeqWindow | None:
         """The incarnation's sequence window; a new one only while fewer than ``max_streams`` are
@@ -142,6 +179,7 @@ class ChunkIntake:
         if len(self._seen) >= self.cfg.max_streams:
             current = {(a, c.incarnation) for a, c in self.actors.items() if a != actor} | {key}
             self._seen = {k: w for k, w in self._seen.items() if k in current}
+            self._settled = {k: w for k, w in self._settled.items() if k in current}
             if len(self._seen) >= self.cfg.max_streams:
                 return None
         self._seen[key] = window = SeqWindow()
@@ -150,11 +188,56 @@ class ChunkIntake:
     def acknowledged(self) -> dict[tuple[str, str], int]:
         """Per (actor, incarnation): the highest sequence number up to which every chunk was received (-1: none)."""
         with self._lock:
-            return {k: w.next - 1 for k, w in self._seen.items()}
+            return {k: w.mark() for k, w in self._seen.items()}
 
-    def _fresh(self, chunk: TrajChunk, version: int) -> bool:
+    def settled(self) -> dict[tuple[str, str], int]:
+        """Per (actor, incarnation): the highest sequence number up to which every chunk is done with."""
+        with self._lock:
+            return {k: w.mark() for k, w in self._settled.items()}
+
+    def close(self) -> int:
+        """Training has ended: the pending chunks and everything that still arrives are surplus,
+        received and acknowledged but never used; returns the pending steps so settled."""
+        with self._lock:
+            self.closed = True
+            steps = self._pending_steps()
+            for c in self._pending:
+                self._settle(c)
+            self._pending = []
+            self.surplus_steps += steps
+            return steps
+
+    def state(self) -> dict:
+        """What a checkpoint keeps: the done-with windows and the counts, less the chunks still
+        pending (a crash loses those, their actors resend them, and they are counted again)."""
+        with self._lock:
+            counts = {a: vars(c).copy() for a, c in self.actors.items()}
+            for c in self._pending:
+                counts[c.id.actor]["chunks"] -= 1
+                counts[c.id.actor]["steps"] -= len(c.batch.obs)
+            return {"settled": [[a, i, *w.as_list()] for (a, i), w in self._settled.items()],
+                    "actors": counts, "steps_received": self.steps_received - self._pending_steps(),
+                    "surplus_steps": self.surplus_steps, "used_steps": self.used_steps, "rejected": dict(self.rejected),
+                    "discarded_steps": dict(self.discarded_steps)}
+
+    def restore(self, state: dict) -> None:
+        """Continue from a checkpoint's ``state()``: received is what was done with then."""
+        with self._lock:
+            self._settled = {(a, i): SeqWindow.from_list([nxt, above]) for a, i, nxt, above in state["settled"]}
+            self._seen = {k: SeqWindow(w.next, set(w.above)) for k, w in self._settled.items()}
+            self.actors.clear()
+            self.actors.update({a: ActorCounts(**c) for a, c in state["actors"].items()})
+            self.steps_received, self.surplus_steps = state["steps_received"], state["surplus_steps"]
+            self.used_steps = state["used_steps"]
+            self.rejected.clear()
+            self.rejected.update(state["rejected"])
+            self.discarded_steps.clear()
+            self.discarded_steps.update(state.get("discarded_steps", {}))
+
+    def _fresh(self, chunk: TrajChunk, version: int, count: bool = True) -> bool:
         if version - chunk.policy_version > self.cfg.max_lag or chunk.policy_version < self.floor:
-            self._reject("stale")
+            if count:
+                self._reject("stale")
             return False
         return True
 
@@ -162,7 +245,10 @@ class ChunkIntake:
         """Chunks totalling at least ``steps`` steps in arrival order, once that many are pending;
         chunks that went stale while waiting are dropped (and counted) here."""
         with self._lock:
-            self._pending = [c for c in self._pending if self._fresh(c, version)]
+            for c in self._pending:
+                if not self._fresh(c, version):
+                    self._discard(c, "stale")
+            self._pending = [c for c in self._pending if self._fresh(c, version, count=False)]
             total, cut = 0, None
             for i, c in enumerate(self._pending):
                 total += len(c.batch.obs)
@@ -172,6 +258,9 @@ class ChunkIntake:
             if cut is None:
                 return None
             out, self._pending = self._pending[:cut], self._pending[cut:]
+            for c in out:
+                self._settle(c)
+            self.used_steps += total
             self.lags = (self.lags + [version - c.policy_version for c in out])[-1000:]
             return out
 
@@ -187,6 +276,9 @@ class ChunkIntake:
             drop = {id(c) for c in self._pending if c.id.actor == actor and c.id.incarnation == counts.incarnation
                     and c.episode + len(c.episodes) == counts.open_episode and not c.batch.reasons[-1]}
             steps = sum(len(c.batch.obs) for c in self._pending if id(c) in drop)
+            for c in self._pending:
+                if id(c) in drop:
+                    self._discard(c, "unfinished_episode")
             self._pending = [c for c in self._pending if id(c) not in drop]
             if drop:
                 self.rejected["unfinished_episode"] += len(drop)
@@ -196,6 +288,7 @@ class ChunkIntake:
         with self._lock:  # the reader thread adds actors and counts while the main loop reports
             lags = self.lags[-1000:]
             return {"rejected": dict(self.rejected), "steps_received": self.steps_received,
-                    "pending_steps": self._pending_steps(),
+                    "pending_steps": self._pending_steps(), "surplus_steps": self.surplus_steps,
+                    "used_steps": self.used_steps, "discarded_steps": dict(self.discarded_steps),
                     "actors": {a: vars(c).copy() for a, c in self.actors.items()},
                     "lag": {"mean": float(sum(lags) / len(lags)) if lags else 0.0, "max": max(lags) if lags else 0}}

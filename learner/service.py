@@ -11,12 +11,21 @@ loses an update; every published version is also written to an append-only journ
 versions only increase, data collected with the lost ones is stale, and the learner learns this
 from its own durable state, never from what a chunk claims (a chunk stamped with a version the
 learner has not published is refused as ``future_version``).
+
+Acknowledgements (``acks``, about once a second and after every update) tell each actor
+incarnation how far the learner has received its chunks and how far it holds them durably: a
+chunk is durable once it is done with (used, stale, dropped) and a checkpoint holding that fact
+is written, so a crash never loses an acknowledged chunk. When training is done the learner stops
+the actors and drains: what still arrives is acknowledged as surplus (``final``) until every actor
+has gone or ``drain_s`` has passed. A full disk pauses the learner (nothing is published that is
+not written down: checkpoint, journal) and it retries until there is room again.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import logging
+import secrets
 import threading
 import time
 from dataclasses import dataclass, field
@@ -29,7 +38,7 @@ from moddec.common.batch import concat_batches
 from moddec.common.progress import Stages, progress as progress_display
 from moddec.common.stack.observation import LAYOUT, LAYOUT_VERSION
 from moddec.common.wire.keys import DEFAULT_RUN, Keys
-from moddec.common.wire.messages import command_callback, encode, message, now, weights_message
+from moddec.common.wire.messages import Ack, ack_message, command_callback, encode, message, now, weights_message
 from moddec.common.wire.session import SessionConfig, open_session
 from moddec.common.wire.signals import exit_on_signals, stop_on_signals
 from moddec.learner.intake import ChunkIntake, IntakeConfig
@@ -54,6 +63,9 @@ class LearnerServiceConfig:
     resume: bool = field(default=True, metadata={
         "help": "Continue from the run folder's checkpoint when it exists (--no-resume: start afresh)."})
     stop_actors_when_done: bool = True
+    drain_s: float = field(default=30.0, metadata={
+        "help": "When training is done: how long to keep acknowledging the actors' last chunks while they stop."})
+    retry_disk_s: float = 5.0      # a full disk: how often to try writing the checkpoint or journal again
     session: SessionConfig = field(default_factory=SessionConfig)
 
     def __post_init__(self) -> None:
@@ -68,6 +80,7 @@ class LearnerService:
         self.cfg, self.keys = cfg, Keys(cfg.run)
         self.stop = threading.Event()
         self._checkpoint_now = threading.Event()
+        self._finish_now = threading.Event()   # the `finish` command: done now, as if the target were reached
         ckpt = Path(cfg.train.out) / "checkpoint.pt"
         self.resumed = cfg.resume and ckpt.exists()
         # cheap: the slow preparation (demonstrations, inferred decisions, warm start) runs in run(),
@@ -83,10 +96,14 @@ class LearnerService:
         self.prepared = False
         self._rate = (time.monotonic(), self.intake.steps_received)
         self.steps_per_s = 0.0
+        self.training = ""             # this training's random id (kept in the checkpoint), known once prepared
+        self.durable: dict[tuple[str, str], int] = {}   # the done-with marks of the last checkpoint written
+        self.final = False             # training has ended: acknowledgements are final
+        self.alive_actors: set[str] = set()
 
     # ---- messages -----------------------------------------------------------------------------
     def _weights(self) -> bytes:
-        self.latest_checksum, payload = learner_weights(self.trainer.learner, self.cfg.run, self.version)
+        self.latest_checksum, payload = learner_weights(self.trainer.learner, self.cfg.run, self.version, self.training)
         return payload
 
     def status(self) -> dict:
@@ -126,7 +143,12 @@ class LearnerService:
                  self.cfg.train.uses_inferred_decisions else "")
         with exit_on_signals():   # minutes of collection: SIGTERM exits at once
             self.trainer.prepare()
-        self.version = self.trainer.checkpoint_extra.get("weights_version", self.trainer.learner.updates)
+        extra = self.trainer.checkpoint_extra
+        self.version = extra.get("weights_version", self.trainer.learner.updates)
+        self.training = extra.setdefault("training", secrets.token_hex(8))
+        if "intake" in extra:           # a resumed learner: what it was done with, and its counts
+            self.intake.restore(extra["intake"])
+            self.durable = self.intake.settled()
         if not self.resumed:
             self.journal.reset()
         published = self.journal.highest()
@@ -161,10 +183,18 @@ class LearnerService:
 
     def _on_alive(self, sample: zenoh.Sample) -> None:
         actor = self.keys.last_segment(sample.key_expr)
-        if sample.kind == zenoh.SampleKind.DELETE and actor != "learner":
-            dropped = self.intake.forget(actor)
-            if dropped:
-                self._event("partial_discarded", f"{dropped} pending steps of a dead actor", actor)
+        if actor == "learner":
+            return
+        if sample.kind == zenoh.SampleKind.PUT:
+            self.alive_actors.add(actor)
+            return
+        self.alive_actors.discard(actor)
+        if not self.session.info.routers_zid():   # we lost the router, not the actor: its tokens come back
+            log.info("%s's token vanished with the router; its pending chunks stay", actor)
+            return
+        dropped = self.intake.forget(actor)
+        if dropped:
+            self._event("partial_discarded", f"{dropped} pending steps of a dead actor", actor)
 
     def _jump(self, lost: int) -> None:
         """Version past ``lost`` (published before a crash, not in the checkpoint: the journal says
@@ -178,8 +208,60 @@ class LearnerService:
     def _publish_weights(self, pub) -> None:
         """The current weights, journalled (durably) before they go out."""
         self.latest_weights = self._weights()
-        self.journal.record(self.version, self.latest_checksum)
+        self._persist("version journal", lambda: self.journal.record(self.version, self.latest_checksum))
         pub.put(self.latest_weights)
+
+    def _publish_acks(self) -> None:
+        """Per actor incarnation: received (in memory) and durable (in the last checkpoint written)."""
+        streams = {k: Ack(r, self.durable.get(k, -1)) for k, r in self.intake.acknowledged().items()}
+        self.acks_pub.put(encode(ack_message(self.cfg.run, self.training, streams, self.final)))
+        self._last_acks = time.monotonic()
+
+    def _checkpoint(self) -> None:
+        """A checkpoint with the intake's state; its done-with marks become durable once it is written."""
+        state = self.intake.state()
+        self.trainer.checkpoint_extra["intake"] = state
+        self._persist("checkpoint", self.trainer.checkpoint)
+        self.durable = {(a, i): nxt - 1 for a, i, nxt, _ in state["settled"]}
+
+    def _persist(self, what: str, write) -> None:
+        """``write()``, retried every ``retry_disk_s`` while the disk refuses (full, read-only):
+        meanwhile nothing is published but the status and acknowledgements (received, never durable)."""
+        failing = None
+        while True:
+            try:
+                write()
+                break
+            except OSError as e:
+                if failing is None:
+                    failing, previous = time.monotonic(), self.state
+                    self.state = "disk_error"
+                    self._event("disk_error", f"{what}: {e}; retrying every {self.cfg.retry_disk_s:g} s")
+                if self.stop.is_set():
+                    raise
+                self._publish_status(self.status_pub)
+                self._publish_acks()
+                self.stop.wait(self.cfg.retry_disk_s)
+        if failing is not None:
+            self.state = previous
+            self._event("disk_ok", f"{what} written after {time.monotonic() - failing:.0f} s")
+
+    def _drain(self) -> None:
+        """Training is done: acknowledge everything received as final until the actors are gone."""
+        self.intake.close()
+        self.final = True
+        end = time.monotonic() + self.cfg.drain_s
+        while time.monotonic() < end:
+            self.durable = self.intake.settled()
+            self._publish_acks()
+            if not self.alive_actors:
+                break
+            time.sleep(0.25)
+        self.durable = self.intake.settled()
+        self._publish_acks()
+        self._publish_status(self.status_pub)
+        if self.alive_actors:
+            log.info("drain: %s still alive after %.0f s", ", ".join(sorted(self.alive_actors)), self.cfg.drain_s)
 
     # ---- the loop -----------------------------------------------------------------------------
     def run(self, progress=None) -> int:
@@ -197,29 +279,33 @@ class LearnerService:
                                                            unit="update")
             token = s.liveliness().declare_token(self.keys.alive("learner"))
             weights_pub = s.declare_publisher(self.keys.weights, congestion_control=zenoh.CongestionControl.BLOCK)
-            status_pub = s.declare_publisher(self.keys.status("learner"))
+            self.status_pub = status_pub = s.declare_publisher(self.keys.status("learner"))
+            self.acks_pub = s.declare_publisher(self.keys.acks)
             updates_pub = s.declare_publisher(self.keys.updates, congestion_control=zenoh.CongestionControl.BLOCK)
             traj_sub = s.declare_subscriber(self.keys.traj(), zenoh.handlers.FifoChannel(cfg.queue))
             self.latest_weights, self.latest_status = self._weights(), encode(self.status())
             queryables = [s.declare_queryable(self.keys.weights, lambda q: q.reply(q.key_expr, self.latest_weights)),
                           status_q]
-            others = [s.liveliness().declare_subscriber(self.keys.alive(), self._on_alive),
+            others = [s.liveliness().declare_subscriber(self.keys.alive(), self._on_alive, history=True),
                       s.declare_subscriber(self.keys.control("learner"), command_callback(
-                          {"stop": self.stop.set, "checkpoint": self._checkpoint_now.set}, log))]
+                          {"stop": self.stop.set, "checkpoint": self._checkpoint_now.set,
+                           "finish": self._finish_now.set}, log))]
             reader = threading.Thread(target=self._read_chunks, args=(traj_sub,), name="chunk-intake", daemon=True)
             reader.start()
             self._event("learner_resumed" if self.resumed else "learner_started",
                         f"version {self.version}, {tr.env_steps} steps, target {cfg.train.steps}")
             self._publish_weights(weights_pub)
-            last_status = 0.0
-            while tr.iteration < tr.iterations and not self.stop.is_set():
+            last_status = self._last_acks = 0.0
+            while tr.iteration < tr.iterations and not self.stop.is_set() and not self._finish_now.is_set():
                 if self._checkpoint_now.is_set():
                     self._checkpoint_now.clear()
-                    tr.checkpoint()
+                    self._checkpoint()
                 chunks = self.intake.take(cfg.train.batch, self.version)
                 if chunks is None:
                     if time.monotonic() - last_status > 0.5:
                         last_status = self._publish_status(status_pub)
+                    if time.monotonic() - self._last_acks > 1.0:
+                        self._publish_acks()
                     time.sleep(0.005)
                     continue
                 self.state = "training"
@@ -228,20 +314,29 @@ class LearnerService:
                 row["policy_lag"] = float(sum(self.version - c.policy_version for c in chunks) / len(chunks))
                 self.version += 1
                 tr.checkpoint_extra["weights_version"] = self.version
-                tr.record(row, writer, progress)       # checkpoints (every update by default) before we publish
+                try:
+                    tr.record(row, writer, progress, checkpoint=False)
+                except OSError as e:   # metrics.csv or TensorBoard on a full disk: the row is lost, not the run
+                    log.warning("update %d: metrics not written (%s)", tr.iteration, e)
+                if tr.checkpoint_due:
+                    self._checkpoint()       # every update by default, and always before we publish
                 self._publish_weights(weights_pub)
                 updates_pub.put(encode(message("update", cfg.run, version=self.version, steps=len(batch.obs),
                                                chunks=[c.id.as_list() for c in chunks], checksum=self.latest_checksum,
                                                stats={k: v for k, v in row.items() if isinstance(v, (int, float))},
                                                time=now())))
                 last_status = self._publish_status(status_pub)
-            tr.checkpoint()
-            self.state = "done" if tr.iteration >= tr.iterations else "stopping"
+                self._publish_acks()
+            self._checkpoint()
+            self.state = "done" if tr.iteration >= tr.iterations or self._finish_now.is_set() else "stopping"
             self._publish_status(status_pub)
+            self._publish_acks()
             self._event("learner_" + self.state, f"version {self.version}, {tr.env_steps} steps")
             if self.state == "done" and cfg.stop_actors_when_done:
                 s.put(self.keys.control("actors"), encode(message("command", cfg.run, command="stop", target="actors",
                                                                   time=now())))
+            if self.state == "done":
+                self._drain()
             self.stop.set()
             for q in queryables + others:
                 q.undeclare()
@@ -257,10 +352,10 @@ class LearnerService:
         return 0
 
 
-def learner_weights(learner, run: str, version: int) -> tuple[str, bytes]:
+def learner_weights(learner, run: str, version: int, training: str | None = None) -> tuple[str, bytes]:
     """The learner's policy as a weights message: (its checksum, the encoded bytes)."""
     msg = weights_message(run, version, learner.cfg.algo, learner.policy, learner.norm, learner.cfg.net,
-                          learner.obs_size, learner.head_sizes, LAYOUT_VERSION)
+                          learner.obs_size, learner.head_sizes, LAYOUT_VERSION, training)
     return msg["checksum"], encode(msg)
 
 

@@ -408,8 +408,12 @@ class Trainer:
         from torch.utils.tensorboard import SummaryWriter
         return SummaryWriter(str(self.out / "tb"))
 
-    def record(self, row: dict, writer=None, progress=None) -> None:
-        """CSV, TensorBoard, progress bar and the periodic checkpoint for one iteration's row."""
+    @property
+    def checkpoint_due(self) -> bool:
+        return self.iteration % self.cfg.checkpoint_every == 0
+
+    def record(self, row: dict, writer=None, progress=None, checkpoint: bool = True) -> None:
+        """CSV, TensorBoard, progress bar and (``checkpoint``) the periodic checkpoint for one iteration's row."""
         self._log_csv(row)
         if writer is not None:
             for k, v in row.items():
@@ -418,7 +422,7 @@ class Trainer:
         if progress is not None:
             progress.update(1)
             progress.set_postfix_str(f"steps {row['env_steps']} success {row['success_rate']:.2f}")
-        if self.iteration % self.cfg.checkpoint_every == 0:
+        if checkpoint and self.checkpoint_due:
             self.checkpoint()
 
     def finish(self) -> None:

@@ -130,7 +130,7 @@ def launch_single_host(launch: Launch) -> int:
             procs.start("recorder", ["recorder", *common, "--out", str(out / "recordings")])
         actor_args = [a for s in cfg.scenarios for a in ("--actor-arg=-s", f"--actor-arg={s}")]
         actor_args += [f"--actor-arg=--seed={cfg.seed}", f"--actor-arg=--chunk-steps={launch.chunk_steps}",
-                       f"--actor-arg=--hold={cfg.hold}"]
+                       f"--actor-arg=--hold={cfg.hold}", f"--actor-arg=--spool-dir={out / 'spool'}"]
         procs.start("watchdog", ["watchdog", *common, "--actors", str(launch.actors), "--log-dir", str(out / "logs"),
                                  "--hang-timeout", str(launch.watchdog.hang_timeout_s), *actor_args])
         session = open_session(SessionConfig(connect=(launch.endpoint,)))
@@ -144,7 +144,7 @@ def launch_single_host(launch: Launch) -> int:
 
         sub = session.declare_subscriber(Keys(launch.run).status("learner"), on_status)
         with progress(total=cfg.steps, desc=f"train {cfg.algo} ({launch.actors} actors)", unit="step") as bar:
-            asked = 0.0
+            asked, recorder_lost = 0.0, False
             while not stop.is_set():
                 if not status and time.monotonic() - asked > 1.0:   # preparing: it serves its phase, puts nothing
                     asked = time.monotonic()
@@ -166,9 +166,14 @@ def launch_single_host(launch: Launch) -> int:
                 if learner.poll() is not None:
                     code = learner.returncode
                     break
-                # the watchdog ends cleanly (0) once training is done and its actors stopped: that is no failure
-                dead = [n for n in ("router", "watchdog", "recorder") if n in procs.procs
-                        and procs.procs[n].poll() not in (None, 0)]
+                # the watchdog ends cleanly (0) once training is done and its actors stopped: that is no failure;
+                # a recorder that stopped (a full disk) loses the recording, not the training
+                recorder = procs.procs.get("recorder")
+                if recorder is not None and recorder.poll() not in (None, 0) and not recorder_lost:
+                    recorder_lost = True
+                    click.echo(f"the recorder stopped (status {recorder.returncode}, see {out / 'logs' / 'recorder.log'}); "
+                               "training goes on without a recording", err=True)
+                dead = [n for n in ("router", "watchdog") if procs.procs[n].poll() not in (None, 0)]
                 if dead:
                     click.echo(f"{', '.join(dead)} exited unexpectedly (see {out / 'logs'}); stopping", err=True)
                     break

@@ -139,8 +139,10 @@ def learner(run_id, session, max_lag, checkpoint_every, resume, **opts) -> None:
 @config_option("--max-chunks", type=int, source=f"{ACTOR}.max_chunks")
 @config_option("--health-file", type=click.Path(dir_okay=False), envvar="MODDEC_HEALTH_FILE", source=f"{ACTOR}.health_file")
 @config_option("--debug-commands/--no-debug-commands", source=f"{ACTOR}.debug_commands")
+@config_option("--spool-dir", envvar="MODDEC_SPOOL_DIR", source=f"{ACTOR}.spool_dir")
+@config_option("--drain", "drain_s", type=float, source=f"{ACTOR}.drain_s")
 def actor(run_id, session, actor_id, index, restart, scenarios, seed, chunk_steps, hold, max_chunks, health_file,
-          debug_commands) -> None:
+          debug_commands, spool_dir, drain_s) -> None:
     """One actor: a PyBullet scene driven through the modular stack by the latest weights."""
     import torch
 
@@ -159,7 +161,7 @@ def actor(run_id, session, actor_id, index, restart, scenarios, seed, chunk_step
     try:
         cfg = ActorConfig(run=run_id, actor_id=actor_id, index=index, restart=restart, scenarios=tuple(scenarios),
                           seed=seed, chunk_steps=chunk_steps, hold=hold, max_chunks=max_chunks, health_file=health_file,
-                          debug_commands=debug_commands, session=session)
+                          debug_commands=debug_commands, spool_dir=spool_dir or None, drain_s=drain_s, session=session)
     except (KeyError, ValueError) as e:
         raise ModdecError(str(e).strip('"')) from None
     raise SystemExit(run_actor(cfg))

@@ -91,3 +91,4 @@ def synthetic_chunk(run: str, actor: str, seq: int, version: int = 0, algo: str 
                   np.zeros(steps, bool), [""] * steps, obs, masks)
     return encode_chunk(TrajChunk(run, ChunkId(actor, incarnation, seq), 0, version, algo, "crossroad_merge@25",
                                   LAYOUT_VERSION, batch, []))
+

@@ -317,3 +317,32 @@ def test_acknowledged_is_the_highest_contiguous_sequence_received(segments):
     assert intake.acknowledged() == {("a0", "0.x"): 1}      # 2 is missing
     intake.offer(encode_chunk(_chunk(algo, segs[2], 2)), version=0)
     assert intake.acknowledged() == {("a0", "0.x"): 3}
+
+
+def test_done_with_is_used_stale_or_surplus_and_a_restored_intake_takes_back_what_was_pending(segments):
+    """The acknowledgement a learner may make durable: used, stale, surplus; never merely pending."""
+    algo, segs = segments
+    intake = _intake(algo, max_lag=1)
+    intake.offer(encode_chunk(_chunk(algo, segs[0], 0, version=0)), version=5)   # stale at once: done with
+    intake.offer(encode_chunk(_chunk(algo, segs[1], 1, version=5)), version=5)
+    intake.offer(encode_chunk(_chunk(algo, segs[2], 2, version=5)), version=5)
+    assert intake.acknowledged() == {("a0", "0.x"): 2} and intake.settled() == {("a0", "0.x"): 0}
+    assert [c.id.seq for c in intake.take(48, version=5)] == [1]                 # used: done with
+    assert intake.settled() == {("a0", "0.x"): 1} and intake.used_steps == 48
+    state = intake.state()                                                        # what a checkpoint keeps
+    assert state["steps_received"] == 2 * 48 and state["actors"]["a0"]["chunks"] == 2   # chunk 2 is still pending
+    # a learner restarted from that checkpoint: chunk 2 was lost with the crash and is accepted again
+    again = _intake(algo, max_lag=1)
+    again.restore(state)
+    assert again.acknowledged() == {("a0", "0.x"): 1} and again.rejected["stale"] == 1
+    assert again.offer(encode_chunk(_chunk(algo, segs[1], 1, version=5)), version=5) is None   # used before the crash
+    assert again.rejected["duplicate"] == 1
+    assert again.offer(encode_chunk(_chunk(algo, segs[2], 2, version=5)), version=5) is not None
+    assert again.steps_received == 3 * 48
+    # training ends: pending and later chunks are surplus, all done with
+    assert again.close() == 48
+    again.offer(encode_chunk(_chunk(algo, segs[3], 3, version=5)), version=5)
+    assert again.settled() == {("a0", "0.x"): 3} and again.surplus_steps == 2 * 48 and again.pending_steps == 0
+    # every step received is accounted for: used, discarded (by reason), surplus or pending
+    assert again.steps_received == again.used_steps + sum(again.discarded_steps.values()) + again.surplus_steps \
+        + again.pending_steps and again.discarded_steps == {"stale": 48}

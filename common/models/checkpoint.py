@@ -33,6 +33,10 @@ class CheckpointError(ValueError):
     pass
 
 
+class CheckpointWriteError(CheckpointError, OSError):
+    """The disk refused the checkpoint (full, read-only): an OSError, so a caller may wait and retry."""
+
+
 def net_config_from_dict(d: dict) -> NetConfig:
     return NetConfig(**{**d, "hidden": tuple(d["hidden"])})
 
@@ -55,7 +59,7 @@ def write_checkpoint_file(path: Path, state: dict) -> Path:
         os.replace(tmp, path)
     except OSError as e:  # a full disk: the previous checkpoint stays as it was
         tmp.unlink(missing_ok=True)
-        raise CheckpointError(f"cannot write checkpoint {path} ({e}); the previous one is unchanged") from None
+        raise CheckpointWriteError(f"cannot write checkpoint {path} ({e}); the previous one is unchanged") from None
     return path
 
 

@@ -57,6 +57,7 @@ STREAMS = [
     Stream(lambda k: k.status("learner"), "/learner/status", "learner_status", True),
     Stream(lambda k: k.events(), "/events", "event", True),
     Stream(lambda k: k.heartbeat(), "/heartbeat", "heartbeat", True),
+    Stream(lambda k: k.acks, "/acks", "ack", True),
 ]
 STREAM = {s.topic: s for s in STREAMS}
 REJECTED = ChannelSpec("/rejected", "msgpack", "moddec.Rejected", "rejected.v1.schema.json")

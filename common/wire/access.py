@@ -8,7 +8,7 @@ Its access-control list denies by default and allows:
   anywhere under ``moddec/<run>/``, and receiving whatever the router delivers there;
 - each actor: putting only on its own ``traj/<actor>`` and ``heartbeat/<actor>`` and holding only
   its own ``alive/<actor>`` token;
-- the learner: ``weights``, ``updates``, ``status/learner``, ``events/learner`` and the stop
+- the learner: ``weights``, ``updates``, ``acks``, ``status/learner``, ``events/learner`` and the stop
   command to ``control/actors``, the ``weights`` and ``status/learner`` queryables, ``alive/learner``;
 - the watchdog: ``events/watchdog``, ``status/watchdog`` and its queryable, commands to actors;
 - the recorder: nothing but reading; the operator (``moddec status``, commands): ``control/**``.
@@ -50,7 +50,7 @@ def grants(run: str, actors: tuple[str, ...]) -> dict[str, Grant]:
     clash = set(actors) & set(SERVICES)
     if clash:
         raise ValueError(f"actor id(s) {sorted(clash)} are taken by services ({', '.join(SERVICES)})")
-    out["learner"] = Grant(put=(k.weights, k.updates, k.status("learner"), k.events("learner"), k.control("actors")),
+    out["learner"] = Grant(put=(k.weights, k.updates, k.acks, k.status("learner"), k.events("learner"), k.control("actors")),
                            queryable=(k.weights, k.status("learner")), token=(k.alive("learner"),))
     out["watchdog"] = Grant(put=(k.events("watchdog"), k.status("watchdog"), f"{k.root}/control/**"),
                             queryable=(k.status("watchdog"),))

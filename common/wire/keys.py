@@ -8,6 +8,7 @@
     moddec/<run>/status/<service>      status put on change and served by a queryable (learner, watchdog)
     moddec/<run>/events/<source>       events (starts, deaths, hangs, restarts, resumes)
     moddec/<run>/updates               what each update consumed (for replay)
+    moddec/<run>/acks                  the learner's acknowledgements of chunks, -> actors
     moddec/<run>/control/<target>      commands: learner, actors, or one actor id
 """
 
@@ -61,6 +62,10 @@ class Keys:
     @property
     def updates(self) -> str:
         return f"{self.root}/updates"
+
+    @property
+    def acks(self) -> str:
+        return f"{self.root}/acks"
 
     def control(self, target: str = "*") -> str:
         return f"{self.root}/control/{target}"

@@ -28,7 +28,7 @@ from moddec.common.proto import schema
 WIRE_VERSION = 1
 MAX_MESSAGE_BYTES = 16 * 1024 * 1024
 MAX_INT = 2 ** 53           # counters and versions above this are refused (no overflow anywhere downstream)
-TYPES = ("traj_chunk", "weights", "heartbeat", "learner_status", "watchdog_status", "command", "event", "update")
+TYPES = ("traj_chunk", "weights", "heartbeat", "learner_status", "watchdog_status", "command", "event", "update", "ack")
 
 
 class WireError(ValueError):
@@ -256,13 +256,14 @@ def _weights_digest(tensors: dict[str, bytes], mean: bytes, m2: bytes) -> str:
 
 
 def weights_message(run: str, version: int, algo: str, policy: torch.nn.Module, norm: RunningNorm, net: NetConfig,
-                    obs_size: int, head_sizes: tuple[int, ...], layout_version: str) -> dict:
+                    obs_size: int, head_sizes: tuple[int, ...], layout_version: str, training: str | None = None) -> dict:
     tensors = {k: pack_array(v.detach().numpy(), "<f4") for k, v in policy.state_dict().items()}
     mean, m2 = pack_array(norm.mean, "<f8"), pack_array(norm.m2, "<f8")
     digest = _weights_digest({k: t["data"] for k, t in tensors.items()}, mean["data"], m2["data"])
     return message("weights", run, version=version, algo=algo, layout_version=layout_version, obs_size=obs_size,
                    head_sizes=list(head_sizes), net={"hidden": list(net.hidden), "activation": net.activation},
-                   tensors=tensors, norm={"count": norm.count, "clip": norm.clip, "mean": mean, "m2": m2}, checksum=digest)
+                   tensors=tensors, norm={"count": norm.count, "clip": norm.clip, "mean": mean, "m2": m2}, checksum=digest,
+                   **({"training": training} if training else {}))
 
 
 def policy_from_weights(msg: dict, layout_version: str, seed: int = 0) -> ActingPolicy:
@@ -306,6 +307,39 @@ def _policy_from_weights(msg: dict, layout_version: str, seed: int) -> ActingPol
     norm.mean = unpack_array(norm_msg["mean"], "norm.mean", "<f8", (obs_size,)).copy()
     norm.m2 = unpack_array(norm_msg["m2"], "norm.m2", "<f8", (obs_size,)).copy()
     return ActingPolicy(algorithm, policy, norm, seed=seed, version=_int(msg, "version"))
+
+
+# ---- acknowledgements ----------------------------------------------------------------------------
+@dataclass(frozen=True)
+class Ack:
+    """One actor incarnation's marks in an ack message: every seq up to ``received`` has arrived,
+    every seq up to ``durable`` is done with and checkpointed (-1: none)."""
+    received: int
+    durable: int
+
+
+def ack_message(run: str, training: str, streams: dict[tuple[str, str], Ack], final: bool) -> dict:
+    return message("ack", run, training=training, final=final,
+                   streams=[[a, i, m.received, m.durable] for (a, i), m in streams.items()], time=now())
+
+
+def decode_acks(payload: bytes, run: str, actor: str) -> tuple[str, bool, dict[str, Ack]]:
+    """(training, final, {incarnation: Ack}) for ``actor`` from an ack message of ``run``; a WireError
+    for anything malformed (an actor forgets chunks only on an acknowledgement it could read)."""
+    msg = decode(payload, "ack")
+    if msg["run"] != run:
+        raise WireError("other_run", f"acks of run {msg['run']!r}, this is run {run!r}")
+    training, final, streams = _str(msg, "training"), msg["final"], msg["streams"]
+    if not isinstance(final, bool) or not isinstance(streams, list):
+        raise WireError("invalid", "ack fields final (boolean) and streams (array) malformed")
+    out = {}
+    for entry in streams:
+        if not (isinstance(entry, list) and len(entry) == 4 and all(isinstance(x, str) for x in entry[:2])
+                and all(isinstance(x, int) and not isinstance(x, bool) and -1 <= x <= MAX_INT for x in entry[2:])):
+            raise WireError("invalid", f"ack entry {str(entry)[:80]} is not [actor, incarnation, received, durable]")
+        if entry[0] == actor:
+            out[entry[1]] = Ack(entry[2], entry[3])
+    return training, final, out
 
 
 def command_callback(handlers: dict[str, Callable[[], object]], log) -> Callable:

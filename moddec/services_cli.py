@@ -360,5 +360,25 @@ def access(run_id, actors, actor_ids, out) -> None:
     click.echo(f"  moddec status learner --run {run_id} --router tcp/HOST:7447 --zenoh-config {out}/operator.json5")
 
 
-COMMANDS = (router, learner, actor, watchdog, recorder, replay, status, access)
+@click.command("check-recording")
+@click.argument("paths", nargs=-1, required=True, type=click.Path(exists=True, path_type=Path))
+def check_recording(paths) -> None:
+    """Validate every message of MCAP recordings (files or folders) against the JSON Schema its own
+    channel registered, read with the official MCAP reader; exit 1 naming the first problems."""
+    from moddec.common.recording.check import check_recordings
+
+    r = check_recordings(list(paths))
+    total = sum(r.messages.values())
+    click.echo(f"{r.files} file(s), {total} messages: " + ", ".join(f"{t} {n}" for t, n in sorted(r.messages.items())))
+    for item in r.invalid:
+        click.echo("  ..." if item is None else f"  {item[0]} {item[1]} at {item[2]}: {item[3]}")
+    if not r.files:
+        raise ModdecError("no MCAP files found")
+    if r.invalid:
+        click.echo(f"{len(r.invalid)} invalid message(s)", err=True)
+        raise SystemExit(1)
+    click.echo("every message validates against its channel's schema")
+
+
+COMMANDS = (router, learner, actor, watchdog, recorder, replay, check_recording, status, access)
 BENCH_COMMANDS = (bench_distributed,)

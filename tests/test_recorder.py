@@ -13,7 +13,8 @@ import pytest
 from helpers import synthetic_chunk
 from jsonschema import Draft202012Validator
 
-from moddec.common.recording.mcap_file import read_all, salvage
+from moddec.common.recording.check import check_recordings
+from moddec.common.recording.mcap_file import ChannelSpec, McapFileWriter, read_all, salvage
 from moddec.common.recording.recorder import Recorder, RecorderConfig
 from moddec.common.stack.observation import LAYOUT, LAYOUT_VERSION
 from moddec.common.wire.keys import Keys
@@ -106,3 +107,16 @@ def test_a_recording_holds_only_accepted_messages_and_the_rest_raw_with_its_reas
         assert (r["channel"], r["key"], r["payload"]) == (topic, key, payload)
     assert dict(rec.rejected) == {reason: 1 for reason in intruders}
     assert rec.counts["/rejected"] == len(intruders)
+    # the same, as `moddec recording check` sees it with nothing but the file
+    check = check_recordings([tmp_path])
+    assert check.ok and check.messages["/rejected"] == len(intruders) and check.messages["/traj/chunk"] == 2
+
+
+def test_the_recording_check_names_a_message_its_channel_schema_refuses(tmp_path):
+    with McapFileWriter(tmp_path / "bad.mcap", [ChannelSpec("/heartbeat", "json", "moddec.Heartbeat",
+                                                            "heartbeat.v1.schema.json")]) as w:
+        w.write("/heartbeat", 1, json.dumps({"v": 1, "type": "heartbeat", "run": "r"}).encode())   # fields missing
+        w.write("/heartbeat", 2, b"not json")
+    check = check_recordings([tmp_path])
+    assert not check.ok and [(c, t) for _, c, t, _ in check.invalid] == [("/heartbeat", 1), ("/heartbeat", 2)]
+    assert "required property" in check.invalid[0][3]

@@ -286,7 +286,7 @@ def bench_distributed(scenario, steps, actors, chunk_steps, port) -> None:
 
 
 @click.command()
-@click.argument("service", type=click.Choice(["router", "learner", "watchdog", "actor"]))
+@click.argument("service", type=click.Choice(["router", "learner", "watchdog", "recorder", "actor"]))
 @client_options
 @click.option("--timeout", type=float, default=5.0, show_default=True, help="Seconds to wait for an answer.")
 @click.option("--max-age", type=float, default=60.0, show_default=True,

@@ -1,6 +1,7 @@
 """The distributed system with real processes, real signals and real Zenoh on 127.0.0.1: a router,
 a learner and a watchdog running two actors, broken in the ways real clusters break."""
 
+import json
 import os
 import signal
 import socket
@@ -250,6 +251,12 @@ def test_single_host_mode_stops_cleanly_on_ctrl_c_and_its_recording_replays(tmp_
     try:
         wait_for(lambda: (out / "metrics.csv").exists() and len((out / "metrics.csv").read_text().splitlines()) > 3,
                  180, "three updates")
+        # the recorder answers its status: what it has written so far, by channel
+        st = subprocess.run([sys.executable, "-m", "moddec", "status", "recorder", "--run", "ctrlc", "--router",
+                             f"tcp/127.0.0.1:{port}"], capture_output=True, text=True, timeout=60)
+        assert st.returncode == 0, st.stdout + st.stderr
+        recorder = json.loads(st.stdout)
+        assert recorder["state"] == "recording" and recorder["messages"]["/traj/chunk"] > 0 and recorder["error"] is None
     finally:
         launcher.send_signal(signal.SIGINT)
         output = launcher.communicate(timeout=90)[0].decode()

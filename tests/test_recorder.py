@@ -13,6 +13,7 @@ import pytest
 from helpers import synthetic_chunk
 from jsonschema import Draft202012Validator
 
+from moddec.common.proto import schema as proto_schema
 from moddec.common.recording.check import check_recordings
 from moddec.common.recording.mcap_file import ChannelSpec, McapFileWriter, read_all, salvage
 from moddec.common.recording.recorder import Recorder, RecorderConfig
@@ -85,6 +86,9 @@ def test_a_recording_holds_only_accepted_messages_and_the_rest_raw_with_its_reas
         "wrong_type": ("/heartbeat", KEYS.heartbeat("a0"), _status(3)),
     }
     _feed(rec, good[:2] + list(intruders.values()) + good[2:])
+    st = rec.status()    # what `moddec status recorder` shows
+    Draft202012Validator(proto_schema("recorder_status.v1.schema.json")).validate(st)
+    assert st["state"] == "recording" and st["messages"]["/rejected"] == len(intruders) and st["files"] == 1
     rec._close()
     (path,) = tmp_path.glob("*.mcap")
     contents = read_all(path)

@@ -28,7 +28,7 @@ from pathlib import Path
 from moddec.common.recording.mcap_file import ChannelSpec, McapFileWriter
 from moddec.common.stack.observation import LAYOUT, LAYOUT_VERSION
 from moddec.common.wire.keys import DEFAULT_RUN, Keys
-from moddec.common.wire.messages import WireError
+from moddec.common.wire.messages import WireError, encode, message, now
 from moddec.common.wire.session import SessionConfig, open_session
 from moddec.common.wire.validate import check_message, rejected_record
 
@@ -97,6 +97,7 @@ class Recorder:
         self.rejected: Counter = Counter()   # refused messages by reason
         self._writer: McapFileWriter | None = None
         self.error: str | None = None
+        self._counts_lock = threading.Lock()   # the writer counts, the status queryable reads
 
     def _open(self) -> None:
         index = len(self.files)
@@ -123,11 +124,22 @@ class Recorder:
             if stream.as_json:
                 payload = json.dumps(_json_safe(msg), allow_nan=False).encode()
         except (WireError, TypeError, ValueError) as e:  # TypeError: bytes where the JSON channel needs text
-            self.rejected[e.reason if isinstance(e, WireError) else "invalid"] += 1
+            with self._counts_lock:
+                self.rejected[e.reason if isinstance(e, WireError) else "invalid"] += 1
             topic, payload = REJECTED.topic, rejected_record(self.cfg.run, key, topic, e, payload, t_ns / 1e9)
         self._writer.write(topic, t_ns, payload)
         self._bytes += len(payload)
-        self.counts[topic] += 1
+        with self._counts_lock:
+            self.counts[topic] += 1
+
+    def status(self) -> dict:
+        state = "error" if self.error else "stopped" if self.stop.is_set() else "recording"
+        with self._counts_lock:
+            messages, rejected = dict(self.counts), dict(self.rejected)
+        return message("recorder_status", self.cfg.run, state=state, files=len(self.files),
+                       current=str(self._writer.path) if self._writer is not None else None,
+                       messages=messages, rejected=rejected,
+                       bytes=getattr(self, "_bytes", 0), error=self.error, time=now())
 
     def _drain(self) -> None:
         while True:  # until the end marker, which run() enqueues after the subscribers are gone
@@ -154,11 +166,13 @@ class Recorder:
                 def enqueue(sample, topic=stream.topic):
                     self.queue.put((topic, str(sample.key_expr), time.time_ns(), sample.payload.to_bytes()))
                 subs.append(session.declare_subscriber(stream.key(self.keys), enqueue))
+            status_q = session.declare_queryable(self.keys.status("recorder"),
+                                                 lambda q: q.reply(q.key_expr, encode(self.status())))
             writer = threading.Thread(target=self._drain, name="mcap-writer")
             writer.start()
             log.info("recording run %s into %s", self.cfg.run, self.cfg.out)
             self.stop.wait()
-            for s in subs:
+            for s in subs + [status_q]:
                 s.undeclare()
             self.queue.put(None)
             writer.join()

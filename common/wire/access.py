@@ -11,7 +11,7 @@ Its access-control list denies by default and allows:
 - the learner: ``weights``, ``updates``, ``acks``, ``status/learner``, ``events/learner`` and the stop
   command to ``control/actors``, the ``weights`` and ``status/learner`` queryables, ``alive/learner``;
 - the watchdog: ``events/watchdog``, ``status/watchdog`` and its queryable, commands to actors;
-- the recorder: nothing but reading; the operator (``moddec status``, commands): ``control/**``.
+- the recorder: reading, and its ``status/recorder`` queryable; the operator (``moddec status``, commands): ``control/**``.
 
 So a stranger cannot connect, and a credentialed actor cannot publish chunks under another actor's
 key, forge weights, or answer weight queries. ``write_access_files`` writes the password dictionary,
@@ -54,7 +54,7 @@ def grants(run: str, actors: tuple[str, ...]) -> dict[str, Grant]:
                            queryable=(k.weights, k.status("learner")), token=(k.alive("learner"),))
     out["watchdog"] = Grant(put=(k.events("watchdog"), k.status("watchdog"), f"{k.root}/control/**"),
                             queryable=(k.status("watchdog"),))
-    out["recorder"] = Grant()
+    out["recorder"] = Grant(queryable=(k.status("recorder"),))
     out["operator"] = Grant(put=(f"{k.root}/control/**",))
     return out
 

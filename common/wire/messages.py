@@ -28,7 +28,7 @@ from moddec.common.proto import schema
 WIRE_VERSION = 1
 MAX_MESSAGE_BYTES = 16 * 1024 * 1024
 MAX_INT = 2 ** 53           # counters and versions above this are refused (no overflow anywhere downstream)
-TYPES = ("traj_chunk", "weights", "heartbeat", "learner_status", "watchdog_status", "command", "event", "update", "ack")
+TYPES = ("traj_chunk", "weights", "heartbeat", "learner_status", "watchdog_status", "recorder_status", "command", "event", "update", "ack")
 
 
 class WireError(ValueError):

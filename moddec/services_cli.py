@@ -380,5 +380,38 @@ def check_recording(paths) -> None:
     click.echo("every message validates against its channel's schema")
 
 
-COMMANDS = (router, learner, actor, watchdog, recorder, replay, check_recording, status, access)
+LEARNER_COMMANDS = ("stop", "checkpoint", "finish")
+ACTOR_COMMANDS = ("stop", "hang")
+
+
+@click.command()
+@click.argument("command", type=click.Choice(sorted(set(LEARNER_COMMANDS + ACTOR_COMMANDS))))
+@click.argument("target")
+@client_options
+def send(command, target, run_id, session) -> None:
+    """Send a command: TARGET is `learner` (stop: checkpoint and exit; checkpoint: now; finish: end
+    training as if its step target were reached, stopping the actors and acknowledging their last
+    chunks), `actors` (all of them) or one actor id (stop; hang: block its simulation loop, for
+    actors started with --debug-commands)."""
+    from moddec.common.wire.keys import Keys, check_name
+    from moddec.common.wire.messages import encode, message, now
+    from moddec.common.wire.session import open_session
+
+    allowed = LEARNER_COMMANDS if target == "learner" else ACTOR_COMMANDS
+    if command not in allowed:
+        raise ModdecError(f"{target} takes {', '.join(allowed)}, not {command!r}")
+    try:
+        check_name("target", target)
+    except ValueError as e:
+        raise ModdecError(str(e)) from None
+    s = open_session(session)
+    try:
+        s.put(Keys(run_id).control(target), encode(message("command", run_id, command=command, target=target, time=now())))
+        time.sleep(0.2)   # let the put leave before the session closes
+    finally:
+        s.close()
+    click.echo(f"sent {command} to {target} of run {run_id!r}")
+
+
+COMMANDS = (router, learner, actor, watchdog, recorder, replay, check_recording, status, access, send)
 BENCH_COMMANDS = (bench_distributed,)

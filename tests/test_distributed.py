@@ -16,7 +16,7 @@ from helpers import Monitor, free_port, synthetic_chunk, wait_for
 
 from moddec.common.demos.collect import CollectConfig, collect
 from moddec.common.scenarios import get_scenario
-from moddec.common.wire.messages import encode, message
+from moddec.common.wire.messages import decode, encode, message
 
 LABEL = "crossroad_merge@25"
 RUN = "dist-test"
@@ -211,6 +211,22 @@ def test_stop_command_ends_actors_cleanly(system):
     wait_for(lambda: m.event("actor_finished", "actor-0", after=t0) and m.event("actor_finished", "actor-1", after=t0),
              30, "both actors finishing")
     assert m.event("actor_restarted", after=t0) is None
+
+
+def test_finish_command_ends_training_with_a_final_acknowledgement(system):
+    """`moddec send finish learner`: done now, as if the step target were reached; the learner
+    checkpoints, acknowledges what it holds as final and exits cleanly."""
+    m, procs = system["monitor"], system["procs"]
+    acks = []
+    sub = m.session.declare_subscriber(m.keys.acks, lambda s: acks.append(decode(s.payload.to_bytes(), "ack")))
+    t0 = time.monotonic()
+    r = subprocess.run([sys.executable, "-m", "moddec", "send", "finish", "learner", *system["common"]],
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert procs["learner"].wait(timeout=90) == 0
+    assert m.event("learner_done", after=t0) is not None and m.status["state"] == "done"
+    assert acks and acks[-1]["final"] and m.status["pending_steps"] == 0
+    sub.undeclare()
 
 
 def _orphans(marker: str) -> list[str]:

@@ -146,5 +146,43 @@ def bench_collect(ticks: int, name: str) -> None:
         click.echo(f"{cfg.label:28} {rate:9.0f} {realtime:11.1f} {n:8d}")
 
 
+@click.command("infer")
+@click.argument("dataset", type=click.Path(exists=True, file_okay=False, path_type=Path))
+@click.option("--scenario", "-s", "label", default=None, help="NAME@SPEED of the dataset (default: its first).")
+@click.option("--episodes", "-n", type=int, default=4, show_default=True, help="The first N episodes of that sub-environment.")
+def bench_infer(dataset: Path, label: str | None, episodes: int) -> None:
+    """Decision inference on one core: episodes/s with today's settings against planning every
+    candidate's path afresh (the reference), measured in the same run, and whether the labels agree."""
+    import time
+
+    import numpy as np
+
+    from moddec.common.demos.dataset import Dataset
+    from moddec.common.demos.format import read_episode
+    from moddec.common.demos.inference import InferenceConfig, infer_episode
+    from moddec.common.sim.bench import pin_to_one_core
+
+    from moddec.common.recording.mcap_file import RecordingError
+
+    try:
+        ds = Dataset(dataset)
+    except RecordingError as e:
+        raise ModdecError(str(e)) from None
+    label = label or ds.labels[0]
+    if label not in ds.labels:
+        raise ModdecError(f"{label!r} is not in {dataset} (it has {', '.join(ds.labels)})")
+    eps = [read_episode(f) for f in ds.files([label])[:episodes]]
+    click.echo(f"pinned to core {pin_to_one_core()}; {len(eps)} episodes of {label}, {sum(len(e) for e in eps)} ticks, "
+               f"every {InferenceConfig().stride}th labelled")
+    runs = {}
+    for name, cfg in (("reference (every path afresh)", InferenceConfig(reuse_paths=False)), ("moddec", InferenceConfig())):
+        t = time.perf_counter()
+        runs[name] = ([infer_episode(e, cfg) for e in eps], time.perf_counter() - t)
+        click.echo(f"{name:32} {len(eps) / runs[name][1]:8.2f} episodes/s")
+    (ref, t_ref), (new, t_new) = runs.values()
+    same = all(np.array_equal(a.decision, b.decision) and np.array_equal(a.error, b.error) for a, b in zip(ref, new))
+    click.echo(f"speed-up {t_ref / t_new:.2f}x; labels and fit errors identical: {same}")
+
+
 COMMANDS = (demos, drive)
-BENCH_COMMANDS = (bench_collect,)
+BENCH_COMMANDS = (bench_collect, bench_infer)

@@ -4,11 +4,38 @@ that watches a run's events, heartbeats and learner status."""
 from __future__ import annotations
 
 import socket
+import subprocess
+import sys
 import time
+from pathlib import Path
 
 from moddec.common.wire.keys import Keys
 from moddec.common.wire.messages import decode
 from moddec.common.wire.session import SessionConfig, open_session
+
+
+def moddec(*args, log: Path) -> subprocess.Popen:
+    """``python -m moddec ARGS`` in the background, its output appended to ``log``."""
+    with open(log, "ab") as out:
+        return subprocess.Popen([sys.executable, "-m", "moddec", *args], stdout=out, stderr=subprocess.STDOUT)
+
+
+def stop_processes(procs: dict, names: tuple[str, ...] = ("watchdog", "learner", "router"), grace_s: float = 30) -> None:
+    """SIGTERM each (in order), SIGKILL what does not exit within ``grace_s``."""
+    for name in names:
+        p = procs[name]
+        if p.poll() is None:
+            p.terminate()
+        try:
+            p.wait(timeout=grace_s)
+        except subprocess.TimeoutExpired:
+            p.kill()
+
+
+def print_logs(root: Path, tail: int = 3000) -> None:
+    """The end of every log under ``root`` and ``root/logs`` (shown when a test fails)."""
+    for f in sorted(root.glob("*.log")) + sorted((root / "logs").glob("*.log")):
+        print(f"==== {f.name}\n" + f.read_text()[-tail:])
 
 
 def free_port() -> int:

@@ -12,7 +12,7 @@ from pathlib import Path
 
 import pytest
 import zenoh
-from helpers import Monitor, free_port, synthetic_chunk, wait_for
+from helpers import Monitor, free_port, moddec, print_logs, stop_processes, synthetic_chunk, wait_for
 
 from moddec.common.demos.collect import CollectConfig, collect
 from moddec.common.scenarios import get_scenario
@@ -22,11 +22,6 @@ LABEL = "crossroad_merge@25"
 RUN = "dist-test"
 HANG_TIMEOUT = 6.0   # short, so hangs are found fast, yet above the stalls of a busy 2-core host
 pytestmark = pytest.mark.slow
-
-
-def moddec(*args, log: Path) -> subprocess.Popen:
-    with open(log, "ab") as out:
-        return subprocess.Popen([sys.executable, "-m", "moddec", *args], stdout=out, stderr=subprocess.STDOUT)
 
 
 @pytest.fixture(scope="module")
@@ -53,16 +48,8 @@ def system(tmp_path_factory):
         yield sys_
     finally:
         monitor.close()
-        for name in ("watchdog", "learner", "router"):
-            p = procs[name]
-            if p.poll() is None:
-                p.terminate()
-            try:
-                p.wait(timeout=30)
-            except subprocess.TimeoutExpired:
-                p.kill()
-        for f in sorted(root.glob("*.log")) + sorted((root / "logs").glob("*.log")):
-            print(f"==== {f.name}\n" + f.read_text()[-3000:])
+        stop_processes(procs)
+        print_logs(root)
 
 
 def _running(monitor, actor, incarnation=None):

@@ -9,12 +9,11 @@ import shutil
 import signal
 import socket
 import subprocess
-import sys
 import time
 from pathlib import Path
 
 import pytest
-from helpers import Monitor, free_port, wait_for
+from helpers import Monitor, free_port, moddec, print_logs, stop_processes, wait_for
 
 from moddec.common.demos.collect import CollectConfig, collect
 from moddec.common.scenarios import get_scenario
@@ -24,11 +23,6 @@ LABEL = "crossroad_merge@25"
 RUN = "fault-test"
 CHUNK_STEPS = 64
 pytestmark = pytest.mark.slow
-
-
-def moddec(*args, log: Path) -> subprocess.Popen:
-    with open(log, "ab") as out:
-        return subprocess.Popen([sys.executable, "-m", "moddec", *args], stdout=out, stderr=subprocess.STDOUT)
 
 
 def _mount_tmpfs(path: Path, size: str) -> bool:
@@ -71,18 +65,10 @@ def system(tmp_path_factory):
     finally:
         monitor.close()
         sys_["relay"].close()
-        for name in ("watchdog", "learner", "router"):
-            p = procs[name]
-            if p.poll() is None:
-                p.terminate()
-            try:
-                p.wait(timeout=30)
-            except subprocess.TimeoutExpired:
-                p.kill()
+        stop_processes(procs)
         if mounted:
             subprocess.run(["umount", "-l", str(disk)])
-        for f in sorted(root.glob("*.log")) + sorted((root / "logs").glob("*.log")):
-            print(f"==== {f.name}\n" + f.read_text()[-3000:])
+        print_logs(root)
 
 
 def _probe(system, name: str, chunks: int, router: str | None = None) -> subprocess.Popen:

@@ -54,6 +54,15 @@ def test_inference_recovers_the_planted_lateral_and_speed_decisions(oracle_datas
     assert all(labels.masks[k][np.arange(len(labels)), labels.decision[:, k]].all() for k in range(3))
 
 
+def test_sharing_paths_between_candidates_gives_the_same_labels_bit_for_bit(oracle_dataset):
+    """Candidates that differ only in speed share their path: a pure function of the same inputs,
+    so the labels, the fit errors and the planted-decision agreement are exactly today's."""
+    ep = read_episode(next((oracle_dataset / LABEL).glob("*.mcap")), oracle=True)
+    shared, afresh = (infer_episode(ep, InferenceConfig(stride=2, reuse_paths=r)) for r in (True, False))
+    assert np.array_equal(shared.decision, afresh.decision) and np.array_equal(shared.error, afresh.error)
+    assert agreement_with_planted(shared) == agreement_with_planted(afresh)
+
+
 def test_a_replay_that_diverges_from_the_recording_is_refused(oracle_dataset):
     ep = read_episode(next((oracle_dataset / LABEL).glob("*.mcap")), oracle=True)
     ep.meta["seed"] = "4"  # another episode's traffic: the observations differ at once

@@ -49,6 +49,8 @@ class InferenceConfig:
     throttle_weight: float = 1.0
     replay_tolerance: float = 0.05  # largest observation difference a faithful replay may show; the recorded
                                     # float32 controls drift the replay slowly (about 1e-3 after 1800 ticks)
+    reuse_paths: bool = True        # candidates of a tick that differ only in speed share their path (the same
+                                    # labels, bit for bit: `moddec bench infer` compares both in one run)
 
     def __post_init__(self) -> None:
         if self.stride < 1 or self.max_episodes < 0:
@@ -99,6 +101,7 @@ class ReplayLabeller:
     def __init__(self, ep: Episode, cfg: InferenceConfig) -> None:
         self.ep, self.cfg = ep, cfg
         self.driver = ModularDriver()
+        self.driver.planner.reuse_paths = cfg.reuse_paths
         self.weights = np.array([cfg.steer_weight, cfg.throttle_weight])
         self.rows: dict[str, list] = {k: [] for k in ("obs", "decision", "masks", "error", "planted")}
 
@@ -168,7 +171,8 @@ def concat_labels(parts: list[InferredLabels]) -> InferredLabels:
 def _cache_path(ds: Dataset, label: str, cfg: InferenceConfig) -> Path:
     subset = content_hash({label: ds.index["variants"][label]})  # other sub-environments do not matter
     # the labels are what this planner and controller needed to reproduce the driver: they key the cache too
-    key = {"dataset": subset, "labels": [label], "space": DecisionSpace().model_dump(), **asdict(cfg),
+    settings = {k: v for k, v in asdict(cfg).items() if k != "reuse_paths"}   # the same labels either way
+    key = {"dataset": subset, "labels": [label], "space": DecisionSpace().model_dump(), **settings,
            "planner": asdict(PlannerConfig()), "controller": asdict(ControllerConfig()),
            "stitch_tolerance": ModularDriver.stitch_tolerance}
     digest = hashlib.sha256(json.dumps(key, sort_keys=True).encode()).hexdigest()[:16]

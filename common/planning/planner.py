@@ -80,6 +80,11 @@ class Planner:
         self.speed_qp = SpeedQP(cfg.speed)
         self.path_builder = BezierPathBuilder(cfg.path)
         self._lane: LaneLine | None = None
+        # the paths built from one ego state, by (target offset, goal distance): candidates of one
+        # tick that differ only in speed share their path (decision inference plans every candidate)
+        self._paths_from: tuple | None = None
+        self._paths: dict[tuple[float, float], Path] = {}
+        self.reuse_paths = True
 
     def lane_line(self, route: Route, offset: float) -> LaneLine:
         """The target lane's sampled centre line, kept while route (the same object) and offset (the
@@ -90,7 +95,21 @@ class Planner:
 
     def build_path(self, ego_x: float, ego_y: float, ego_yaw: float, route: Route, s_ego: float,
                    target_offset: float, goal_distance: float, extension: float) -> Path:
-        """The Bezier to the goal on the target lane, then that lane, in the configured frame."""
+        """The Bezier to the goal on the target lane, then that lane, in the configured frame. A
+        path is a pure function of these arguments: one already built from the same ego state is
+        returned again (``reuse_paths``)."""
+        state = (id(route), ego_x, ego_y, ego_yaw, s_ego, extension, self.cfg.frame)
+        if state != self._paths_from:
+            self._paths_from, self._paths = state, {}
+        key = (target_offset, goal_distance)
+        if self.reuse_paths and key in self._paths:
+            return self._paths[key]
+        self._paths[key] = path = self._build_path(ego_x, ego_y, ego_yaw, route, s_ego, target_offset, goal_distance,
+                                                   extension)
+        return path
+
+    def _build_path(self, ego_x: float, ego_y: float, ego_yaw: float, route: Route, s_ego: float,
+                    target_offset: float, goal_distance: float, extension: float) -> Path:
         lane = self.lane_line(route, target_offset)
         if self.cfg.frame == "frenet":
             rp = route.locate(ego_x, ego_y, int(route.index_at(s_ego)))

@@ -89,9 +89,18 @@ def router(listen, zenoh_config) -> None:
         session = open_session(SessionConfig(mode="router", listen=tuple(listen), config_file=zenoh_config))
     except Exception as e:
         raise ModdecError(f"router could not listen on {', '.join(listen)}: {e}") from None
-    logging.getLogger("moddec.router").info("listening on %s", ", ".join(listen))
+    log = logging.getLogger("moddec.router")
+    log.info("listening on %s", ", ".join(listen))
     stop.wait()
-    session.close()
+    # a router holds no state worth a wait: Zenoh's close, which has been seen to take over 30 s on
+    # a loaded core, gets 5 s, then the process exits anyway
+    closer = threading.Thread(target=session.close, daemon=True)
+    closer.start()
+    closer.join(5.0)
+    if closer.is_alive():
+        log.warning("the Zenoh session did not close within 5 s; exiting without waiting for it")
+        logging.shutdown()
+        os._exit(0)
 
 
 @click.command()

@@ -143,6 +143,12 @@ def check_dataset(cfg: TrainConfig) -> Dataset | None:
 
 
 def load_expert(cfg: TrainConfig, progress=None) -> Dataset:
+    """The run's demonstrations: its ``--dataset``, or those in ``demos_dir``, collected there first
+    where missing; ``progress`` True shows a bar of its own (log lines when not on a terminal)."""
+    if progress is True:
+        from moddec.common.progress import progress as bar
+        with bar(total=cfg.demo_keep * len(expand_scenarios(cfg.scenarios)), desc="demonstrations", unit="episode") as b:
+            return load_expert(cfg, progress=b)
     variants = expand_scenarios(cfg.scenarios)
     if cfg.dataset:
         return check_dataset(cfg)

@@ -103,14 +103,12 @@ def launch_single_host(launch: Launch) -> int:
     from moddec.common.wire.messages import WireError, decode
     from moddec.common.wire.session import SessionConfig, open_session
 
-    from moddec.common.scenarios import expand_scenarios
     from moddec.learner.trainer import inference_episodes, inferred_decisions, load_expert
 
     cfg = launch.train
     out = Path(cfg.out)
     # demonstrations first, in this process with a progress bar (every service then finds them)
-    with progress(total=cfg.demo_keep * len(expand_scenarios(cfg.scenarios)), desc="demonstrations", unit="episode") as bar:
-        dataset = load_expert(cfg, progress=bar)
+    dataset = load_expert(cfg, progress=True)
     cfg = dataclasses.replace(cfg, dataset=str(dataset.root))
     if cfg.uses_inferred_decisions:
         with progress(total=inference_episodes(cfg, dataset), desc="inferring decisions", unit="episode") as bar:

@@ -330,7 +330,8 @@ def compare(scenarios, steps, warm_start, seed, episodes, eval_seed, eval_every,
                 else:
                     todo.append(cfg)
         if todo:
-            load_expert(dataclasses.replace(todo[0], scenarios=tuple(scenarios)))  # collect once, before the runs share it
+            # collect once, before the runs share it
+            load_expert(dataclasses.replace(todo[0], scenarios=tuple(scenarios)), progress=True)
             train_runs(todo, parallel=workers)
     except (KeyError, ValueError, RecordingError, CheckpointError, FloatingPointError) as e:
         raise ModdecError(str(e).strip('"')) from None

@@ -110,7 +110,8 @@ def router(listen, zenoh_config) -> None:
 @config_option("--checkpoint-every", envvar="MODDEC_CHECKPOINT_EVERY", source=f"{LEARNER}.train.checkpoint_every",
                help="Updates between checkpoints (each before the weights it holds are published).")
 @config_option("--resume/--no-resume", source=f"{LEARNER}.resume")
-def learner(run_id, session, max_lag, checkpoint_every, resume, **opts) -> None:
+@config_option("--drain", "drain_s", type=float, source=f"{LEARNER}.drain_s")
+def learner(run_id, session, max_lag, checkpoint_every, resume, drain_s, **opts) -> None:
     """The distributed learner: updates from actors' chunks, publishes weights (resumes by default)."""
     import torch
 
@@ -122,7 +123,7 @@ def learner(run_id, session, max_lag, checkpoint_every, resume, **opts) -> None:
     torch.set_num_threads(1)
     try:
         cfg = LearnerServiceConfig(train=train_config(envs=0, checkpoint_every=checkpoint_every, **opts), run=run_id,
-                                   max_lag=max_lag, resume=resume, session=session)
+                                   max_lag=max_lag, resume=resume, drain_s=drain_s, session=session)
         code = run_learner(cfg)
     except (KeyError, ValueError, RecordingError, CheckpointError, FileNotFoundError) as e:
         raise ModdecError(str(e).strip('"')) from None

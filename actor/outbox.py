@@ -194,8 +194,6 @@ class Outbox:
             if e.path is not None:
                 self._forget(key)
                 self.dropped += 1
-        if self.dropped:
-            log.debug("outbox: %d chunks dropped so far", self.dropped)
 
     def tidy(self) -> None:
         """Remove the spool's emptied incarnation folders."""

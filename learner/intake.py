@@ -220,6 +220,11 @@ class ChunkIntake:
                     "surplus_steps": self.surplus_steps, "used_steps": self.used_steps, "rejected": dict(self.rejected),
                     "discarded_steps": dict(self.discarded_steps)}
 
+    @staticmethod
+    def settled_marks(state: dict) -> dict[tuple[str, str], int]:
+        """The done-with marks a ``state()`` holds, as ``settled()`` gives them."""
+        return {(a, i): SeqWindow.from_list([nxt, above]).mark() for a, i, nxt, above in state["settled"]}
+
     def restore(self, state: dict) -> None:
         """Continue from a checkpoint's ``state()``: received is what was done with then."""
         with self._lock:

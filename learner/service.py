@@ -222,7 +222,7 @@ class LearnerService:
         state = self.intake.state()
         self.trainer.checkpoint_extra["intake"] = state
         self._persist("checkpoint", self.trainer.checkpoint)
-        self.durable = {(a, i): nxt - 1 for a, i, nxt, _ in state["settled"]}
+        self.durable = self.intake.settled_marks(state)
 
     def _persist(self, what: str, write) -> None:
         """``write()``, retried every ``retry_disk_s`` while the disk refuses (full, read-only):

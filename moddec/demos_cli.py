@@ -151,8 +151,9 @@ def bench_collect(ticks: int, name: str) -> None:
 @click.option("--scenario", "-s", "label", default=None, help="NAME@SPEED of the dataset (default: its first).")
 @click.option("--episodes", "-n", type=int, default=4, show_default=True, help="The first N episodes of that sub-environment.")
 def bench_infer(dataset: Path, label: str | None, episodes: int) -> None:
-    """Decision inference on one core: episodes/s with today's settings against planning every
-    candidate's path afresh (the reference), measured in the same run, and whether the labels agree."""
+    """Decision inference on one core: episodes/s with the candidates of a tick planned together
+    against each candidate planned alone with OSQP (the reference), measured in the same run, and
+    whether the labels agree."""
     import time
 
     import numpy as np
@@ -175,13 +176,15 @@ def bench_infer(dataset: Path, label: str | None, episodes: int) -> None:
     click.echo(f"pinned to core {pin_to_one_core()}; {len(eps)} episodes of {label}, {sum(len(e) for e in eps)} ticks, "
                f"every {InferenceConfig().stride}th labelled")
     runs = {}
-    for name, cfg in (("reference (every path afresh)", InferenceConfig(reuse_paths=False)), ("moddec", InferenceConfig())):
+    for name, cfg in (("reference (each candidate alone)", InferenceConfig(plan_together=False)),
+                      ("moddec", InferenceConfig())):
         t = time.perf_counter()
         runs[name] = ([infer_episode(e, cfg) for e in eps], time.perf_counter() - t)
         click.echo(f"{name:32} {len(eps) / runs[name][1]:8.2f} episodes/s")
     (ref, t_ref), (new, t_new) = runs.values()
-    same = all(np.array_equal(a.decision, b.decision) and np.array_equal(a.error, b.error) for a, b in zip(ref, new))
-    click.echo(f"speed-up {t_ref / t_new:.2f}x; labels and fit errors identical: {same}")
+    same = all(np.array_equal(a.decision, b.decision) for a, b in zip(ref, new))
+    err = max(float(np.abs(a.error - b.error).max(initial=0.0)) for a, b in zip(ref, new))
+    click.echo(f"speed-up {t_ref / t_new:.2f}x; labels identical: {same}; largest fit-error difference {err:.1e}")
 
 
 COMMANDS = (demos, drive)

@@ -54,13 +54,14 @@ def test_inference_recovers_the_planted_lateral_and_speed_decisions(oracle_datas
     assert all(labels.masks[k][np.arange(len(labels)), labels.decision[:, k]].all() for k in range(3))
 
 
-def test_sharing_paths_between_candidates_gives_the_same_labels_bit_for_bit(oracle_dataset):
-    """Candidates that differ only in speed share their path: a pure function of the same inputs,
-    so the labels, the fit errors and the planted-decision agreement are exactly today's."""
+def test_planning_candidates_together_gives_the_labels_of_planning_each_alone_with_osqp(oracle_dataset):
+    """Shared paths and the exact vectorised speed solve against each candidate planned alone with
+    OSQP: the same decisions, fit errors within the solver's tolerance, the same planted agreement."""
     ep = read_episode(next((oracle_dataset / LABEL).glob("*.mcap")), oracle=True)
-    shared, afresh = (infer_episode(ep, InferenceConfig(stride=2, reuse_paths=r)) for r in (True, False))
-    assert np.array_equal(shared.decision, afresh.decision) and np.array_equal(shared.error, afresh.error)
-    assert agreement_with_planted(shared) == agreement_with_planted(afresh)
+    together, alone = (infer_episode(ep, InferenceConfig(stride=2, plan_together=r)) for r in (True, False))
+    assert np.array_equal(together.decision, alone.decision)
+    np.testing.assert_allclose(together.error, alone.error, rtol=0.0, atol=1e-9)
+    assert agreement_with_planted(together) == agreement_with_planted(alone)
 
 
 def test_a_replay_that_diverges_from_the_recording_is_refused(oracle_dataset):

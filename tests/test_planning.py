@@ -236,6 +236,36 @@ def test_qp_matches_the_hard_optimum_with_active_bounds():
     assert certified >= 8, "the reference should be certified on most instances"
 
 
+def test_the_exact_path_answers_where_no_bound_is_active_and_agrees_with_osqp():
+    """Plans with every bound inactive come from the equality-constrained KKT system, the others
+    from OSQP; solving them together (``solve_many``) or one by one, with or without the exact path,
+    gives the same profiles within OSQP's tolerance."""
+    rng = np.random.default_rng(7)
+    requests, v_now, a_now = [], 8.0, 0.3
+    for k in range(40):
+        if k % 4 == 3:       # a fit that rushes ahead of a limit just above the speed now: bounds bind
+            vlim = v_now + rng.uniform(0.5, 2.0)
+            s_ref = _random_sref(rng, rng.uniform(0.6, 0.9) * 2.0 * vlim * 8.0, 10)
+            s_ref[1:] = np.maximum.accumulate(s_ref[1:] * (1.0 + 0.4 * np.sin(np.linspace(0.0, np.pi, 10))))
+            requests.append((vlim, vlim, s_ref, None))
+        else:
+            vlim = rng.uniform(9.0, 20.0)
+            requests.append((rng.uniform(0.0, vlim), vlim, _random_sref(rng, rng.uniform(8.0, 60.0), 10), None))
+    together = SpeedQP().solve_many(v_now, a_now, requests)
+    alone = [SpeedQP().solve(v_now, a_now, *r) for r in requests]
+    reference = [SpeedQP(SpeedQPConfig(exact_path=False)).solve(v_now, a_now, *r) for r in requests]
+    solvers = [p.solver for p in together]
+    assert 10 <= solvers.count("kkt") < len(requests) and "osqp" in solvers, solvers   # both paths exercised
+    assert {p.solver for p in reference} == {"osqp"}
+    for t, a, r in zip(together, alone, reference):
+        assert t.solver == a.solver and t.status == r.status == "solved"
+        np.testing.assert_allclose(t.s, a.s, rtol=0.0, atol=1e-9 if t.solver == "kkt" else 1e-6)  # OSQP: warm start
+        for got, want in ((t.s, r.s), (t.v, r.v), (t.a, r.a)):
+            np.testing.assert_allclose(got, want, rtol=0.0, atol=1e-5)
+        if t.solver == "kkt":
+            assert t.bound_violation == 0.0 and t.iterations == 0
+
+
 def test_bounds_and_initial_conditions_hold():
     cfg = SpeedQPConfig()
     qp = SpeedQP(cfg)

@@ -11,7 +11,12 @@ The stack's controller keeps state (integrators, previous errors); along the rep
 if the stack had driven the inferred decisions, which is the state the policy will later act from.
 The replay runs through the shared episode loop (``moddec.common.sim.episode``) with a driver that
 labels the tick and returns the recorded control; it steps the loop itself, since it stops where
-the replay drifts from the recording.
+the replay drifts from the recording (checked at every labelled tick).
+
+Speed: the candidates of a tick are planned together (``ModularDriver.preview_many``): those that
+differ only in speed share their path, and their speed profiles come from one vectorised exact
+solve (``SpeedQP.solve_many``; OSQP only where a bound is active). ``moddec bench infer`` measures
+it against planning every candidate alone with OSQP, in the same run, and compares the labels.
 """
 
 from __future__ import annotations
@@ -31,6 +36,7 @@ import numpy as np
 from moddec.common.control.pid import ControllerConfig
 from moddec.common.demos.dataset import Dataset, content_hash
 from moddec.common.planning.planner import PlannerConfig
+from moddec.common.planning.speed_qp import SpeedQPConfig
 from moddec.common.demos.format import Episode, read_episode
 from moddec.common.recording.mcap_file import RecordingError
 from moddec.common.scenarios import expand_scenarios
@@ -49,8 +55,9 @@ class InferenceConfig:
     throttle_weight: float = 1.0
     replay_tolerance: float = 0.05  # largest observation difference a faithful replay may show; the recorded
                                     # float32 controls drift the replay slowly (about 1e-3 after 1800 ticks)
-    reuse_paths: bool = True        # candidates of a tick that differ only in speed share their path (the same
-                                    # labels, bit for bit: `moddec bench infer` compares both in one run)
+    plan_together: bool = True      # the candidates of a tick are planned together (shared paths, one exact
+                                    # vectorised speed solve); False: each alone with OSQP, the reference that
+                                    # `moddec bench infer` compares against (labels the same; fit errors within 1e-9)
 
     def __post_init__(self) -> None:
         if self.stride < 1 or self.max_episodes < 0:
@@ -80,28 +87,50 @@ def _allowed(d: Decision, masks) -> bool:
     return all(m[i] for m, i in zip(masks.heads(), d.as_tuple()))
 
 
-def best_decision(driver: ModularDriver, scene: Scene, masks, control: np.ndarray, weights: np.ndarray):
+def best_decision(driver: ModularDriver, scene: Scene, masks, control: np.ndarray, weights: np.ndarray,
+                  together: bool = True):
     """The legal decision whose control from this state comes closest to ``control``: (decision,
-    weighted squared error, the controller's output for it). The controller does not advance."""
+    weighted squared error, the controller's output for it). The controller does not advance.
+    ``together``: plan all candidates in one call (``ModularDriver.preview_many``), else one by one."""
     best = (None, np.inf, None)
-    for d in candidate_decisions(masks):
-        out = driver.preview(driver.target(d, scene), scene)
+    candidates = candidate_decisions(masks)
+    targets = [driver.target(d, scene) for d in candidates]
+    outs = driver.preview_many(targets, scene) if together else [driver.preview(t, scene) for t in targets]
+    for d, out in zip(candidates, outs):
         err = float(np.sum(weights * (np.array(out.u) - control) ** 2))
         if err < best[1]:
             best = (d, err, out)
     return best
 
 
+class ReplayDrift(Exception):
+    """The replay's state left the recording's at ``tick`` (observations differ by ``drift``)."""
+
+    def __init__(self, tick: int, drift: float) -> None:
+        super().__init__(tick, drift)
+        self.tick, self.drift = tick, drift
+
+
 class ReplayLabeller:
     """The driver of a demonstration's replay: at every tick it labels the state with the legal
     decision that fits the recorded control best (every ``stride``-th tick, and whenever the held
     label becomes illegal; the held label is re-planned in between), lets the stack's controller
-    follow that decision, and returns the control the driver recorded."""
+    follow that decision, and returns the control the driver recorded.
+
+    Before it labels a tick (and at each of the first ``checked_start`` ticks) it checks that the
+    replay still reproduces the recorded observation and raises ``ReplayDrift`` when it does not;
+    the ticks in between carry no label, so they need no observation."""
+
+    checked_start = 20
 
     def __init__(self, ep: Episode, cfg: InferenceConfig) -> None:
         self.ep, self.cfg = ep, cfg
-        self.driver = ModularDriver()
-        self.driver.planner.reuse_paths = cfg.reuse_paths
+        if cfg.plan_together:
+            self.driver = ModularDriver()
+        else:
+            self.driver = ModularDriver(planner_config=PlannerConfig(speed=SpeedQPConfig(exact_path=False)))
+            self.driver.planner.reuse_paths = False
+        self.observer = LocalMapObserver()
         self.weights = np.array([cfg.steer_weight, cfg.throttle_weight])
         self.rows: dict[str, list] = {k: [] for k in ("obs", "decision", "masks", "error", "planted")}
 
@@ -109,11 +138,20 @@ class ReplayLabeller:
         self.held: Decision | None = None
         self.t = 0
 
-    def act(self, scene: Scene, obs: np.ndarray) -> tuple[float, float]:
+    def _check_replay(self, scene: Scene) -> None:
+        drift = float(np.abs(self.observer.observe(scene) - self.ep.obs[self.t]).max())
+        if drift > self.cfg.replay_tolerance:
+            raise ReplayDrift(self.t, drift)
+
+    def act(self, scene: Scene, obs: np.ndarray | None) -> tuple[float, float]:
         t, ep, driver, rows = self.t, self.ep, self.driver, self.rows
         masks = compute_masks(driver.space, scene)
-        if t % self.cfg.stride == 0 or self.held is None or not _allowed(self.held, masks):
-            self.held, err, out = best_decision(driver, scene, masks, ep.control[t], self.weights)
+        label = t % self.cfg.stride == 0 or self.held is None or not _allowed(self.held, masks)
+        if label or t < self.checked_start:
+            self._check_replay(scene)
+        if label:
+            self.held, err, out = best_decision(driver, scene, masks, ep.control[t], self.weights,
+                                                together=self.cfg.plan_together)
             rows["obs"].append(ep.obs[t])
             rows["decision"].append(self.held.as_tuple())
             rows["masks"].append(masks.heads())
@@ -135,17 +173,16 @@ def infer_episode(ep: Episode, cfg: InferenceConfig) -> InferredLabels:
     variant = {v.label: v for v in expand_scenarios([label])}[label]
     scene = Scene(variant, visuals=False)
     labeller = ReplayLabeller(ep, cfg)
-    loop = EpisodeLoop(scene, labeller, observation=LocalMapObserver())
+    loop = EpisodeLoop(scene, labeller)
     try:
         loop.reset(int(seed))
-        for t in range(len(ep)):
-            drift = float(np.abs(loop.obs - ep.obs[t]).max())
-            if drift > cfg.replay_tolerance:
-                if t < 20:
-                    raise RecordingError(f"{ep.path}: the replay diverged from the recording at tick {t} (observation "
-                                         f"differs by {drift:.3g}); the simulator or scenario changed since it was recorded")
-                break  # late drift: label the faithful part only
+        for _ in range(len(ep)):
             loop.tick()
+    except ReplayDrift as e:
+        if e.tick < labeller.checked_start:
+            raise RecordingError(f"{ep.path}: the replay diverged from the recording at tick {e.tick} (observation "
+                                 f"differs by {e.drift:.3g}); the simulator or scenario changed since it was recorded")
+        # late drift: label the faithful part only
     finally:
         scene.close()
     rows, sizes = labeller.rows, labeller.driver.space.sizes
@@ -171,7 +208,7 @@ def concat_labels(parts: list[InferredLabels]) -> InferredLabels:
 def _cache_path(ds: Dataset, label: str, cfg: InferenceConfig) -> Path:
     subset = content_hash({label: ds.index["variants"][label]})  # other sub-environments do not matter
     # the labels are what this planner and controller needed to reproduce the driver: they key the cache too
-    settings = {k: v for k, v in asdict(cfg).items() if k != "reuse_paths"}   # the same labels either way
+    settings = {k: v for k, v in asdict(cfg).items() if k != "plan_together"}   # the same labels either way
     key = {"dataset": subset, "labels": [label], "space": DecisionSpace().model_dump(), **settings,
            "planner": asdict(PlannerConfig()), "controller": asdict(ControllerConfig()),
            "stitch_tolerance": ModularDriver.stitch_tolerance}

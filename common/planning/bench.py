@@ -88,7 +88,7 @@ def bench_planner(n_calls: int = 2000, seed: int = 0, cfg: PlannerConfig = Plann
 
     # replay the same inputs through the two parts separately (same warm-start sequence)
     replay = Planner(cfg)
-    path_ms, qp_ms, iters = [], [], []
+    path_ms, qp_ms, iters, exact = [], [], [], 0
     for args in calls:
         v_now = max(args["v_now"], 0.0)
         v_goal = min(args["target_speed"], args["v_limit"])
@@ -101,7 +101,10 @@ def bench_planner(n_calls: int = 2000, seed: int = 0, cfg: PlannerConfig = Plann
         t2 = time.perf_counter()
         path_ms.append((t1 - t0) * 1e3)
         qp_ms.append((t2 - t1) * 1e3)
-        iters.append(prof.iterations)
+        if prof.solver == "kkt":
+            exact += 1
+        else:
+            iters.append(prof.iterations)
 
     # cold: building the fixed matrices, the OSQP setup with the first solve, and a fresh planner's
     # first plan (which also samples the target lane once)
@@ -128,8 +131,9 @@ def bench_planner(n_calls: int = 2000, seed: int = 0, cfg: PlannerConfig = Plann
         "qp_matrix_build": _stats(build_qp),
         "qp_cold_setup_solve": _stats(cold_qp),
         "plan_cold": _stats(cold_plan),
-        "qp_iterations_median": float(np.median(iters)),
-        "qp_iterations_p95": float(np.percentile(iters, 95)),
+        "qp_exact_share": exact / max(1, len(calls)),
+        "qp_iterations_median": float(np.median(iters)) if iters else 0.0,   # of the plans OSQP solved
+        "qp_iterations_p95": float(np.percentile(iters, 95)) if iters else 0.0,
         "fallbacks": int(fallbacks),
         "n_calls": len(calls),
     }
@@ -143,7 +147,8 @@ def format_bench(result: dict) -> str:
         lines.append(f"{key:24s}{r['median_ms']:10.3f}{r['p95_ms']:10.3f}{r['max_ms']:10.3f}{r['n']:7d}")
     lines.append("plan_warm median per repeat: " + " ".join(f"{m:.3f}" for m in result["plan_warm_medians"])
                  + " ms (the quietest is the row above)")
-    lines.append(f"QP iterations median {result['qp_iterations_median']:.0f}, p95 {result['qp_iterations_p95']:.0f};"
+    lines.append(f"QP: {100 * result['qp_exact_share']:.0f} % exact (no bound active, no OSQP);"
+                 f" OSQP iterations median {result['qp_iterations_median']:.0f}, p95 {result['qp_iterations_p95']:.0f};"
                  f" fallbacks {result['fallbacks']} of {result['n_calls']}")
     return "\n".join(lines)
 

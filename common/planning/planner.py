@@ -131,13 +131,15 @@ class Planner:
         """Trajectory from the ego state to the target lane ``goal_distance`` metres ahead (route
         station s_ego + goal_distance, lateral offset ``target_offset`` from the route lane: 0 keep,
         +width one lane left, -width right), ending at min(target_speed, v_limit)."""
+        return self.plan_many(ego_x, ego_y, ego_yaw, v_now, a_now, route, s_ego,
+                              [(target_offset, goal_distance, target_speed)], v_limit)[0]
+
+    def plan_many(self, ego_x: float, ego_y: float, ego_yaw: float, v_now: float, a_now: float, route: Route,
+                  s_ego: float, targets, v_limit: float) -> list[Trajectory]:
+        """``plan`` for many (target_offset, goal_distance, target_speed) targets from one state, as
+        it would plan them one by one: the speed profiles are solved together (``SpeedQP.solve_many``)."""
         _check_finite(ego_x=ego_x, ego_y=ego_y, ego_yaw=ego_yaw, v_now=v_now, a_now=a_now, s_ego=s_ego,
-                      target_offset=target_offset, goal_distance=goal_distance, target_speed=target_speed,
                       v_limit=v_limit)
-        if goal_distance <= 0.0:
-            raise ValueError(f"goal_distance must be > 0, got {goal_distance}")
-        if target_speed < 0.0:
-            raise ValueError(f"target_speed must be >= 0, got {target_speed}")
         if v_limit <= 0.0:
             raise ValueError(f"v_limit must be > 0, got {v_limit}")
         if v_now < -self.cfg.v_now_tolerance:
@@ -145,13 +147,24 @@ class Planner:
         v_now = max(v_now, 0.0)
         if v_now < self.cfg.standstill_speed:
             a_now = max(a_now, 0.0)   # a stopped vehicle does not roll backwards: no braking to plan from
-        v_goal = min(target_speed, v_limit)
         scfg = self.cfg.speed
-
-        extension = max(v_now, v_goal, v_limit) * scfg.horizon_s + self.cfg.extension_margin
-        path = self.build_path(ego_x, ego_y, ego_yaw, route, s_ego, target_offset, goal_distance, extension)
-        v_limit = self.curve_speed_limit(path, v_limit)
-        v_goal = min(v_goal, v_limit)
-        prof = self.speed_qp.solve(v_now, a_now, v_goal, v_limit, path.bezier_s, path.bezier_u)
-        x, y, h, k = path.sample(prof.s)
-        return Trajectory(prof.t, x, y, h, k, prof.v, prof.a, prof.s, path, prof)
+        paths, requests, limits = [], [], {}
+        for target_offset, goal_distance, target_speed in targets:
+            _check_finite(target_offset=target_offset, goal_distance=goal_distance, target_speed=target_speed)
+            if goal_distance <= 0.0:
+                raise ValueError(f"goal_distance must be > 0, got {goal_distance}")
+            if target_speed < 0.0:
+                raise ValueError(f"target_speed must be >= 0, got {target_speed}")
+            v_goal = min(target_speed, v_limit)
+            extension = max(v_now, v_goal, v_limit) * scfg.horizon_s + self.cfg.extension_margin
+            path = self.build_path(ego_x, ego_y, ego_yaw, route, s_ego, target_offset, goal_distance, extension)
+            limit = limits.get(id(path))
+            if limit is None:      # candidates sharing a path share its curve limit
+                limit = limits[id(path)] = self.curve_speed_limit(path, v_limit)
+            paths.append(path)
+            requests.append((min(v_goal, limit), limit, path.bezier_s, path.bezier_u))
+        out = []
+        for path, prof in zip(paths, self.speed_qp.solve_many(v_now, a_now, requests)):
+            x, y, h, k = path.sample(prof.s)
+            out.append(Trajectory(prof.t, x, y, h, k, prof.v, prof.a, prof.s, path, prof))
+        return out

@@ -76,6 +76,19 @@ planning benchmark's closed loop, P then changes in about a quarter of the cycle
 Warm starting also works across different T because the normalised coefficients of consecutive
 plans are similar (~25 ADMM iterations per replanning cycle, then polishing).
 
+The exact path: the equality-constrained optimum
+-------------------------------------------------
+Most plans leave every soft bound inactive. Their optimum is then the optimum of the problem with
+only the equalities (slacks at zero, the bounds dropped): one linear KKT system in the 5n
+coefficients, whose matrix depends on D alone. ``solve`` factors that matrix once per D (D takes
+few values: T is quantised), solves it, and accepts the answer when every Bernstein bound holds
+with the slacks at zero; the answer then satisfies the full problem's KKT conditions (inactive
+bounds have zero multipliers; each slack sits at its bound 0 with multiplier equal to its positive
+linear weight) and is its optimum exactly, not to OSQP's tolerance. Only plans with an active bound
+go to OSQP. ``SpeedProfile.solver`` says which one answered. ``solve_many`` does the same for many
+plans from one state at once (decision inference plans every legal decision of a tick): one
+factorisation and one triangular solve per group of equal D.
+
 Solver outcome
 --------------
 The status is always checked. ``solved`` is accepted; ``solved inaccurate`` only if the solution
@@ -92,6 +105,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import osqp
+import scipy.linalg as sla
 import scipy.sparse as sp
 
 _SOLVED = osqp.SolverStatus.OSQP_SOLVED
@@ -149,6 +163,9 @@ class SpeedQPConfig:
     eps_rel: float = 1e-6
     refine_eps: float = 1e-9              # tolerance of the follow-up solve when polishing fails; 0 = none
     max_iter: int = 4000
+    exact_path: bool = True               # answer from the equality-constrained KKT system when no bound is
+    # active (the exact optimum, see the module's docstring); False: OSQP for every plan
+    kkt_tolerance: float = 1e-9           # m/s or m/s^2 a bound may be exceeded by on that path (rounding)
     check_termination: int = 5            # OSQP checks convergence every k iterations (warm solves take ~25)
     time_limit_s: float | None = None     # OSQP time limit per solve (s); None = none
 
@@ -184,6 +201,8 @@ class SpeedProfile:
     coefficients: np.ndarray | None    # (n, 5) paper's a..e per segment (local t); None for the fallback
     iterations: int = 0
     bound_violation: float = 0.0       # largest relaxation of a soft bound (m/s or m/s^2); 0 if all hold
+    solver: str = "osqp"               # "kkt": the exact equality-constrained optimum (no bound active),
+    # "osqp": OSQP with the soft bounds, "fallback": the ramp
 
 
 def _gram(order: int) -> np.ndarray:
@@ -238,6 +257,14 @@ def fit_targets(t: np.ndarray, t_goal: float, ref_u: np.ndarray, ref_s: np.ndarr
     t_dn = np.minimum(t, v_now / brake)
     s_lo = v_now * t_dn - 0.5 * brake * t_dn * t_dn
     return np.minimum(np.maximum(s, s_lo), s_hi)
+
+
+def _check_state(v_now: float, a_now: float) -> None:
+    for name, val in (("v_now", v_now), ("a_now", a_now)):
+        if not math.isfinite(val):
+            raise ValueError(f"{name} is not finite: {val}")
+    if v_now < 0.0:
+        raise ValueError(f"need v_now >= 0, got {v_now}")
 
 
 class SpeedQP:
@@ -299,6 +326,13 @@ class SpeedQP:
             add(r, iv + p, [1.0]); r += 1                                    # slacks >= 0
         self.n_con = r
         self._A = sp.csc_matrix((vals, (rows, cols)), shape=(r, nvar))
+        # the exact path's pieces: equality rows and Bernstein bound rows on the coefficients alone
+        dense = self._A.toarray()
+        self._A_eq = dense[:self.n_eq, :nc]
+        self._B_v = dense[self._rows_v:self._rows_a:2, :nc]
+        self._B_a = dense[self._rows_a:self._rows_slack:2, :nc]
+        self._kkt: dict[float, np.ndarray] = {}  # D -> the equality-constrained optimum's linear map
+        self._basis: dict[float, tuple] = {}     # D -> the output grid's polynomial bases
 
         # ---- P components on one fixed upper-triangular pattern -------------------------------
         comp = np.zeros((5, nvar, nvar))   # acc, jerk, fit, speed-slack, acc-slack (dense: tiny)
@@ -314,6 +348,7 @@ class SpeedQP:
         comp[2] = 2.0 * cfg.w_fit * self._fit_rows.T @ self._fit_rows
         comp[3, range(iv, ia), range(iv, ia)] = 2.0 * cfg.w_slack_quad
         comp[4, range(ia, nvar), range(ia, nvar)] = 2.0 * cfg.w_slack_acc_quad
+        self._Pc_comp = comp[:3, :nc, :nc].copy()   # acc, jerk, fit on the coefficients (slacks are 0 there)
         pat = np.triu(np.abs(comp).sum(axis=0)) > 0.0
         pr, pc = np.nonzero(pat)
         order = np.lexsort((pr, pc))             # CSC order: by column, then row
@@ -375,12 +410,38 @@ class SpeedQP:
         ``ref_s`` are path arc lengths at Bezier parameters ``ref_u`` (default: evenly spaced on
         [0, 1]; at least 2 values, increasing), ``ref_s[-1]`` being the goal distance along the path.
         """
+        return self.solve_many(v_now, a_now, [(v_goal, v_limit, ref_s, ref_u)])[0]
+
+    def solve_many(self, v_now: float, a_now: float, requests) -> list[SpeedProfile]:
+        """Profiles from one state for many (v_goal, v_limit, ref_s, ref_u) requests, as ``solve``
+        would give them one by one: the exact path for all requests of equal D at once, OSQP (in
+        request order, carrying its warm start) for those with an active bound."""
+        _check_state(v_now, a_now)
         cfg = self.cfg
-        for name, val in (("v_now", v_now), ("a_now", a_now), ("v_goal", v_goal), ("v_limit", v_limit)):
+        prepared = [self._prepare(v_now, *req) for req in requests]
+        out: list[SpeedProfile | None] = [None] * len(prepared)
+        if cfg.exact_path and prepared:
+            C, ok = self._exact(v_now, a_now, prepared)
+            groups: dict[tuple[float, float], list[int]] = {}
+            for j in np.flatnonzero(ok):
+                groups.setdefault(prepared[j][:2], []).append(j)
+            for (D, T), idx in groups.items():
+                for j, prof in zip(idx, self._sample_many(C[idx], D, T, [prepared[j][2] for j in idx],
+                                                          [prepared[j][3] for j in idx])):
+                    out[j] = prof
+        for j, prof in enumerate(out):
+            if prof is None:
+                out[j] = self._solve_osqp(v_now, a_now, *prepared[j])
+        return out
+
+    def _prepare(self, v_now: float, v_goal: float, v_limit: float, ref_s, ref_u=None) -> tuple:
+        """Check one request; (D, T, t_goal, v_goal, v_limit, s_fit)."""
+        cfg = self.cfg
+        for name, val in (("v_goal", v_goal), ("v_limit", v_limit)):
             if not math.isfinite(val):
                 raise ValueError(f"{name} is not finite: {val}")
-        if v_now < 0.0 or v_goal < 0.0 or v_limit <= 0.0:
-            raise ValueError(f"need v_now >= 0, v_goal >= 0 and v_limit > 0, got {v_now}, {v_goal}, {v_limit}")
+        if v_goal < 0.0 or v_limit <= 0.0:
+            raise ValueError(f"need v_goal >= 0 and v_limit > 0, got {v_goal}, {v_limit}")
         ref_s = np.asarray(ref_s, dtype=float)
         ref_u = np.linspace(0.0, 1.0, ref_s.size) if ref_u is None else np.asarray(ref_u, dtype=float)
         if ref_s.ndim != 1 or ref_s.size < 2 or ref_u.shape != ref_s.shape:
@@ -390,6 +451,51 @@ class SpeedQP:
         t_goal, T = timing(float(ref_s[-1]), v_now, v_goal, cfg)
         D = T / self.n
         s_fit = fit_targets(self._k * D, t_goal, ref_u, ref_s, v_now, v_goal, v_limit, cfg)
+        return D, T, t_goal, v_goal, v_limit, s_fit
+
+    def _solution_map(self, D: float) -> np.ndarray:
+        """The matrix that maps (s_fit, D v_now, D^2 a_now, D v_goal) to the optimal normalised
+        coefficients of the equality-constrained problem (its first 5n rows) and to the Bernstein
+        bound rows in physical units, m/s and m/s^2 (the rest). The KKT matrix depends on D alone, so
+        it is factored once per D (D takes few values) and kept."""
+        M = self._kkt.get(D)
+        if M is None:
+            if len(self._kkt) >= 256:          # exact horizons (t_quantum = 0) would grow it without end
+                self._kkt.clear()
+            nc, ne, n = 5 * self.n, self.n_eq, self.n
+            kkt = np.zeros((nc + ne, nc + ne))
+            kkt[:nc, :nc] = np.tensordot([D ** -3, D ** -5, 1.0], self._Pc_comp, axes=1)
+            kkt[:nc, nc:] = self._A_eq.T
+            kkt[nc:, :nc] = self._A_eq
+            rhs = np.zeros((nc + ne, n + 3))       # the right-hand side's only non-zero parts, one column each
+            rhs[:nc, :n] = (2.0 * self.cfg.w_fit) * self._fit_rows[:, :nc].T
+            rhs[nc + 1, n] = rhs[nc + 2, n + 1] = rhs[nc + self._row_vgoal, n + 2] = 1.0
+            X = sla.lu_solve(sla.lu_factor(kkt), rhs)[:nc]
+            M = self._kkt[D] = np.vstack([X, (self._B_v / D) @ X, (self._B_a / (D * D)) @ X])
+        return M
+
+    def _exact(self, v_now: float, a_now: float, prepared: list[tuple]) -> tuple[np.ndarray, np.ndarray]:
+        """The equality-constrained optima of prepared requests, as (m, n, 5) normalised coefficients,
+        and whether each keeps every bound with the slacks at zero (then it is the QP's optimum)."""
+        cfg, n, nc, mv = self.cfg, self.n, 5 * self.n, len(self._B_v)
+        m = len(prepared)
+        z = np.empty((m, n + 3))
+        D = np.empty(m)
+        v_limit = np.empty(m)
+        for j, p in enumerate(prepared):
+            D[j], v_limit[j] = p[0], p[4]
+            z[j, :n], z[j, n + 2] = p[5], p[0] * p[3]
+        z[:, n] = D * v_now
+        z[:, n + 1] = D * D * a_now
+        Y = np.einsum("mij,mj->mi", np.stack([self._solution_map(d) for d in D.tolist()]), z)
+        speed, accel = Y[:, nc:nc + mv], Y[:, nc + mv:]
+        excess = np.maximum.reduce([(-speed).max(axis=1), (speed - v_limit[:, None]).max(axis=1),
+                                    (cfg.a_min - accel).max(axis=1), (accel - cfg.a_max).max(axis=1)])
+        ok = excess <= cfg.kkt_tolerance       # (NaN compares False: never accepted)
+        return Y[:, :nc].reshape(m, n, 5), ok
+
+    def _solve_osqp(self, v_now, a_now, D, T, t_goal, v_goal, v_limit, s_fit) -> SpeedProfile:
+        cfg = self.cfg
         q, l, u = self._vectors(D, v_now, a_now, v_goal, v_limit, s_fit)
         if self._solver is None:
             self.setup(D)
@@ -414,7 +520,7 @@ class SpeedQP:
         if status == _SOLVED or (status == _SOLVED_INACCURATE and self._sane(x, D, v_now, a_now)):
             viol = max(float(x[self._iv:self._ia].max()) / D, float(x[self._ia:].max()) / (D * D), 0.0)
             return self._sample(x[:5 * self.n].reshape(self.n, 5), D, T, t_goal, v_goal, res.info.status,
-                                iters, viol)
+                                iters, viol, "osqp")
         # a failed solve leaves an iterate that would poison the next warm start: start it from zero
         self._solver.warm_start(x=np.zeros(self.n_var), y=np.zeros(self.n_con))
         return self._fallback(v_now, a_now, v_goal, v_limit, T, t_goal, f"fallback ({res.info.status})")
@@ -423,21 +529,41 @@ class SpeedQP:
         return bool(np.all(np.isfinite(x)) and abs(x[0]) < 1e-3 and abs(x[1] / D - v_now) < 1e-3
                     and abs(2.0 * x[2] / D ** 2 - a_now) < 1e-3)
 
-    def _sample(self, C, D, T, t_goal, v_goal, status, iters, viol) -> SpeedProfile:
+    def _grid(self, D: float, T: float) -> tuple[int, np.ndarray, np.ndarray, np.ndarray]:
+        """The output grid's samples before T, their segments, the derivative bases there and the
+        normalised-to-physical scale; the same for every plan of equal D and T (kept)."""
+        key = (D, T)
+        grid = self._basis.get(key)
+        if grid is None:
+            if len(self._basis) >= 256:
+                self._basis.clear()
+            t = self._t
+            k = int(np.searchsorted(t, T))                 # samples with t < T
+            ti = t[:k] * (1.0 / D)
+            i = np.minimum(ti.astype(np.intp), self.n - 1)
+            tau = ti - i
+            basis = ((tau[:, None] ** _POWERS) @ _DERIV).reshape(k, 4, 5)  # derivative bases of the monomials
+            grid = self._basis[key] = (k, i, basis, _inv_powers(D)[:, None])
+        return grid
+
+    def _sample(self, C, D, T, t_goal, v_goal, status, iters, viol, solver) -> SpeedProfile:
         """s, v, a, jerk on the output grid: the polynomials up to T, constant v_goal after it."""
+        return self._sample_many(C[None], D, T, [t_goal], [v_goal], status, iters, viol, solver)[0]
+
+    def _sample_many(self, Cs, D, T, t_goals, v_goals, status="solved", iters=0, viol=0.0,
+                     solver="kkt") -> list[SpeedProfile]:
+        """``_sample`` for (m, n, 5) coefficient sets sharing D and T, in one evaluation."""
         t = self._t
-        k = int(np.searchsorted(t, T))                 # samples with t < T
-        ti = t[:k] * (1.0 / D)
-        i = np.minimum(ti.astype(np.intp), self.n - 1)
-        tau = ti - i
-        basis = (tau[:, None] ** _POWERS) @ _DERIV       # (k, 4*5): derivative bases of the monomials
-        out = np.empty((4, t.size))
-        out[:, :k] = np.einsum("mdk,mk->dm", basis.reshape(k, 4, 5), C[i]) * _inv_powers(D)[:, None]
-        out[0, k:] = C[-1].sum() + v_goal * (t[k:] - T)
-        out[1, k:] = v_goal
-        out[2:, k:] = 0.0
-        return SpeedProfile(t.copy(), out[0], out[1], out[2], out[3], T, t_goal, status, False,
-                            C * D ** -np.arange(5.0), int(iters), viol)
+        k, i, basis, scale = self._grid(D, T)
+        v_goal = np.asarray(v_goals, dtype=float)[:, None]
+        out = np.empty((len(Cs), 4, t.size))
+        out[:, :, :k] = np.einsum("mdk,bmk->bdm", basis, Cs[:, i]) * scale
+        out[:, 0, k:] = Cs[:, -1].sum(axis=1)[:, None] + v_goal * (t[k:] - T)
+        out[:, 1, k:] = v_goal
+        out[:, 2:, k:] = 0.0
+        phys = D ** -np.arange(5.0)
+        return [SpeedProfile(t.copy(), o[0], o[1], o[2], o[3], T, tg, status, False, c * phys, int(iters), viol, solver)
+                for o, c, tg in zip(out, Cs, t_goals)]
 
     def _fallback(self, v_now, a_now, v_goal, v_limit, T, t_goal, status) -> SpeedProfile:
         """Jerk-limited ramp toward min(v_goal, v_limit); speeds outside [0, v_limit] and accelerations
@@ -463,4 +589,4 @@ class SpeedQP:
             v, a = v_new, a_new
         jerk = np.gradient(as_, dt)
         viol = max(float(np.max(vs - v_limit)), float(np.max(as_ - cfg.a_max)), float(np.max(cfg.a_min - as_)), 0.0)
-        return SpeedProfile(t.copy(), ss, vs, as_, jerk, T, t_goal, status, True, None, 0, viol)
+        return SpeedProfile(t.copy(), ss, vs, as_, jerk, T, t_goal, status, True, None, 0, viol, "fallback")

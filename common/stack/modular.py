@@ -63,10 +63,14 @@ class ModularDriver:
     def plan(self, target: Target, scene) -> Trajectory:
         """Re-plan from the measured pose and speed (receding horizon, as the authors did) and from
         the acceleration the committed plan expects now, while the car keeps to that plan's speed."""
+        return self.plan_many([target], scene)[0]
+
+    def plan_many(self, targets: list[Target], scene) -> list[Trajectory]:
+        """``plan`` for many targets from the same state, planned together."""
         st, rp = scene.state, scene.route_pos
         limit = scene.route.lanes[rp.index].speed_limit
-        return self.planner.plan(st.x, st.y, st.yaw, max(st.speed, 0.0), self._start_accel(scene), scene.route,
-                                 rp.s, target.lateral_offset, target.goal_distance, target.speed, limit)
+        return self.planner.plan_many(st.x, st.y, st.yaw, max(st.speed, 0.0), self._start_accel(scene), scene.route,
+                                      rp.s, [(t.lateral_offset, t.goal_distance, t.speed) for t in targets], limit)
 
     def _start_accel(self, scene) -> float:
         c = self.committed_plan
@@ -81,6 +85,14 @@ class ModularDriver:
         self.last_plan = plan
         return control(self.controller_config, scene.ego.model, scene.sim.tick, plan, scene.state,
                        self.controller_state)
+
+    def preview_many(self, targets: list[Target], scene) -> list[ControlOutput]:
+        """``preview`` for many targets from the same state (decision inference)."""
+        plans = self.plan_many(targets, scene)
+        if plans:
+            self.last_plan = plans[-1]
+        return [control(self.controller_config, scene.ego.model, scene.sim.tick, plan, scene.state,
+                        self.controller_state) for plan in plans]
 
     def commit(self, out: ControlOutput) -> tuple[float, float]:
         self.controller_state = out.state

@@ -49,7 +49,7 @@ EVAL_KEYS = ("eval_success_rate", "eval_collision_rate", "eval_jerk")
 class TrainConfig:
     scenarios: tuple[str, ...] = ("single_lane_following",)
     algo: str = "lbm"              # a name in moddec.common.algorithms.ALGORITHMS (checkpoints keep it)
-    steps: int = 50_000            # environment steps in total
+    steps: int = 50_000            # environment steps in total (0 with a warm start: the warm start alone, no GAIL)
     batch: int = 512               # steps per update (the paper's batch)
     envs: int = 2                  # environment copies in this process (0: experience comes from remote actors)
     hold: int = 1                  # LBM: a new decision every `hold` ticks (re-planned every tick); held ticks train
@@ -110,8 +110,9 @@ class TrainConfig:
             raise ValueError(f"anchor_floor must be a fraction in [0, 1] of the anchor's weight, got {self.anchor_floor}")
         if self.hold < 1:
             raise ValueError(f"hold must be >= 1 tick, got {self.hold}")
-        if self.steps < self.batch:
-            raise ValueError(f"steps ({self.steps}) must be at least one batch ({self.batch})")
+        if self.steps < self.batch and not (self.steps == 0 and self.uses_inferred_decisions):
+            raise ValueError(f"steps ({self.steps}) must be at least one batch ({self.batch}), or 0 for the warm "
+                             "start alone (no GAIL; LBM with --warm-start > 0)")
         for name in self.scenarios:
             get_scenario(name)  # unknown names fail here, listing the valid ones
 
@@ -433,7 +434,8 @@ class Trainer:
 
     def finish(self) -> None:
         """The learning curve and the run's configuration, at the end of a run."""
-        plot_learning_curve(self.history, self.out / "learning_curve.png", self.cfg)
+        if self.history:
+            plot_learning_curve(self.history, self.out / "learning_curve.png", self.cfg)
         (self.out / "config.json").write_text(json.dumps(self.cfg.summary(), indent=1))
 
     def _log_csv(self, row: dict) -> None:

@@ -9,7 +9,7 @@ from pathlib import Path
 
 import click
 
-from moddec import demos_cli, services_cli, soak, train_cli
+from moddec import demos_cli, services_cli, soak, suite, train_cli
 from moddec.errors import ModdecError, scenario_list
 
 
@@ -241,7 +241,7 @@ def bench_loop_cmd(ticks: int, name: str) -> None:
 
 
 # the other modules' commands, added explicitly (they import nothing from this module)
-for command in (*train_cli.COMMANDS, *demos_cli.COMMANDS, *services_cli.COMMANDS, soak.soak):
+for command in (*train_cli.COMMANDS, *demos_cli.COMMANDS, *services_cli.COMMANDS, soak.soak, suite.paper):
     main.add_command(command)
 for command in (*train_cli.BENCH_COMMANDS, *demos_cli.BENCH_COMMANDS, *services_cli.BENCH_COMMANDS):
     bench.add_command(command)

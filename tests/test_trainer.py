@@ -255,3 +255,10 @@ def test_the_anchor_halves_down_to_its_floor():
     assert faded.anchor_weight(100) == pytest.approx(2.0 / 16)
     with pytest.raises(ValueError, match="anchor_floor"):
         TrainConfig(anchor_floor=1.5)
+
+
+def test_zero_steps_is_the_warm_start_alone_and_only_where_there_is_one():
+    assert TrainConfig(algo="lbm", steps=0).uses_inferred_decisions       # the warm start, then no GAIL update
+    for kwargs in ({"algo": "lbm", "steps": 0, "warm_start": 0}, {"algo": "e2e", "steps": 0}, {"algo": "lbm", "steps": 100}):
+        with pytest.raises(ValueError, match="at least one batch"):
+            TrainConfig(**kwargs)

@@ -1,0 +1,658 @@
+"""The experiment suite: the paper's evaluation as units of work, resumable at any moment.
+
+A suite file (TOML; ``moddec/paper.toml`` is the paper's) names agents and experiments. It expands
+into units of three kinds:
+
+- ``demos``: the expert demonstrations of one scenario (all its sub-environments), collected
+  deterministically into ``OUT/demos/<scenario>`` (regenerated, never committed);
+- ``train``: one training run (a ``TrainConfig``) of one agent on one scenario with one seed;
+- ``eval``: held-out episodes of one agent (a trained run, or a fixed one: rule-based, expert) on
+  one sub-environment, sampling or greedy.
+
+Each unit is keyed by the hash of its full configuration and of the code that computes it (the
+syntax trees of ``moddec.common`` and ``moddec.learner``, so comments and docstrings do not
+count), and its dependencies' keys. A finished unit has ``OUT/units/<key>.json`` in state
+``done`` and is never run again; an interrupted training run resumes from its last checkpoint, an
+interrupted evaluation from its next episode (episodes are written as they finish, and each is
+seeded, so a resumed evaluation gives exactly the rows an uninterrupted one would). Units run side
+by side in ``--jobs`` worker processes, each on one torch thread. ``moddec paper --status``
+lists every unit with its state and its measured or estimated cost; ``--only`` runs a subset.
+
+The report (``--report``, also after every run) reads whatever evaluations are done and writes
+``results.json`` (one row per table cell: table, scenario, agent, metric, mean, std over training
+seeds, seeds, episodes) and the suite's section of ``results.md``, where a missing cell says why.
+"""
+
+from __future__ import annotations
+
+import ast
+import dataclasses
+import hashlib
+import json
+import math
+import os
+import subprocess
+import time
+import tomllib
+from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+from dataclasses import dataclass, field
+from multiprocessing import get_context
+from pathlib import Path
+
+import click
+
+SUITE_FILE = Path(__file__).with_name("paper.toml")
+FIXED_AGENTS = ("rule-based", "expert")
+METRICS = {   # metric -> (column title, digits); per episode, then averaged per run, then over seeds
+    "collision": ("collision %", 1), "success": ("success %", 1), "time_taken": ("time (s)", 1),
+    "mean_abs_accel": ("\\|acc\\| m/s²", 2), "mean_abs_jerk": ("\\|jerk\\| m/s³", 2),
+    "route_completion": ("route %", 1), "min_ttc": ("min TTC (s)", 1)}
+BEGIN, END = "<!-- moddec paper: begin -->", "<!-- moddec paper: end -->"
+
+
+class SuiteError(ValueError):
+    """A suite file that cannot be run, naming what is wrong."""
+
+
+# ---- the suite file ---------------------------------------------------------------------------
+@dataclass(frozen=True)
+class Experiment:
+    name: str
+    title: str
+    scenarios: tuple[str, ...]          # trained on, one policy per scenario over all its speeds
+    agents: dict[str, tuple[int, ...]]  # trained agent -> training seeds
+    fixed: tuple[str, ...] = FIXED_AGENTS
+    greedy: tuple[str, ...] = ()        # trained agents also evaluated taking their most likely action
+    claim: str = ""                     # what the table is to show (printed under it)
+    transfer: dict[str, tuple[str, ...]] = field(default_factory=dict)  # scenario -> sub-environments it is
+    # also evaluated on, never trained on (another town, unseen speeds)
+
+    def labels(self, scenario: str) -> list[str]:
+        """The sub-environments a policy trained on ``scenario`` is evaluated on."""
+        from moddec.common.scenarios import expand_scenarios
+
+        return [v.label for v in expand_scenarios([scenario, *self.transfer.get(scenario, ())])]
+
+    def all_labels(self) -> list[str]:
+        return list(dict.fromkeys(label for s in self.scenarios for label in self.labels(s)))
+
+
+@dataclass(frozen=True)
+class Suite:
+    agents: dict[str, dict]             # name -> TrainConfig fields
+    experiments: tuple[Experiment, ...]
+    steps: int
+    episodes: int                       # evaluation episodes per sub-environment
+    eval_seed: int                      # evaluation episode i has seed eval_seed + i
+    demo_keep: int
+    demo_attempts: int
+
+
+def load_suite(path: Path = SUITE_FILE) -> Suite:
+    """Read and check a suite file; every problem is a ``SuiteError`` naming the field."""
+    from moddec.common.scenarios import expand_scenarios
+    from moddec.learner.trainer import TrainConfig
+
+    try:
+        data = tomllib.loads(Path(path).read_text())
+    except (OSError, tomllib.TOMLDecodeError) as e:
+        raise SuiteError(f"{path}: {e}") from None
+    d = data.get("defaults", {})
+    agents = {}
+    for name, spec in data.get("agents", {}).items():
+        agents[name] = {k: v for k, v in spec.items() if k != "description"}
+        build_config(TrainConfig, {"scenarios": ["single_lane_following"], **agents[name]},
+                     f"{path}: agent {name!r}")   # every setting checked now, not in a worker hours later
+    experiments = []
+    for e in data.get("experiments", []):
+        name = e.get("name") or "?"
+        try:
+            expand_scenarios(e["scenarios"])
+        except KeyError as err:
+            raise SuiteError(f"{path}: experiment {name!r}: {err}") from None
+        trained = {a: tuple(int(s) for s in seeds) for a, seeds in e.get("train", {}).items()}
+        for a in (*trained, *e.get("greedy", [])):
+            if a not in agents:
+                raise SuiteError(f"{path}: experiment {name!r} trains {a!r}, which [agents] does not define "
+                                 f"(it defines {', '.join(agents) or 'none'})")
+        for a in e.get("fixed", FIXED_AGENTS):
+            if a not in FIXED_AGENTS:
+                raise SuiteError(f"{path}: experiment {name!r}: fixed agent {a!r} is not one of {', '.join(FIXED_AGENTS)}")
+        transfer = {k: tuple(v) for k, v in e.get("transfer", {}).items()}
+        try:
+            expand_scenarios([x for v in transfer.values() for x in v])
+        except KeyError as err:
+            raise SuiteError(f"{path}: experiment {name!r} transfer: {err}") from None
+        experiments.append(Experiment(name, e.get("title", name), tuple(e["scenarios"]), trained,
+                                      tuple(e.get("fixed", FIXED_AGENTS)), tuple(e.get("greedy", [])), e.get("claim", ""),
+                                      transfer))
+    names = [e.name for e in experiments]
+    if len(set(names)) != len(names):
+        raise SuiteError(f"{path}: experiment names repeat: {names}")
+    return Suite(agents, tuple(experiments), int(d.get("steps", 256_000)), int(d.get("episodes", 100)),
+                 int(d.get("eval_seed", 500_000)), int(d.get("demo_keep", 100)), int(d.get("demo_attempts", 1000)))
+
+
+# ---- units ------------------------------------------------------------------------------------
+def code_version() -> str:
+    """A hash of what computes results: the syntax trees of moddec.common and moddec.learner, without
+    docstrings (editing a comment or a docstring keeps every finished unit)."""
+    import moddec.common
+    import moddec.learner
+
+    h = hashlib.sha256()
+    for pkg in (moddec.common, moddec.learner):
+        root = Path(pkg.__path__[0])
+        for f in sorted(root.rglob("*.py")):
+            h.update(f.relative_to(root).as_posix().encode())
+            h.update(source_hash(f.read_text()).encode())
+    return h.hexdigest()[:16]
+
+
+def source_hash(source: str) -> str:
+    """The hash of a module's syntax tree without its docstrings: comments, docstrings and layout
+    do not change it, code does."""
+    tree = ast.parse(source)
+    for node in ast.walk(tree):
+        body = getattr(node, "body", None)
+        if (isinstance(body, list) and body and isinstance(body[0], ast.Expr)
+                and isinstance(body[0].value, ast.Constant) and isinstance(body[0].value.value, str)):
+            node.body = body[1:] or [ast.Pass()]
+    return hashlib.sha256(ast.dump(tree).encode()).hexdigest()
+
+
+@dataclass(frozen=True)
+class Unit:
+    kind: str                 # demos | train | eval
+    name: str                 # readable: train/lbm/single_lane_following/seed0
+    config: dict
+    deps: tuple[str, ...] = ()
+    code: str = ""
+    key: str = field(init=False)
+
+    def __post_init__(self) -> None:
+        blob = json.dumps({"kind": self.kind, "config": self.config, "deps": self.deps, "code": self.code},
+                          sort_keys=True)
+        object.__setattr__(self, "key", hashlib.sha256(blob.encode()).hexdigest()[:16])
+
+
+def plan_units(suite: Suite, root: Path, code: str, only: tuple[str, ...] = ()) -> list[Unit]:
+    """Every unit the suite's experiments (or those named in ``only``) need, dependencies first."""
+    from moddec.common.scenarios import expand_scenarios
+
+    experiments = [e for e in suite.experiments if not only or e.name in only]
+    unknown = set(only) - {e.name for e in suite.experiments}
+    if unknown:
+        raise SuiteError(f"no experiment named {', '.join(sorted(unknown))} (the suite has "
+                         f"{', '.join(e.name for e in suite.experiments)})")
+    units: dict[str, Unit] = {}
+    priority: dict[str, tuple[int, int]] = {}   # key -> (training seed, scenario's place in the suite)
+
+    def add(u: Unit, seed: int = 0) -> Unit:
+        priority.setdefault(u.key, (seed, scenario_index))
+        return units.setdefault(u.key, u)
+
+    scenario_index = 0
+    for e in experiments:
+        for scenario in e.scenarios:
+            scenario_index += 1
+            variants = [v.label for v in expand_scenarios([scenario])]
+            if e.agents:    # the demonstrations the trained agents learn from
+                demos = add(Unit("demos", f"demos/{scenario}",
+                                 {"scenario": scenario, "variants": variants, "keep": suite.demo_keep,
+                                  "attempts": suite.demo_attempts}, (), code))
+            for agent, seeds in e.agents.items():
+                for seed in seeds:
+                    cfg = {**suite.agents[agent], "scenarios": [scenario], "seed": seed}
+                    cfg.setdefault("steps", suite.steps)
+                    train = add(Unit("train", f"train/{agent}/{scenario}/seed{seed}",
+                                     {"agent": agent, "train": cfg, "dataset": demos.key}, (demos.key,), code), seed)
+                    for label in e.labels(scenario):
+                        for greedy in (False, True) if agent in e.greedy else (False,):
+                            add(Unit("eval", f"eval/{agent}{'-greedy' if greedy else ''}/{label}/seed{seed}",
+                                     {"agent": agent, "algo": cfg.get("algo", "lbm"), "run": train.key,
+                                      "scenario": label, "greedy": greedy, "episodes": suite.episodes,
+                                      "seed": suite.eval_seed}, (train.key,), code), seed)
+            for agent in e.fixed:
+                for label in e.labels(scenario):
+                    add(Unit("eval", f"eval/{agent}/{label}",
+                             {"agent": agent, "algo": agent, "run": None, "scenario": label, "greedy": False,
+                              "episodes": suite.episodes, "seed": suite.eval_seed}, (), code))
+    # a first complete table early: training seed 0 scenario by scenario (a scenario's demonstrations,
+    # runs, evaluations; the next scenario's units fill free workers meanwhile), then seed 1, ...
+    order = {"demos": 0, "train": 1, "eval": 2}
+    return sorted(units.values(), key=lambda u: (*priority[u.key], order[u.kind]))
+
+
+# ---- state ------------------------------------------------------------------------------------
+def state_path(root: Path, u: Unit) -> Path:
+    return root / "units" / f"{u.key}.json"
+
+
+def read_state(root: Path, u: Unit) -> dict:
+    try:
+        return json.loads(state_path(root, u).read_text())
+    except (OSError, ValueError):
+        return {}
+
+
+def _write_state(root: Path, u: Unit, **fields) -> None:
+    path = state_path(root, u)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    state = {**read_state(root, u), "key": u.key, "name": u.name, "kind": u.kind, "config": u.config,
+             "deps": list(u.deps), "code": u.code, **fields}
+    tmp = path.with_suffix(".partial")
+    tmp.write_text(json.dumps(state, indent=1))
+    tmp.replace(path)
+
+
+def is_done(root: Path, u: Unit) -> bool:
+    return read_state(root, u).get("state") == "done"
+
+
+def _pid_alive(pid: int | None) -> bool:
+    if not pid:
+        return False
+    try:
+        os.kill(pid, 0)
+    except OSError:
+        return False
+    return True
+
+
+def unit_status(root: Path, u: Unit) -> str:
+    s = read_state(root, u)
+    if s.get("state") == "done":
+        return "done"
+    if s.get("state") == "running":
+        return "running" if _pid_alive(s.get("pid")) else "interrupted"
+    return "pending"
+
+
+def unit_folder(root: Path, u: Unit) -> Path:
+    return root / u.kind / u.key
+
+
+def estimate_s(u: Unit, rates: dict[str, float]) -> float:
+    """Seconds one core needs for the unit: from the rates measured on this suite's finished units
+    (per environment step, per evaluation episode, per demonstration), else rough defaults."""
+    if u.kind == "train":
+        return u.config["train"]["steps"] * rates.get("train", 1 / 150.0) + 120.0
+    if u.kind == "eval":
+        return u.config["episodes"] * rates.get("eval", 4.0)
+    return u.config["keep"] * len(u.config["variants"]) * rates.get("demos", 5.0)
+
+
+def measured_rates(root: Path, units: list[Unit]) -> dict[str, float]:
+    totals: dict[str, list[float]] = {}
+    for u in units:
+        s = read_state(root, u)
+        if s.get("state") != "done" or not s.get("wall_s"):
+            continue
+        size = (u.config["train"]["steps"] if u.kind == "train" else u.config["episodes"] if u.kind == "eval"
+                else u.config["keep"] * len(u.config["variants"]))
+        t = totals.setdefault(u.kind, [0.0, 0.0])
+        t[0] += s["wall_s"]
+        t[1] += size
+    return {k: w / n for k, (w, n) in totals.items() if n}
+
+
+# ---- running one unit (in a worker process) ---------------------------------------------------
+def run_unit(u: Unit, root: Path, commit: str) -> dict:
+    """Run (or resume) one unit; its state file says ``running`` with this process while it does."""
+    import torch
+
+    torch.set_num_threads(1)
+    started = time.time()
+    _write_state(root, u, state="running", pid=os.getpid(), started=started)
+    folder = unit_folder(root, u)
+    folder.mkdir(parents=True, exist_ok=True)
+    log = open(folder / "unit.log", "a")
+    try:
+        if u.kind == "demos":
+            _run_demos(u, root, folder)
+        elif u.kind == "train":
+            _run_train(u, root, folder)
+        else:
+            _run_eval(u, root, folder, log)
+    finally:
+        log.close()
+    wall = time.time() - started   # of the attempt that finished it (a resumed unit: the rest only)
+    _write_state(root, u, state="done", pid=None, wall_s=wall, finished=time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+                 commit=commit)
+    return {"key": u.key, "wall_s": wall}
+
+
+def _run_demos(u: Unit, root: Path, folder: Path) -> None:
+    from moddec.common.demos.collect import CollectConfig, ensure_dataset
+    from moddec.common.scenarios import expand_scenarios
+
+    ensure_dataset(expand_scenarios(u.config["variants"]), folder,
+                   CollectConfig(episodes=u.config["attempts"], keep=u.config["keep"], workers=1))
+
+
+def build_config(cls, values: dict, where: str = ""):
+    """``cls`` (a config dataclass) from a table of the suite file: nested tables fill nested
+    configs (``learner = {optimizer = "trpo"}``), lists become tuples; an unknown name is an error."""
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    kwargs = {}
+    for name, value in values.items():
+        if name not in fields:
+            raise SuiteError(f"{where or cls.__name__} has no setting {name!r} (it has {', '.join(fields)})")
+        f = fields[name]
+        default = f.default_factory() if f.default_factory is not dataclasses.MISSING else f.default
+        if isinstance(value, dict) and dataclasses.is_dataclass(default):
+            nested = build_config(type(default), value, f"{where or cls.__name__}.{name}")
+            value = dataclasses.replace(default, **{k: getattr(nested, k) for k in value})
+        elif isinstance(value, list):
+            value = tuple(value)
+        kwargs[name] = value
+    try:
+        return cls(**kwargs)
+    except (TypeError, ValueError) as e:
+        raise SuiteError(f"{where or cls.__name__}: {e}") from None
+
+
+def _train_config(u: Unit, root: Path):
+    from moddec.learner.trainer import TrainConfig
+
+    values = {**u.config["train"], "dataset": str(root / "demos" / u.config["dataset"]), "out": str(unit_folder(root, u))}
+    return build_config(TrainConfig, values, u.name)
+
+
+def _run_train(u: Unit, root: Path, folder: Path) -> None:
+    from moddec.learner.trainer import Trainer
+
+    cfg = _train_config(u, root)
+    checkpoint = folder / "checkpoint.pt"
+    resume = checkpoint if checkpoint.exists() else None
+    if resume is None:
+        (folder / "metrics.csv").unlink(missing_ok=True)
+    trainer = Trainer(cfg, resume=resume)
+    try:
+        trainer.prepare()
+        if resume is not None:      # rows logged after the checkpoint are logged again as the run repeats them
+            _truncate_metrics(folder / "metrics.csv", trainer.iteration)
+        trainer.train(tensorboard=False)
+    finally:
+        trainer.close()
+
+
+def _truncate_metrics(path: Path, iterations: int) -> None:
+    if not path.exists():
+        return
+    lines = path.read_text().splitlines(keepends=True)
+    path.write_text("".join(lines[:1 + iterations]))
+
+
+def _episode_rows(path: Path) -> list[dict]:
+    """The episodes written so far (a line cut short by a kill is dropped: it is run again)."""
+    rows = []
+    if path.exists():
+        for line in path.read_text().splitlines():
+            try:
+                rows.append(json.loads(line))
+            except ValueError:
+                break
+    return rows
+
+
+def _run_eval(u: Unit, root: Path, folder: Path, log) -> None:
+    from moddec.common.evaluation import make_runner
+    from moddec.common.scenarios import expand_scenarios
+    from moddec.common.sim.scene import Scene
+
+    c = u.config
+    checkpoint = None if c["run"] is None else str(root / "train" / c["run"] / "checkpoint.pt")
+    runner = make_runner(c["algo"], checkpoint, c["greedy"])
+    path = folder / "episodes.jsonl"
+    rows = _episode_rows(path)
+    path.write_text("".join(json.dumps(r) + "\n" for r in rows))   # without a torn last line
+    variant = expand_scenarios([c["scenario"]])[0]
+    scene = Scene(variant, visuals=False)
+    try:
+        with open(path, "a") as fh:
+            for i in range(len(rows), c["episodes"]):
+                metrics, ego_path = runner(scene, c["seed"] + i)
+                row = metrics.as_dict()
+                if i == 0:   # the trajectory figure's path
+                    row["path"] = [[round(x, 2), round(y, 2)] for x, y in ego_path[:: max(1, len(ego_path) // 400)]]
+                fh.write(json.dumps(row) + "\n")
+                fh.flush()
+                os.fsync(fh.fileno())
+                print(f"{u.name}: episode {i + 1}/{c['episodes']} {row['reason']}", file=log, flush=True)
+    finally:
+        scene.close()
+
+
+# ---- the scheduler ----------------------------------------------------------------------------
+def git_commit() -> str:
+    try:
+        out = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, timeout=10,
+                             cwd=Path(__file__).parent)
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], capture_output=True, text=True,
+                               timeout=10, cwd=Path(__file__).parent).stdout.strip()
+        return out.stdout.strip() + ("+dirty" if dirty else "") if out.returncode == 0 else "unknown"
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
+
+
+def run_suite(units: list[Unit], root: Path, jobs: int, progress=None, echo=print) -> list[str]:
+    """Run every unit that is not done, ``jobs`` at a time, each once its dependencies are done;
+    returns the keys of the units that failed (their dependants are skipped)."""
+    commit = git_commit()
+    todo = [u for u in units if not is_done(root, u)]
+    rates = measured_rates(root, units)
+    failed: set[str] = set()
+    running: dict = {}
+    with ProcessPoolExecutor(max_workers=max(1, jobs), mp_context=get_context("spawn")) as pool:
+        while todo or running:
+            for u in list(todo):
+                if len(running) >= max(1, jobs):
+                    break
+                if any(d in failed for d in u.deps):
+                    todo.remove(u)
+                    failed.add(u.key)
+                    echo(f"skipped {u.name}: a unit it needs failed")
+                elif all(is_done(root, d) for d in (v for v in units if v.key in u.deps)):
+                    todo.remove(u)
+                    running[pool.submit(run_unit, u, root, commit)] = u
+                    echo(f"started {u.name} ({u.key}; about {_duration(estimate_s(u, rates))})")
+            if not running:
+                if todo:   # what is left waits on units outside this plan
+                    for u in todo:
+                        echo(f"skipped {u.name}: it needs units that are not done")
+                break
+            finished, _ = wait(list(running), timeout=5.0, return_when=FIRST_COMPLETED)
+            for fut in finished:
+                u = running.pop(fut)
+                try:
+                    res = fut.result()
+                    echo(f"done {u.name} in {_duration(res['wall_s'])}")
+                    if progress is not None:
+                        progress.update(1)
+                except Exception as e:       # noqa: BLE001 - one failed unit must not stop the others
+                    failed.add(u.key)
+                    _write_state(root, u, state="failed", pid=None, error=f"{type(e).__name__}: {e}")
+                    echo(f"FAILED {u.name}: {type(e).__name__}: {e}")
+    return sorted(failed)
+
+
+def _duration(s: float) -> str:
+    return f"{s:.0f} s" if s < 120 else f"{s / 60:.0f} min" if s < 7200 else f"{s / 3600:.1f} h"
+
+
+def status_lines(units: list[Unit], root: Path, jobs: int) -> list[str]:
+    rates = measured_rates(root, units)
+    lines, left = [], 0.0
+    counts: dict[str, int] = {}
+    for u in units:
+        st = unit_status(root, u)
+        counts[st] = counts.get(st, 0) + 1
+        s = read_state(root, u)
+        cost = f"took {_duration(s['wall_s'])}" if st == "done" else f"about {_duration(estimate_s(u, rates))}"
+        if st != "done":
+            left += estimate_s(u, rates)
+        lines.append(f"{st:11s} {u.kind:5s} {u.name:58s} {u.key}  {cost}")
+    summary = ", ".join(f"{n} {k}" for k, n in sorted(counts.items()))
+    lines.append(f"{len(units)} units: {summary}; left: about {_duration(left)} of one core, "
+                 f"{_duration(left / max(1, jobs))} on {jobs} workers")
+    return lines
+
+
+# ---- the report -------------------------------------------------------------------------------
+def _episode_metric(rows: list[dict], metric: str) -> float:
+    """One run's value of ``metric`` over its episodes: rates in %, time taken over successes, the
+    minimum time-to-collision as the median over the episodes that had a car to collide with (a
+    mean would be ruled by a few episodes that only ever saw a distant, barely closing car)."""
+    if metric in ("collision", "success"):
+        return 100.0 * sum(bool(r[metric]) for r in rows) / len(rows)
+    if metric == "min_ttc":
+        vals = sorted(r["min_ttc"] for r in rows if r.get("min_ttc") is not None)
+        return float(vals[len(vals) // 2] if len(vals) % 2 else (vals[len(vals) // 2 - 1] + vals[len(vals) // 2]) / 2) \
+            if vals else math.nan
+    if metric == "time_taken":
+        vals = [r["time_taken"] for r in rows if r["success"]]
+    elif metric == "route_completion":
+        vals = [100.0 * r["route_completion"] for r in rows]
+    else:
+        vals = [r[metric] for r in rows if r.get(metric) is not None]
+    return float(sum(vals) / len(vals)) if vals else math.nan
+
+
+def report_rows(suite: Suite, units: list[Unit], root: Path) -> tuple[list[dict], dict]:
+    """Rows of results.json for the finished evaluations, and per (table, scenario, agent) why a cell
+    is missing."""
+    by_name = {u.name: u for u in units}
+    rows, missing = [], {}
+    for e in suite.experiments:
+        labels = e.all_labels()
+        agents = [(a, False) for a in e.agents] + [(a, True) for a in e.greedy] + [(a, False) for a in e.fixed]
+        for label in labels:
+            for agent, greedy in agents:
+                shown = agent + (" (greedy)" if greedy else "")
+                names = ([f"eval/{agent}/{label}"] if agent in e.fixed else
+                         [f"eval/{agent}{'-greedy' if greedy else ''}/{label}/seed{s}" for s in e.agents[agent]])
+                per_seed, episodes = [], 0
+                for n in names:
+                    u = by_name.get(n)
+                    if u is None or not is_done(root, u):
+                        continue
+                    ep = _episode_rows(unit_folder(root, u) / "episodes.jsonl")
+                    per_seed.append(ep)
+                    episodes = len(ep)
+                if len(per_seed) < len(names):
+                    missing[(e.name, label, shown)] = f"{len(per_seed)} of {len(names)} runs evaluated"
+                if not per_seed:
+                    continue
+                for metric in METRICS:
+                    vals = [_episode_metric(ep, metric) for ep in per_seed]
+                    finite = [v for v in vals if math.isfinite(v)]
+                    mean = sum(finite) / len(finite) if finite else math.nan
+                    std = math.sqrt(sum((v - mean) ** 2 for v in finite) / len(finite)) if len(finite) > 1 else 0.0
+                    rows.append({"table": e.name, "scenario": label, "agent": shown, "metric": metric,
+                                 "mean": None if not math.isfinite(mean) else round(mean, 4),
+                                 "std": None if not finite else round(std, 4), "seeds": len(per_seed),
+                                 "episodes": episodes})
+    return rows, missing
+
+
+def report_markdown(suite: Suite, rows: list[dict], missing: dict, units: list[Unit], root: Path) -> str:
+    cell = {(r["table"], r["scenario"], r["agent"], r["metric"]): r for r in rows}
+    done = [read_state(root, u) for u in units if is_done(root, u)]
+    commits = sorted({s.get("commit", "?") for s in done})
+    dates = sorted(s.get("finished", "")[:10] for s in done if s.get("finished"))
+    out = [BEGIN, "", "## The paper's evaluation (`moddec paper`)", "",
+           f"Written by `moddec paper --report` from the units in its output folder: commit(s) "
+           f"{', '.join(commits) or '–'}, finished {dates[0] if dates else '–'} to {dates[-1] if dates else '–'}. "
+           f"{suite.episodes} held-out episodes per sub-environment (seeds {suite.eval_seed}–"
+           f"{suite.eval_seed + suite.episodes - 1}, disjoint from demonstrations and training); trained agents "
+           f"as mean ± std over their training seeds (n in the agent's column head); per run, rates over all "
+           f"episodes, time over successes, comfort over all, route completion over all, minimum time-to-collision "
+           f"the median over episodes with a car ahead; a dash is a cell "
+           f"whose evaluations are not done yet, and the list under each table says which.", ""]
+    for e in suite.experiments:
+        labels = e.all_labels()
+        agents = ([(a, f"{a} (n={len(s)})") for a, s in e.agents.items()] + [(f"{a} (greedy)", f"{a} greedy (n={len(e.agents[a])})") for a in e.greedy]
+                  + [(a, a) for a in e.fixed])
+        out += [f"### {e.title}", "", "| scenario | metric | " + " | ".join(h for _, h in agents) + " |",
+                "|---|---|" + "---:|" * len(agents)]
+        for label in labels:
+            for k, (metric, (title, digits)) in enumerate(METRICS.items()):
+                cells = []
+                for a, _ in agents:
+                    r = cell.get((e.name, label, a, metric))
+                    if r is None or r["mean"] is None:
+                        cells.append("–")
+                    elif r["seeds"] > 1:
+                        cells.append(f"{r['mean']:.{digits}f} ± {r['std']:.{digits}f}")
+                    else:
+                        cells.append(f"{r['mean']:.{digits}f}")
+                out.append(f"| {label if k == 0 else ''} | {title} | " + " | ".join(cells) + " |")
+        gaps = [f"{label} / {agent}: {why}" for (t, label, agent), why in missing.items() if t == e.name]
+        out.append("")
+        if e.claim:
+            out += [e.claim, ""]
+        if gaps:
+            out += ["Not yet measured: " + "; ".join(gaps) + ".", ""]
+    out.append(END)
+    return "\n".join(out) + "\n"
+
+
+def write_report(suite: Suite, units: list[Unit], root: Path, results: Path) -> tuple[Path, Path]:
+    """``results/results.json`` (the rows) and the suite's section of ``results/results.md``."""
+    rows, missing = report_rows(suite, units, root)
+    results.mkdir(parents=True, exist_ok=True)
+    js = results / "results.json"
+    js.write_text(json.dumps(rows, indent=1) + "\n")
+    md = results / "results.md"
+    section = report_markdown(suite, rows, missing, units, root)
+    text = md.read_text() if md.exists() else ""
+    if BEGIN in text and END in text:
+        text = text[:text.index(BEGIN)] + section + text[text.index(END) + len(END) + 1:]
+    else:
+        text = text + ("\n" if text and not text.endswith("\n") else "") + section
+    md.write_text(text)
+    return js, md
+
+
+# ---- the command ------------------------------------------------------------------------------
+
+
+@click.command("paper")
+@click.option("--suite", "suite_file", type=click.Path(dir_okay=False, path_type=Path), default=SUITE_FILE,
+              show_default=True, help="The suite file (TOML): agents and experiments.")
+@click.option("--out", type=click.Path(file_okay=False, path_type=Path), default=Path("outputs/paper"), show_default=True,
+              help="Where units keep their state, runs, evaluations and demonstrations.")
+@click.option("--results", type=click.Path(file_okay=False, path_type=Path), default=Path("docs"), show_default=True,
+              help="Where the report writes results.json and its section of results.md.")
+@click.option("--only", multiple=True, help="Only this experiment (repeatable).")
+@click.option("--jobs", "-j", type=int, default=os.cpu_count() or 1, show_default=True,
+              help="Units run side by side, one core each.")
+@click.option("--status", is_flag=True, help="List every unit with its state and cost; run nothing.")
+@click.option("--report", "report_only", is_flag=True, help="Write the report from what is done; run nothing.")
+def paper(suite_file, out, results, only, jobs, status, report_only) -> None:
+    """The paper's evaluation: every training run and evaluation of the suite as a unit keyed by its
+    configuration and code; finished units are kept, interrupted ones resume. Stop it at any moment
+    (Ctrl-C) and run it again to continue."""
+    from moddec.common.progress import progress
+    from moddec.errors import ModdecError
+
+    try:
+        suite = load_suite(suite_file)
+        units = plan_units(suite, out, code_version(), tuple(only))
+    except SuiteError as e:
+        raise ModdecError(str(e)) from None
+    if status:
+        for line in status_lines(units, out, jobs):
+            click.echo(line)
+        return
+    if not report_only:
+        todo = [u for u in units if not is_done(out, u)]
+        click.echo(status_lines(units, out, jobs)[-1])
+        with progress(total=len(todo), desc="units", unit="unit") as bar:
+            failed = run_suite(units, out, jobs, progress=bar, echo=click.echo)
+        if failed:
+            click.echo(f"{len(failed)} units failed or were skipped; their logs are in {out}/<kind>/<key>/unit.log")
+    js, md = write_report(suite, units, out, results)
+    click.echo(f"wrote {js} and the suite's section of {md}")

@@ -1,0 +1,180 @@
+"""The experiment suite (`moddec paper`): units keyed by configuration and code, never redone once
+finished, resumed after a kill with the results an uninterrupted run gives."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from moddec.suite import (BEGIN, END, SuiteError, load_suite, plan_units, read_state, source_hash, unit_folder,
+                          write_report)
+
+TINY = """
+[defaults]
+episodes = 2
+eval_seed = 500000
+
+[[experiments]]
+name = "tiny"
+title = "Two fixed agents on one sub-environment"
+scenarios = ["crossroad_merge@25"]
+fixed = ["rule-based", "expert"]
+"""
+
+
+def _suite_file(tmp_path: Path, text: str = TINY) -> Path:
+    path = tmp_path / "suite.toml"
+    path.write_text(text)
+    return path
+
+
+def _paper(args: list[str], **kw) -> subprocess.Popen:
+    return subprocess.Popen([sys.executable, "-m", "moddec", "paper", *args], stdout=subprocess.PIPE,
+                            stderr=subprocess.STDOUT, text=True, start_new_session=True, **kw)
+
+
+def test_the_paper_suite_plans_every_table1_cell_and_keys_follow_the_configuration(tmp_path):
+    suite = load_suite()
+    units = plan_units(suite, tmp_path, "code-a")
+    names = {u.name for u in units}
+    assert "train/lbm/crossroad_merge/seed2" in names and "eval/lbm-greedy/crossroad_merge@21/seed0" in names
+    assert "eval/lbm/empty_town_b/seed0" in names           # the town transfer is evaluated, never trained on
+    assert not any(n.startswith("train/") and "empty_town_b" in n for n in names)
+    assert "eval/rule-based/roundabout_merge@35" in names and "demos/overtake" in names
+    place = {u.key: i for i, u in enumerate(units)}
+    assert all(place[d] < place[u.key] for u in units for d in u.deps)      # dependencies first
+    seed_of = [int(u.name.rsplit("seed", 1)[1]) if "/seed" in u.name else 0 for u in units]
+    assert seed_of == sorted(seed_of)                                       # a whole seed-0 table before seed 1
+    # a unit's key is its configuration, its dependencies' keys and the code: another code version renames them all
+    again = {u.name: u.key for u in plan_units(suite, tmp_path, "code-a")}
+    other = {u.name: u.key for u in plan_units(suite, tmp_path, "code-b")}
+    assert again == {u.name: u.key for u in units} and not set(again.values()) & set(other.values())
+    assert len({u.key for u in units}) == len(units)
+
+
+def test_the_code_version_ignores_docstrings_and_comments_but_not_code():
+    a = 'def f(x):\n    """Doubles."""\n    return 2 * x  # twice\n'
+    b = 'def f(x):\n    """Twice x, documented otherwise."""\n    # a comment\n    return 2 * x\n'
+    c = 'def f(x):\n    """Doubles."""\n    return 3 * x\n'
+    assert source_hash(a) == source_hash(b) != source_hash(c)
+
+
+@pytest.mark.parametrize("text, match", [
+    ("[agents.x]\nalgo = 'lbm'\nwarm_starts = 3\n", "no setting 'warm_starts'"),
+    ("[agents.x]\nalgo = 'lbm'\nlearner = { optimiser = 'trpo' }\n", r"learner has no setting 'optimiser'"),
+    ("[agents.x]\nalgo = 'dqn'\n", "dqn"),
+    ("[[experiments]]\nname = 'e'\nscenarios = ['nowhere']\n", "nowhere"),
+    ("[[experiments]]\nname = 'e'\nscenarios = ['overtake']\n[experiments.train]\nlbm = [0]\n", "does not define"),
+])
+def test_a_suite_file_that_cannot_run_is_refused_naming_the_problem(tmp_path, text, match):
+    with pytest.raises(SuiteError, match=match):
+        load_suite(_suite_file(tmp_path, text))
+
+
+def test_an_unknown_experiment_in_only_is_refused(tmp_path):
+    with pytest.raises(SuiteError, match="no experiment named nope"):
+        plan_units(load_suite(_suite_file(tmp_path)), tmp_path, "c", only=("nope",))
+
+
+def _wait_for(predicate, timeout: float, proc: subprocess.Popen) -> None:
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        if predicate():
+            return
+        if proc.poll() is not None:
+            raise AssertionError(f"moddec paper ended early:\n{proc.stdout.read()}")
+        time.sleep(0.1)
+    raise AssertionError("timed out")
+
+
+@pytest.mark.slow
+def test_a_killed_suite_resumes_without_redoing_anything_and_gives_the_uninterrupted_results(tmp_path):
+    suite_file = _suite_file(tmp_path, TINY.replace("episodes = 2", "episodes = 3"))
+    suite = load_suite(suite_file)
+    out, results = tmp_path / "out", tmp_path / "results"
+    units = plan_units(suite, out, _code())        # the keys `moddec paper` computes from the same code
+    first, second = units                          # rule-based first, then the expert
+
+    def state(name: str) -> dict:
+        return read_state(out, next(u for u in units if u.name == name))
+
+    def rows(name: str) -> list[str]:
+        path = unit_folder(out, next(u for u in units if u.name == name)) / "episodes.jsonl"
+        return path.read_text().splitlines() if path.exists() else []
+
+    proc = _paper(["--suite", str(suite_file), "--out", str(out), "--results", str(results), "-j", "1"])
+    try:   # kill it (the whole process group, workers included) once the second unit is half done
+        _wait_for(lambda: state(first.name).get("state") == "done" and len(rows(second.name)) >= 1, 240, proc)
+        os.killpg(proc.pid, signal.SIGKILL)
+        proc.wait(10)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+    done_before = state(first.name)
+    half = rows(second.name)
+    assert state(second.name)["state"] == "running" and len(half) == 1
+
+    status = subprocess.run([sys.executable, "-m", "moddec", "paper", "--suite", str(suite_file), "--out", str(out),
+                             "--status"], capture_output=True, text=True, timeout=120)
+    assert status.returncode == 0, status.stderr
+    assert "interrupted" in status.stdout and "1 done" in status.stdout
+
+    again = _paper(["--suite", str(suite_file), "--out", str(out), "--results", str(results), "-j", "1"])
+    log, _ = again.communicate(timeout=300)
+    assert again.returncode == 0, log
+    assert f"started {first.name}" not in log and f"started {second.name}" in log     # nothing finished is redone
+    assert state(first.name) == done_before
+    assert rows(second.name)[:1] == half and len(rows(second.name)) == 3              # the episode done is kept
+    unit_log = (unit_folder(out, second) / "unit.log").read_text()
+    assert unit_log.count("episode 1/3") == 1                                         # ... and not run again
+
+    # an uninterrupted run elsewhere gives the same rows and the same table
+    clean_out, clean_results = tmp_path / "clean", tmp_path / "clean_results"
+    clean = _paper(["--suite", str(suite_file), "--out", str(clean_out), "--results", str(clean_results), "-j", "2"])
+    log, _ = clean.communicate(timeout=300)
+    assert clean.returncode == 0, log
+    for u in units:
+        assert (unit_folder(out, u) / "episodes.jsonl").read_text() == (unit_folder(clean_out, u) / "episodes.jsonl").read_text()
+    assert json.loads((results / "results.json").read_text()) == json.loads((clean_results / "results.json").read_text())
+    table = (results / "results.md").read_text()
+    assert BEGIN in table and END in table and "| crossroad_merge@25 | collision % |" in table
+
+
+def _code() -> str:
+    from moddec.suite import code_version
+    return code_version()
+
+
+def test_the_report_fills_what_is_done_says_what_is_missing_and_keeps_the_rest_of_results_md(tmp_path):
+    suite = load_suite(_suite_file(tmp_path))
+    out, results = tmp_path / "out", tmp_path / "docs"
+    units = plan_units(suite, out, "c")
+    rb = next(u for u in units if u.name == "eval/rule-based/crossroad_merge@25")
+    folder = unit_folder(out, rb)
+    folder.mkdir(parents=True)
+    episode = {"scenario": "crossroad_merge@25", "reason": "success", "success": True, "collision": False,
+               "time_taken": 36.0, "route_completion": 1.0, "mean_abs_accel": 0.4, "mean_abs_jerk": 0.5, "min_ttc": None}
+    (folder / "episodes.jsonl").write_text(json.dumps(episode) + "\n" + json.dumps({**episode, "time_taken": 38.0}) + "\n")
+    (out / "units").mkdir()
+    (out / "units" / f"{rb.key}.json").write_text(json.dumps({"state": "done", "commit": "abc1234",
+                                                              "finished": "2026-12-17T10:00:00Z"}))
+    results.mkdir()
+    (results / "results.md").write_text("# Results\n\nhand-written benchmarks\n")
+    write_report(suite, units, out, results)
+    rows = json.loads((results / "results.json").read_text())
+    time_row = next(r for r in rows if r["metric"] == "time_taken")
+    assert time_row == {"table": "tiny", "scenario": "crossroad_merge@25", "agent": "rule-based", "metric": "time_taken",
+                        "mean": 37.0, "std": 0.0, "seeds": 1, "episodes": 2}
+    assert {r["agent"] for r in rows} == {"rule-based"}          # the expert's evaluation is not done: no row
+    text = (results / "results.md").read_text()
+    assert text.startswith("# Results\n\nhand-written benchmarks\n") and "abc1234" in text
+    assert "crossroad_merge@25 / expert: 0 of 1 runs evaluated" in text
+    write_report(suite, units, out, results)                      # the section is replaced, not appended again
+    assert (results / "results.md").read_text().count(BEGIN) == 1

@@ -80,7 +80,7 @@ class MapBuilder:
     def _socket(self, name: str, point: np.ndarray, heading: float, lanes: int, priority: int) -> Socket:
         if name in self.sockets:
             raise ValueError(f"duplicate socket {name!r}")
-        sock = Socket(name, float(point[0]), float(point[1]), wrap_angle(heading).item(), lanes, priority,
+        sock = Socket(name, float(point[0]), float(point[1]), float(wrap_angle(heading)), lanes, priority,
                       [[] for _ in range(lanes)], [[] for _ in range(lanes)])
         self.sockets[name] = sock
         return sock

@@ -21,7 +21,10 @@ TWO_PI = 2.0 * math.pi
 
 
 def wrap_angle(a):
-    """Angle(s) wrapped to [-pi, pi)."""
+    """Angle(s) wrapped to [-pi, pi). A Python float stays one (the same IEEE operations, without
+    numpy's overhead on a scalar; the simulation calls this for single angles at every tick)."""
+    if type(a) is float:
+        return (a + math.pi) % TWO_PI - math.pi
     return (np.asarray(a) + math.pi) % TWO_PI - math.pi
 
 

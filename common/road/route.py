@@ -37,6 +37,7 @@ class Route:
         self.length = float(self.starts[-1])
         self._legal = [self._legal_offsets(i) for i in range(len(self.lanes))]
         self._legal_array = np.array(self._legal)
+        self._turns: dict[int, Turn] = {}     # route lane -> the turn of the junction it is in (fixed)
 
     def __len__(self) -> int:
         return len(self.lanes)
@@ -73,7 +74,7 @@ class Route:
 
     def locate(self, x: float, y: float, hint: int = 0) -> RoutePosition:
         """Project a point onto the route, searching forward and backward from route lane ``hint``."""
-        i = int(np.clip(hint, 0, len(self.lanes) - 1))
+        i = min(max(int(hint), 0), len(self.lanes) - 1)
         best = None
         for _ in range(len(self.lanes)):
             lane = self.lanes[i]
@@ -162,6 +163,12 @@ class Route:
         return max(0.0, float(self.starts[i] - s)), self._turn_from(i)
 
     def _turn_from(self, i: int) -> Turn:
+        turn = self._turns.get(i)
+        if turn is None:
+            turn = self._turns[i] = self._junction_turn(i)
+        return turn
+
+    def _junction_turn(self, i: int) -> Turn:
         junction = self.lanes[i].junction
         while i > 0 and self.lanes[i - 1].junction == junction:
             i -= 1

@@ -109,7 +109,17 @@ class Scene:
     def _draw_model(self) -> VehicleModel:
         return VEHICLE_MODELS[int(self.rng.integers(len(VEHICLE_MODELS)))]
 
+    def memo(self, key: str, compute):
+        """``compute()``, once per state of the scene: what several drivers and checks ask about the
+        same tick (the traffic on the route, seen from the ego) is worked out once. A reset, a step,
+        a moved ego or new traffic poses (``traffic_xy`` replaced, as crafted situations do) forget it."""
+        entry = self._memo.get(key)
+        if entry is None or entry[0] is not self.traffic_xy or entry[1] is not self.state:
+            entry = self._memo[key] = (self.traffic_xy, self.state, compute())
+        return entry[2]
+
     def reset(self, seed: int | None = None) -> StepReport:
+        self._memo: dict = {}
         self.rng = np.random.default_rng(seed)
         self.seed = seed
         cfg = self.config
@@ -145,6 +155,7 @@ class Scene:
     def place_ego(self, x: float, y: float, yaw: float, speed: float) -> None:
         """Put the ego somewhere else mid-episode (crafted situations, tests): the route position is
         searched from the start and the progress counters (stall, distance, start) restart."""
+        self._memo = {}
         self.ego.reset(x, y, yaw, speed)
         self.state = self.ego.state()
         best = min((self.route.locate(x, y, i) for i in range(len(self.route))),
@@ -216,6 +227,7 @@ class Scene:
         if self.done is not None:
             raise RuntimeError(f"episode already ended ({self.done.value}); call reset()")
         steer, throttle = validate_control(u)
+        self._memo = {}
         self.ego.apply_control(steer, throttle)
         for _ in range(self.sim.physics_substeps):
             self.ego.before_substep()

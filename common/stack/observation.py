@@ -37,13 +37,18 @@ class ObservationLayout:
 
     blocks: tuple[tuple[str, tuple[int, ...]], ...]
     names: tuple[str, ...] = field(init=False)
+    slices: dict[str, slice] = field(init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         names: list[str] = []
+        slices, start = {}, 0
         for block, shape in self.blocks:
             for idx in np.ndindex(*shape):
                 names.append(".".join([block, *(self._label(block, i, n) for i, n in enumerate(idx))]))
+            slices[block] = slice(start, len(names))
+            start = len(names)
         object.__setattr__(self, "names", tuple(names))
+        object.__setattr__(self, "slices", slices)
 
     @staticmethod
     def _label(block: str, axis: int, n: int) -> str:
@@ -62,13 +67,10 @@ class ObservationLayout:
         return len(self.names)
 
     def slice(self, block: str) -> slice:
-        start = 0
-        for name, shape in self.blocks:
-            n = int(np.prod(shape))
-            if name == block:
-                return slice(start, start + n)
-            start += n
-        raise KeyError(f"no block {block!r}; blocks: {[b for b, _ in self.blocks]}")
+        try:
+            return self.slices[block]
+        except KeyError:
+            raise KeyError(f"no block {block!r}; blocks: {[b for b, _ in self.blocks]}") from None
 
     def index(self, name: str) -> int:
         try:

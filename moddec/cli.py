@@ -183,9 +183,13 @@ def bench() -> None:
 @click.option("--ticks", type=int, default=2000, show_default=True, help="Timed ticks per measurement.")
 @click.option("--zombies", default="1,5,10,20,50", show_default=True, help="Traffic sizes for the scaling run.")
 @click.option("--scenario", "-s", "name", default="all", show_default=True)
-def bench_sim(ticks: int, zombies: str, name: str) -> None:
-    """Scene step rate per scenario on one core, and its growth with the number of zombies."""
-    from moddec.common.sim.bench import bench_scenario, bench_traffic, measure_tick_cost, pin_to_one_core
+@click.option("--peer/--no-peer", default=True, show_default=True,
+              help="Also time highway-env's roundabout on the same core, when it is installed (moddec[bench]).")
+def bench_sim(ticks: int, zombies: str, name: str, peer: bool) -> None:
+    """Scene step rate per scenario on one core, its growth with the number of zombies, and the
+    real-time factor against highway-env's roundabout measured in the same run."""
+    from moddec.common.sim.bench import (bench_highway_env, bench_scenario, bench_traffic, measure_tick_cost,
+                                         pin_to_one_core)
 
     core = pin_to_one_core()
     click.echo(f"pinned to core {core}; median of 3 runs of {ticks} ticks each; only Scene.step is timed")
@@ -201,6 +205,23 @@ def bench_sim(ticks: int, zombies: str, name: str) -> None:
         r = bench_scenario(cfg, ticks)
         click.echo(f"{r.label:28} {r.zombies:7d} {r.ticks_per_s:9.0f} {r.ms_per_tick:8.3f} {r.episodes:8d}"
                    f" {r.ms_per_tick / (1000 * bare):9.2f}")
+    if peer:
+        from moddec.common.scenarios import get_scenario
+        from moddec.common.stack.rollout import bench_loop
+
+        peer_rtf = bench_highway_env()
+        if peer_rtf is None:
+            click.echo("\nhighway-env is not installed (pip install --no-deps highway-env; its pygame-ce would replace "
+                       "moddec's pygame): no peer comparison")
+        else:
+            from moddec.common.config import SimConfig
+
+            cfg, tick = get_scenario("roundabout_merge@25"), SimConfig().tick
+            scene_rtf = bench_scenario(cfg, ticks, visuals=False).ticks_per_s * tick   # as training runs it
+            loop_rtf = bench_loop(cfg, ticks)[0] * tick
+            click.echo(f"\nreal-time factor on this core: highway-env roundabout-v0 {peer_rtf:.1f}x; moddec "
+                       f"roundabout_merge@25 scene step {scene_rtf:.1f}x ({scene_rtf / peer_rtf:.2f} times highway-env's), "
+                       f"full rule-based loop {loop_rtf:.1f}x ({loop_rtf / peer_rtf:.2f} times)")
     if counts:
         click.echo("\ntraffic scaling on roundabout_merge (zombies queued on the other three entries):")
         results = bench_traffic(counts, ticks)

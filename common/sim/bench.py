@@ -76,9 +76,10 @@ def pin_to_one_core() -> int | None:
     return core
 
 
-def bench_scenario(cfg: ScenarioConfig, ticks: int, repeats: int = 3) -> BenchResult:
-    """Median over ``repeats`` timed runs of ``ticks`` ticks, after a warm-up."""
-    scene = Scene(cfg, visuals=True)
+def bench_scenario(cfg: ScenarioConfig, ticks: int, repeats: int = 3, visuals: bool = True) -> BenchResult:
+    """Median over ``repeats`` timed runs of ``ticks`` ticks, after a warm-up; ``visuals`` False is
+    the scene as training and evaluation run it (no visual bodies to move)."""
+    scene = Scene(cfg, visuals=visuals)
     try:
         time_scene(scene, min(100, ticks))
         runs = [time_scene(scene, ticks, seed=r) for r in range(repeats)]
@@ -135,3 +136,35 @@ def measure_tick_cost(n_ticks: int = 2000, model: VehicleModel | None = None, si
         return (time.perf_counter() - start) / n_ticks
     finally:
         bullet.disconnect(client)
+
+
+def bench_highway_env(seconds: float = 10.0, env_id: str = "roundabout-v0") -> float | None:
+    """highway-env's real-time factor on this core (simulated seconds per wall second), driving
+    its default action, or None when highway-env is not installed (a peer for the benchmark, not
+    something moddec runs on: `pip install --no-deps highway-env`, since the pygame-ce it asks for
+    would replace the pygame moddec's manual driving uses)."""
+    try:
+        import gymnasium
+        import highway_env  # noqa: F401 - registers its environments
+    except ImportError:
+        return None
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        env = gymnasium.make(env_id)
+    period = 1.0 / env.unwrapped.config["policy_frequency"]   # simulated seconds per env.step
+    env.reset(seed=0)
+    for _ in range(3):   # warm-up
+        env.step(1)
+    spent, steps, episode = 0.0, 0, 0
+    while spent < seconds:
+        t0 = time.perf_counter()
+        _, _, terminated, truncated, _ = env.step(1)   # IDLE: keep the lane and the speed
+        spent += time.perf_counter() - t0
+        steps += 1
+        if terminated or truncated:
+            episode += 1
+            env.reset(seed=episode)
+    env.close()
+    return steps * period / spent

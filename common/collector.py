@@ -23,6 +23,7 @@ from moddec.common.sim.outcome import Termination
 from moddec.common.sim.scene import Scene
 from moddec.common.stack.agent import AgentOutput
 from moddec.common.stack.decision import DecisionMasks
+from moddec.common.stack.modular import stack_driver
 from moddec.common.stack.observation import LocalMapObserver
 from moddec.common.stack.rollout import StackDriver
 
@@ -73,15 +74,17 @@ class Segment:
 
 class Collector:
     def __init__(self, scenario: ScenarioConfig, learner: Policy, seed: int, stride: int = 1_000_003, hold: int = 1,
-                 first_episode: int = 0) -> None:
+                 first_episode: int = 0, safety_masks: bool = True) -> None:
         """``first_episode``: the index of the episode to start with (a resumed run continues
-        with the seeds its collectors had not used yet)."""
+        with the seeds its collectors had not used yet); ``safety_masks`` False leaves the
+        decisions masked by the road's rules only (the paper's decision space)."""
         self.scene = Scene(scenario, visuals=False)
         self.learner = learner
         self.observer = LocalMapObserver()
         self.hold = hold
         if learner.algorithm.acts_through_stack:
-            self.stack: StackDriver | None = StackDriver(PolicyAgent(learner), observer=self.observer, hold=hold)
+            self.stack: StackDriver | None = StackDriver(PolicyAgent(learner), stack_driver(safety_masks),
+                                                         observer=self.observer, hold=hold)
             driver = self.stack
         else:
             self.stack, driver = None, ControlPolicyDriver(learner)

@@ -29,7 +29,7 @@ from moddec.common.sim.autopilot import Autopilot
 from moddec.common.sim.episode import drive_episode, run_episode
 from moddec.common.sim.outcome import EpisodeMetrics
 from moddec.common.sim.scene import Scene
-from moddec.common.stack.modular import ModularDriver
+from moddec.common.stack.modular import ModularDriver, stack_driver
 from moddec.common.stack.observation import LocalMapObserver
 from moddec.common.stack.rollout import generate_traj
 from moddec.common.stack.rule_based import RuleBasedAgent
@@ -66,13 +66,13 @@ def _expert(checkpoint: str | None = None, greedy: bool = False) -> EpisodeRunne
     return run
 
 
-def policy_runner(policy, greedy: bool = False, hold: int = 1) -> EpisodeRunner:
+def policy_runner(policy, greedy: bool = False, hold: int = 1, safety_masks: bool = True) -> EpisodeRunner:
     """Episodes driven by a learned policy (anything with ``algorithm``, ``act`` and a
     ``generator``): through the modular stack when its algorithm acts through it (LBM), on the
     controls directly otherwise (E2E, BC). It samples its actions as in training, seeded by the
     episode seed so that episodes repeat, or takes the most likely ones with ``greedy``."""
     if policy.algorithm.acts_through_stack:
-        agent, driver = PolicyAgent(policy, deterministic=greedy), ModularDriver()
+        agent, driver = PolicyAgent(policy, deterministic=greedy), stack_driver(safety_masks)
 
         def run(scene: Scene, seed: int, on_tick=None, progress=None):
             policy.generator.manual_seed(seed)
@@ -95,7 +95,8 @@ def _learned(algorithm: type[Algorithm]):
         policy, extra = load_policy(checkpoint)
         if policy.algorithm is not algorithm:
             raise ValueError(f"{checkpoint} holds a {policy.algorithm.name} policy, not {algorithm.name}")
-        return policy_runner(policy, greedy, hold=extra.get("hold", 1))  # decide as often as in training
+        # decide as often as in training, under the masks it was trained with
+        return policy_runner(policy, greedy, hold=extra.get("hold", 1), safety_masks=extra.get("safety_masks", True))
     return factory
 
 

@@ -125,6 +125,21 @@ class Learner:
         """Behaviour cloning: maximum likelihood of the drivers' controls under the Gaussian policy."""
         if self.algorithm.has_rollouts:
             raise ValueError(f"bc_update fits the demonstrations alone; {self.algorithm.name} learns from rollouts")
+        stats = self._fit_controls(expert_obs, expert_controls, epochs, minibatch, self.pv_opt)
+        self.updates += 1
+        return stats
+
+    def pretrain_controls(self, expert_obs: np.ndarray, expert_controls: np.ndarray, epochs: int, minibatch: int = 256,
+                          on_epoch: Callable[[int], None] | None = None) -> dict:
+        """E2E's warm start: behaviour cloning of the drivers' controls before GAIL, with an optimiser
+        of its own (the policy step's state starts fresh with GAIL), as LBM pre-trains its decisions."""
+        if self.algorithm.acts_through_stack:
+            raise ValueError(f"{self.algorithm.name} emits decisions: its warm start is pretrain_decisions")
+        opt = torch.optim.Adam(self.policy.parameters(), lr=self.cfg.ppo.lr)
+        return {f"pretrain_{k[3:]}": v for k, v in
+                self._fit_controls(expert_obs, expert_controls, epochs, minibatch, opt, on_epoch).items()}
+
+    def _fit_controls(self, expert_obs, expert_controls, epochs: int, minibatch: int, opt, on_epoch=None) -> dict:
         obs, u = self._t(self.norm(expert_obs)), self._t(expert_controls)
         losses = []
         for _ in range(epochs):
@@ -134,14 +149,15 @@ class Learner:
                 loss = -self.policy.evaluate(obs[idx], u[idx]).log_prob.sum(dim=-1).mean()
                 if not torch.isfinite(loss):
                     raise FloatingPointError(f"behaviour-cloning loss is {loss.item()}")
-                self.pv_opt.zero_grad()
+                opt.zero_grad()
                 loss.backward()
-                self.pv_opt.step()
+                opt.step()
                 losses.append(loss.item())
+            if on_epoch is not None:
+                on_epoch(1)
         with torch.no_grad():
             mse = ((self.policy.distribution(obs).mean - u) ** 2).mean().item()
-        self.updates += 1
-        return {"bc_nll": float(np.mean(losses)), "bc_mse": mse}
+        return {"bc_nll": float(np.mean(losses)) if losses else float("nan"), "bc_mse": mse}
 
     def pretrain_decisions(self, obs: np.ndarray, decisions: np.ndarray, masks: list[np.ndarray], epochs: int,
                            minibatch: int = 256, on_epoch: Callable[[int], None] | None = None) -> dict:

@@ -71,6 +71,9 @@ class LearnerServiceConfig:
     def __post_init__(self) -> None:
         if not get_algorithm(self.train.algo).has_rollouts:
             raise ValueError(f"the distributed learner trains from actors' rollouts; {self.train.algo!r} has none")
+        if not self.train.safety_masks:
+            raise ValueError("--no-safety-masks is for single-process training: the actors mask decisions with the "
+                             "stack's safety masks")
         if self.train.envs != 0:
             object.__setattr__(self, "train", dataclasses.replace(self.train, envs=0))
 

@@ -52,6 +52,8 @@ class TrainConfig:
     steps: int = 50_000            # environment steps in total (0 with a warm start: the warm start alone, no GAIL)
     batch: int = 512               # steps per update (the paper's batch)
     envs: int = 2                  # environment copies in this process (0: experience comes from remote actors)
+    safety_masks: bool = True      # LBM: RSS safety masks on the decisions (moddec's; False: the road's rules only,
+                                   # as in the paper). Single-process training only
     hold: int = 1                  # LBM: a new decision every `hold` ticks (re-planned every tick); held ticks train
                                    # the value only, the policy learns from the ticks where it decided
     seed: int = 0
@@ -61,6 +63,8 @@ class TrainConfig:
     demo_attempts: int = 1000
     bc_epochs: int = 50
     warm_start: int = 20           # LBM: epochs of pre-training on decisions inferred from the demonstrations (0: none)
+    bc_warm_start: int = 0         # E2E: epochs of behaviour cloning of the controls before GAIL, on the same
+                                   # demonstrations (the baseline with LBM's advantage of a warm start; 0: none)
     infer: InferenceConfig = field(default_factory=InferenceConfig)  # which demonstration steps get labelled, how
     anchor: float = 1.0            # LBM with warm start: weight of the inferred decisions' likelihood after each
                                    # update (behaviour cloning as a regulariser; 0: none) ...
@@ -93,7 +97,9 @@ class TrainConfig:
                 "eval_episodes": self.eval_episodes, "window": self.learner.gail.window,
                 "grad_penalty": self.learner.gail.grad_penalty, "optimizer": self.learner.optimizer,
                 "anchor": self.anchor if warm else 0.0, "anchor_halflife": self.anchor_halflife,
-                "anchor_floor": self.anchor_floor if warm else 0.0}
+                "anchor_floor": self.anchor_floor if warm else 0.0,
+                **({"bc_warm_start": self.bc_warm_start} if self.bc_warm_start else {}),
+                **({} if self.safety_masks else {"safety_masks": False})}
 
     def anchor_weight(self, iteration: int) -> float:
         """The anchor's weight after ``iteration`` updates: halving, but never below the floor."""
@@ -103,6 +109,11 @@ class TrainConfig:
         get_algorithm(self.algo)  # an unknown name fails here, listing the valid ones
         if self.envs and self.batch % self.envs:
             raise ValueError(f"batch ({self.batch}) must be a multiple of envs ({self.envs})")
+        if self.bc_warm_start < 0:
+            raise ValueError(f"bc_warm_start must be >= 0 epochs, got {self.bc_warm_start}")
+        if self.bc_warm_start and (self.algorithm.acts_through_stack or not self.algorithm.has_rollouts):
+            raise ValueError(f"bc_warm_start is E2E's warm start (behaviour cloning before GAIL); {self.algo} "
+                             f"{'warm-starts with --warm-start' if self.algorithm.acts_through_stack else 'is behaviour cloning'}")
         if self.warm_start < 0 or self.anchor < 0 or self.anchor_halflife < 1:
             raise ValueError(f"warm_start ({self.warm_start}) and anchor ({self.anchor}) must be >= 0, "
                              f"anchor_halflife ({self.anchor_halflife}) >= 1")
@@ -242,6 +253,8 @@ class Trainer:
             self.start_learner()
             if self.cfg.uses_inferred_decisions:
                 self.warm_start()
+            elif self.cfg.bc_warm_start:
+                self.bc_warm_start()
             first_episodes: list[int] = []
         else:
             first_episodes = self.restore(self.resume)
@@ -306,6 +319,17 @@ class Trainer:
         (self.out / "warm_start.json").write_text(json.dumps(stats, indent=1))
         return stats
 
+    def bc_warm_start(self) -> dict:
+        """E2E's warm start: behaviour cloning of the demonstrations' controls before GAIL; what it
+        reached is kept in warm_start.json."""
+        counter = _StageCounter("warm start", self.cfg.bc_warm_start, self.on_progress)
+        stats = self.learner.pretrain_controls(self.expert_obs, self.expert_u, self.cfg.bc_warm_start,
+                                               on_epoch=counter.update)
+        counter.finish()
+        stats.update(steps=len(self.expert_obs), epochs=self.cfg.bc_warm_start)
+        (self.out / "warm_start.json").write_text(json.dumps(stats, indent=1))
+        return stats
+
     def start_collectors(self, first_episodes: Sequence[int] = ()) -> None:
         """This process's environment copies (none for an algorithm without rollouts); copy i drives
         scenario i mod len(scenarios), starting at episode ``first_episodes[i]`` when given."""
@@ -314,7 +338,7 @@ class Trainer:
         scenarios = expand_scenarios(self.cfg.scenarios)
         for i in range(self.cfg.envs):
             self.collectors.append(Collector(scenarios[i % len(scenarios)], self.learner, seed=self.cfg.seed * 7919 + i,
-                                             hold=self.cfg.hold,
+                                             hold=self.cfg.hold, safety_masks=self.cfg.safety_masks,
                                              first_episode=first_episodes[i] if i < len(first_episodes) else 0))
 
     def _require_prepared(self) -> None:
@@ -329,7 +353,7 @@ class Trainer:
         self._require_prepared()
         extra = {"iteration": self.iteration, "env_steps": self.env_steps, "dataset_hash": self.dataset.content_hash,
                  "scenarios": list(self.cfg.scenarios), "algo": self.cfg.algo, "history": self.history,
-                 "hold": self.cfg.hold,
+                 "hold": self.cfg.hold, "safety_masks": self.cfg.safety_masks,
                  "collector_episodes": [c.episode for c in self.collectors], "caller": self.checkpoint_extra}
         return save_checkpoint(self.out / name, self.learner, extra)
 
@@ -383,7 +407,8 @@ class Trainer:
         """The current policy on held-out seeds (sampling, as it trains, with an RNG of its own so
         training's random stream is untouched): success and collision rates, mean |jerk|."""
         lr = self.learner
-        runner = policy_runner(ActingPolicy(lr.algorithm, lr.policy, lr.norm), hold=self.cfg.hold)
+        runner = policy_runner(ActingPolicy(lr.algorithm, lr.policy, lr.norm), hold=self.cfg.hold,
+                               safety_masks=self.cfg.safety_masks)
         metrics = []
         for variant in expand_scenarios(self.cfg.scenarios):
             scene = Scene(variant, visuals=False)

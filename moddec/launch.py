@@ -53,6 +53,7 @@ def train_args(cfg: TrainConfig) -> list[str]:
     args += ["--demos-dir", cfg.demos_dir, "--demo-keep", str(cfg.demo_keep), "--eval-every", str(cfg.eval_every),
              "--eval-episodes", str(cfg.eval_episodes), "--warm-start", str(cfg.warm_start), "--anchor", str(cfg.anchor),
              "--anchor-floor", str(cfg.anchor_floor), "--infer-episodes", str(cfg.infer.max_episodes), "--hold", str(cfg.hold)]
+    args += ["--bc-warm-start", str(cfg.bc_warm_start)] + ([] if cfg.safety_masks else ["--no-safety-masks"])
     return args + (["--dataset", cfg.dataset] if cfg.dataset else [])
 
 

@@ -277,7 +277,7 @@ def estimate_s(u: Unit, rates: dict[str, float]) -> float:
     """Seconds one core needs for the unit: from the rates measured on this suite's finished units
     (per environment step, per evaluation episode, per demonstration), else rough defaults."""
     if u.kind == "train":
-        return u.config["train"]["steps"] * rates.get("train", 1 / 150.0) + 120.0
+        return u.config["train"]["steps"] * rates.get("train", 1 / 250.0) + 120.0
     if u.kind == "eval":
         return u.config["episodes"] * rates.get("eval", 4.0)
     return u.config["keep"] * len(u.config["variants"]) * rates.get("demos", 5.0)

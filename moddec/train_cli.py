@@ -45,6 +45,11 @@ TRAIN_OPTIONS = [
     _train_option("--eval-episodes", "eval_episodes", "Episodes per sub-environment per evaluation."),
     _train_option("--warm-start", "warm_start",
                   "LBM: epochs of pre-training on decisions inferred from the demonstrations before GAIL (0: none)."),
+    _train_option("--bc-warm-start", "bc_warm_start",
+                  "E2E: epochs of behaviour cloning of the demonstrations' controls before GAIL (0: none)."),
+    _train_option("--safety-masks/--no-safety-masks", "safety_masks",
+                  "LBM: mask RSS-unsafe speeds and lane changes (moddec's; --no-safety-masks: the road's rules only, as in "
+                  "the paper; single process only).", env=False),
     _train_option("--anchor", "anchor",
                   "LBM with warm start: weight of the inferred decisions' likelihood after each update, halved every "
                   "25 updates down to --anchor-floor (behaviour cloning as a regulariser; 0: none)."),

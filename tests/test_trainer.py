@@ -1,6 +1,8 @@
 """The trainer end to end on real demonstrations: checkpoints that reproduce actions, resume,
 clear refusals of corrupt checkpoints and poisoned training, and the CLI."""
 
+import json
+
 import numpy as np
 import pytest
 import torch
@@ -262,3 +264,48 @@ def test_zero_steps_is_the_warm_start_alone_and_only_where_there_is_one():
     for kwargs in ({"algo": "lbm", "steps": 0, "warm_start": 0}, {"algo": "e2e", "steps": 0}, {"algo": "lbm", "steps": 100}):
         with pytest.raises(ValueError, match="at least one batch"):
             TrainConfig(**kwargs)
+
+
+@pytest.mark.slow
+def test_e2e_can_start_from_behaviour_cloning_of_the_same_demonstrations(dataset, tmp_path):
+    fresh = _trainer(dataset, tmp_path / "fresh", "e2e")
+    warm = _trainer(dataset, tmp_path / "warm", "e2e", bc_warm_start=20)
+    try:
+        def mse(t) -> float:
+            obs = torch.as_tensor(t.learner.norm(t.expert_obs), dtype=torch.float32)
+            with torch.no_grad():
+                return float(((t.learner.policy.distribution(obs).mean - torch.as_tensor(t.expert_u)) ** 2).mean())
+        stats = json.loads((tmp_path / "warm" / "e2e" / "warm_start.json").read_text())
+        assert stats["epochs"] == 20 and stats["pretrain_mse"] == pytest.approx(mse(warm), rel=1e-5)
+        assert mse(warm) < 0.5 * mse(fresh)                       # it now drives roughly like the drivers
+        assert not (tmp_path / "fresh" / "e2e" / "warm_start.json").exists()
+        assert warm.cfg.summary()["bc_warm_start"] == 20 and "bc_warm_start" not in fresh.cfg.summary()
+    finally:
+        fresh.close()
+        warm.close()
+    for algo in ("lbm", "bc"):
+        with pytest.raises(ValueError, match="bc_warm_start is E2E's warm start"):
+            TrainConfig(algo=algo, bc_warm_start=3)
+
+
+@pytest.mark.slow
+def test_lbm_can_train_without_the_safety_masks_and_is_evaluated_without_them(dataset, tmp_path):
+    from moddec.common.models.checkpoint import load_policy
+    from moddec.learner.service import LearnerServiceConfig
+
+    t = _trainer(dataset, tmp_path, "lbm", safety_masks=False, warm_start=0)
+    try:
+        assert all(c.stack.driver.space.safety is False for c in t.collectors)
+        assert t.cfg.summary()["safety_masks"] is False
+        path = t.checkpoint()
+    finally:
+        t.close()
+    _, extra = load_policy(path)
+    assert extra["safety_masks"] is False              # evaluation builds its stack from this
+    default = _trainer(dataset, tmp_path / "default", "lbm", warm_start=0)
+    try:
+        assert all(c.stack.driver.space.safety for c in default.collectors) and "safety_masks" not in default.cfg.summary()
+    finally:
+        default.close()
+    with pytest.raises(ValueError, match="no-safety-masks is for single-process training"):
+        LearnerServiceConfig(train=TrainConfig(safety_masks=False))

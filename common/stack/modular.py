@@ -106,3 +106,9 @@ class ModularDriver:
         out = self.preview(target, scene)
         self.commit(out)
         return d, target, out
+
+
+def stack_driver(safety_masks: bool = True) -> ModularDriver:
+    """The stack a learned decision policy drives through, in training and in evaluation alike:
+    with the RSS safety masks (moddec's default) or with the road's rules alone (the paper's)."""
+    return ModularDriver(space=DecisionSpace(safety=safety_masks))

@@ -31,12 +31,8 @@ import hashlib
 import json
 import math
 import os
-import subprocess
 import time
-import tomllib
-from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from dataclasses import dataclass, field
-from multiprocessing import get_context
 from pathlib import Path
 
 import click
@@ -90,6 +86,8 @@ class Suite:
 
 def load_suite(path: Path = SUITE_FILE) -> Suite:
     """Read and check a suite file; every problem is a ``SuiteError`` naming the field."""
+    import tomllib
+
     from moddec.common.scenarios import expand_scenarios
     from moddec.learner.trainer import TrainConfig
 
@@ -266,7 +264,7 @@ def unit_status(root: Path, u: Unit) -> str:
         return "done"
     if s.get("state") == "running":
         return "running" if _pid_alive(s.get("pid")) else "interrupted"
-    return "pending"
+    return "failed" if s.get("state") == "failed" else "pending"
 
 
 def unit_folder(root: Path, u: Unit) -> Path:
@@ -415,8 +413,10 @@ def _run_eval(u: Unit, root: Path, folder: Path, log) -> None:
             for i in range(len(rows), c["episodes"]):
                 metrics, ego_path = runner(scene, c["seed"] + i)
                 row = metrics.as_dict()
-                if i == 0:   # the trajectory figure's path
-                    row["path"] = [[round(x, 2), round(y, 2)] for x, y in ego_path[:: max(1, len(ego_path) // 400)]]
+                if i == 0:   # the trajectory figure's path, every ``path_stride`` ticks
+                    stride = max(1, len(ego_path) // 400)
+                    row["path"] = [[round(float(x), 2), round(float(y), 2)] for x, y in ego_path[::stride]]
+                    row["path_stride"] = stride
                 fh.write(json.dumps(row) + "\n")
                 fh.flush()
                 os.fsync(fh.fileno())
@@ -427,6 +427,8 @@ def _run_eval(u: Unit, root: Path, folder: Path, log) -> None:
 
 # ---- the scheduler ----------------------------------------------------------------------------
 def git_commit() -> str:
+    import subprocess
+
     try:
         out = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, timeout=10,
                              cwd=Path(__file__).parent)
@@ -440,6 +442,9 @@ def git_commit() -> str:
 def run_suite(units: list[Unit], root: Path, jobs: int, progress=None, echo=print) -> list[str]:
     """Run every unit that is not done, ``jobs`` at a time, each once its dependencies are done;
     returns the keys of the units that failed (their dependants are skipped)."""
+    from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+    from multiprocessing import get_context
+
     commit = git_commit()
     todo = [u for u in units if not is_done(root, u)]
     rates = measured_rates(root, units)
@@ -599,14 +604,61 @@ def report_markdown(suite: Suite, rows: list[dict], missing: dict, units: list[U
     return "\n".join(out) + "\n"
 
 
+def plot_trajectories(suite: Suite, units: list[Unit], root: Path, folder: Path) -> list[Path]:
+    """The paper's Fig. 4 per sub-environment: the first evaluation episode of each agent (training
+    seed 0), its path and its speed over time, overlaid; ``folder/trajectories_<label>.png``."""
+    import numpy as np
+
+    from moddec.common.config import SimConfig
+    from moddec.common.sim.plots import plt, save_figure
+
+    tick = SimConfig().tick
+    by_name = {u.name: u for u in units}
+    written = []
+    for e in suite.experiments:
+        for label in e.all_labels():
+            curves = []
+            for agent in [*e.agents, *e.fixed]:
+                name = f"eval/{agent}/{label}" if agent in e.fixed else f"eval/{agent}/{label}/seed{e.agents[agent][0]}"
+                u = by_name.get(name)
+                if u is None or not is_done(root, u):
+                    continue
+                first = next(iter(_episode_rows(unit_folder(root, u) / "episodes.jsonl")), None)
+                if first and first.get("path"):
+                    curves.append((agent, first))
+            if not curves:
+                continue
+            fig, (ax_xy, ax_v) = plt.subplots(1, 2, figsize=(11, 4.5))
+            for agent, row in curves:
+                xy = np.asarray(row["path"], dtype=float)
+                dt = row.get("path_stride", 1) * tick
+                speed = np.hypot(*np.diff(xy, axis=0).T) / dt * 3.6
+                (line,) = ax_xy.plot(xy[:, 0], xy[:, 1], lw=1.4, label=f"{agent} ({row['reason']})")
+                ax_v.plot(np.arange(1, len(xy)) * dt, speed, lw=1.2, color=line.get_color())
+            ax_xy.set_aspect("equal", adjustable="datalim")
+            ax_xy.set_xlabel("x (m)")
+            ax_xy.set_ylabel("y (m)")
+            ax_xy.legend(fontsize=7)
+            ax_v.set_xlabel("time (s)")
+            ax_v.set_ylabel("speed (km/h)")
+            fig.suptitle(f"{label}: episode seed {suite.eval_seed}", fontsize=10)
+            written.append(save_figure(fig, folder / f"trajectories_{label.replace('@', '_')}.png"))
+    return written
+
+
 def write_report(suite: Suite, units: list[Unit], root: Path, results: Path) -> tuple[Path, Path]:
-    """``results/results.json`` (the rows) and the suite's section of ``results/results.md``."""
+    """``results/results.json`` (the rows), the suite's section of ``results/results.md`` and the
+    trajectory figures in ``results/paper/``."""
     rows, missing = report_rows(suite, units, root)
+    figures = plot_trajectories(suite, units, root, results / "paper")
     results.mkdir(parents=True, exist_ok=True)
     js = results / "results.json"
     js.write_text(json.dumps(rows, indent=1) + "\n")
     md = results / "results.md"
     section = report_markdown(suite, rows, missing, units, root)
+    if figures:   # the figures, linked under the section's last table
+        links = " · ".join(f"[{f.stem.replace('trajectories_', '')}](paper/{f.name})" for f in figures)
+        section = section.replace(END, f"Trajectories (the paper's Fig. 4), first evaluation episode per agent: {links}\n\n{END}")
     text = md.read_text() if md.exists() else ""
     if BEGIN in text and END in text:
         text = text[:text.index(BEGIN)] + section + text[text.index(END) + len(END) + 1:]

@@ -161,7 +161,8 @@ def test_the_report_fills_what_is_done_says_what_is_missing_and_keeps_the_rest_o
     folder.mkdir(parents=True)
     episode = {"scenario": "crossroad_merge@25", "reason": "success", "success": True, "collision": False,
                "time_taken": 36.0, "route_completion": 1.0, "mean_abs_accel": 0.4, "mean_abs_jerk": 0.5, "min_ttc": None}
-    (folder / "episodes.jsonl").write_text(json.dumps(episode) + "\n" + json.dumps({**episode, "time_taken": 38.0}) + "\n")
+    first = {**episode, "path": [[0.0, 0.0], [1.0, 0.0], [2.0, 0.5]], "path_stride": 10}
+    (folder / "episodes.jsonl").write_text(json.dumps(first) + "\n" + json.dumps({**episode, "time_taken": 38.0}) + "\n")
     (out / "units").mkdir()
     (out / "units" / f"{rb.key}.json").write_text(json.dumps({"state": "done", "commit": "abc1234",
                                                               "finished": "2026-12-17T10:00:00Z"}))
@@ -176,5 +177,7 @@ def test_the_report_fills_what_is_done_says_what_is_missing_and_keeps_the_rest_o
     text = (results / "results.md").read_text()
     assert text.startswith("# Results\n\nhand-written benchmarks\n") and "abc1234" in text
     assert "crossroad_merge@25 / expert: 0 of 1 runs evaluated" in text
+    assert (results / "paper" / "trajectories_crossroad_merge_25.png").stat().st_size > 0     # the paper's Fig. 4
+    assert "(paper/trajectories_crossroad_merge_25.png)" in text
     write_report(suite, units, out, results)                      # the section is replaced, not appended again
     assert (results / "results.md").read_text().count(BEGIN) == 1

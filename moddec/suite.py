@@ -61,16 +61,32 @@ class Experiment:
     greedy: tuple[str, ...] = ()        # trained agents also evaluated taking their most likely action
     claim: str = ""                     # what the table is to show (printed under it)
     transfer: dict[str, tuple[str, ...]] = field(default_factory=dict)  # scenario -> sub-environments it is
-    # also evaluated on, never trained on (another town, unseen speeds)
+    # also evaluated on, never trained on (another town, other scenarios)
+    joint: bool = False                 # one policy over all the scenarios (distillation, several speeds)
+    unseen: tuple[str, ...] = ()        # joint: sub-environments the policy is evaluated on, never trained on
 
-    def labels(self, scenario: str) -> list[str]:
-        """The sub-environments a policy trained on ``scenario`` is evaluated on."""
+    def policies(self) -> list[tuple[str, tuple[str, ...], list[str]]]:
+        """(name, scenarios trained on, sub-environments evaluated on) of each trained policy."""
         from moddec.common.scenarios import expand_scenarios
 
-        return [v.label for v in expand_scenarios([scenario, *self.transfer.get(scenario, ())])]
+        if self.joint:
+            return [("+".join(self.scenarios), self.scenarios,
+                     [v.label for v in expand_scenarios([*self.scenarios, *self.unseen])])]
+        return [(s, (s,), [v.label for v in expand_scenarios([s, *self.transfer.get(s, ())])]) for s in self.scenarios]
 
     def all_labels(self) -> list[str]:
-        return list(dict.fromkeys(label for s in self.scenarios for label in self.labels(s)))
+        return list(dict.fromkeys(label for _, _, labels in self.policies() for label in labels))
+
+    def policy_of(self, label: str) -> str:
+        """The policy that is evaluated on ``label`` in this experiment (the first that is)."""
+        return next(name for name, _, labels in self.policies() if label in labels)
+
+
+def eval_name(agent: str, label: str, policy: str | None = None, seed: int | None = None, greedy: bool = False) -> str:
+    """A unit's readable name: a fixed agent's evaluation, or a trained policy's (by its training scenarios)."""
+    if policy is None:
+        return f"eval/{agent}/{label}"
+    return f"eval/{agent}{'-greedy' if greedy else ''}/{policy}/{label}/seed{seed}"
 
 
 @dataclass(frozen=True)
@@ -117,13 +133,17 @@ def load_suite(path: Path = SUITE_FILE) -> Suite:
             if a not in FIXED_AGENTS:
                 raise SuiteError(f"{path}: experiment {name!r}: fixed agent {a!r} is not one of {', '.join(FIXED_AGENTS)}")
         transfer = {k: tuple(v) for k, v in e.get("transfer", {}).items()}
+        unseen = tuple(e.get("unseen", ()))
         try:
-            expand_scenarios([x for v in transfer.values() for x in v])
+            expand_scenarios([x for v in transfer.values() for x in v] + list(unseen))
         except KeyError as err:
-            raise SuiteError(f"{path}: experiment {name!r} transfer: {err}") from None
+            raise SuiteError(f"{path}: experiment {name!r} transfer or unseen: {err}") from None
+        if unseen and not e.get("joint"):
+            raise SuiteError(f"{path}: experiment {name!r}: 'unseen' is for a joint policy (joint = true); "
+                             "per-scenario policies name theirs in 'transfer'")
         experiments.append(Experiment(name, e.get("title", name), tuple(e["scenarios"]), trained,
                                       tuple(e.get("fixed", FIXED_AGENTS)), tuple(e.get("greedy", [])), e.get("claim", ""),
-                                      transfer))
+                                      transfer, bool(e.get("joint", False)), unseen))
     names = [e.name for e in experiments]
     if len(set(names)) != len(names):
         raise SuiteError(f"{path}: experiment names repeat: {names}")
@@ -192,28 +212,28 @@ def plan_units(suite: Suite, root: Path, code: str, only: tuple[str, ...] = ()) 
 
     scenario_index = 0
     for e in experiments:
-        for scenario in e.scenarios:
+        for policy, trained_on, labels in e.policies():
             scenario_index += 1
-            variants = [v.label for v in expand_scenarios([scenario])]
+            variants = [v.label for v in expand_scenarios(list(trained_on))]
             if e.agents:    # the demonstrations the trained agents learn from
-                demos = add(Unit("demos", f"demos/{scenario}",
-                                 {"scenario": scenario, "variants": variants, "keep": suite.demo_keep,
+                demos = add(Unit("demos", f"demos/{policy}",
+                                 {"scenario": policy, "variants": variants, "keep": suite.demo_keep,
                                   "attempts": suite.demo_attempts}, (), code))
             for agent, seeds in e.agents.items():
                 for seed in seeds:
-                    cfg = {**suite.agents[agent], "scenarios": [scenario], "seed": seed}
+                    cfg = {**suite.agents[agent], "scenarios": list(trained_on), "seed": seed}
                     cfg.setdefault("steps", suite.steps)
-                    train = add(Unit("train", f"train/{agent}/{scenario}/seed{seed}",
+                    train = add(Unit("train", f"train/{agent}/{policy}/seed{seed}",
                                      {"agent": agent, "train": cfg, "dataset": demos.key}, (demos.key,), code), seed)
-                    for label in e.labels(scenario):
+                    for label in labels:
                         for greedy in (False, True) if agent in e.greedy else (False,):
-                            add(Unit("eval", f"eval/{agent}{'-greedy' if greedy else ''}/{label}/seed{seed}",
+                            add(Unit("eval", eval_name(agent, label, policy, seed, greedy),
                                      {"agent": agent, "algo": cfg.get("algo", "lbm"), "run": train.key,
                                       "scenario": label, "greedy": greedy, "episodes": suite.episodes,
                                       "seed": suite.eval_seed}, (train.key,), code), seed)
             for agent in e.fixed:
-                for label in e.labels(scenario):
-                    add(Unit("eval", f"eval/{agent}/{label}",
+                for label in labels:
+                    add(Unit("eval", eval_name(agent, label),
                              {"agent": agent, "algo": agent, "run": None, "scenario": label, "greedy": False,
                               "episodes": suite.episodes, "seed": suite.eval_seed}, (), code))
     # a first complete table early: training seed 0 scenario by scenario (a scenario's demonstrations,
@@ -536,8 +556,8 @@ def report_rows(suite: Suite, units: list[Unit], root: Path) -> tuple[list[dict]
         for label in labels:
             for agent, greedy in agents:
                 shown = agent + (" (greedy)" if greedy else "")
-                names = ([f"eval/{agent}/{label}"] if agent in e.fixed else
-                         [f"eval/{agent}{'-greedy' if greedy else ''}/{label}/seed{s}" for s in e.agents[agent]])
+                names = ([eval_name(agent, label)] if agent in e.fixed else
+                         [eval_name(agent, label, e.policy_of(label), s, greedy) for s in e.agents[agent]])
                 per_seed, episodes = [], 0
                 for n in names:
                     u = by_name.get(n)
@@ -619,7 +639,8 @@ def plot_trajectories(suite: Suite, units: list[Unit], root: Path, folder: Path)
         for label in e.all_labels():
             curves = []
             for agent in [*e.agents, *e.fixed]:
-                name = f"eval/{agent}/{label}" if agent in e.fixed else f"eval/{agent}/{label}/seed{e.agents[agent][0]}"
+                name = (eval_name(agent, label) if agent in e.fixed
+                        else eval_name(agent, label, e.policy_of(label), e.agents[agent][0]))
                 u = by_name.get(name)
                 if u is None or not is_done(root, u):
                     continue

@@ -44,9 +44,11 @@ def test_the_paper_suite_plans_every_table1_cell_and_keys_follow_the_configurati
     suite = load_suite()
     units = plan_units(suite, tmp_path, "code-a")
     names = {u.name for u in units}
-    assert "train/lbm/crossroad_merge/seed2" in names and "eval/lbm-greedy/crossroad_merge@21/seed0" in names
-    assert "eval/lbm/empty_town_b/seed0" in names           # the town transfer is evaluated, never trained on
+    assert "train/lbm/crossroad_merge/seed2" in names and "eval/lbm-greedy/crossroad_merge/crossroad_merge@21/seed0" in names
+    assert "eval/lbm/empty_town/empty_town_b/seed0" in names   # the town transfer is evaluated, never trained on
     assert not any(n.startswith("train/") and "empty_town_b" in n for n in names)
+    joint = "single_lane_following+crossroad_merge+roundabout_merge+crossroad_turn_left"
+    assert f"train/lbm/{joint}/seed0" in names and f"eval/lbm/{joint}/overtake/seed0" in names   # distillation
     assert "eval/rule-based/roundabout_merge@35" in names and "demos/overtake" in names
     place = {u.key: i for i, u in enumerate(units)}
     assert all(place[d] < place[u.key] for u in units for d in u.deps)      # dependencies first

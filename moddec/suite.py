@@ -551,6 +551,7 @@ def report_rows(suite: Suite, units: list[Unit], root: Path) -> tuple[list[dict]
     by_name = {u.name: u for u in units}
     rows, missing = [], {}
     for e in suite.experiments:
+        pooled: dict[tuple[str, str], list[list[dict]]] = {}   # (label, agent) -> episodes per training seed
         labels = e.all_labels()
         agents = [(a, False) for a in e.agents] + [(a, True) for a in e.greedy] + [(a, False) for a in e.fixed]
         for label in labels:
@@ -570,6 +571,7 @@ def report_rows(suite: Suite, units: list[Unit], root: Path) -> tuple[list[dict]
                     missing[(e.name, label, shown)] = f"{len(per_seed)} of {len(names)} runs evaluated"
                 if not per_seed:
                     continue
+                pooled[(label, shown)] = per_seed
                 for metric in METRICS:
                     vals = [_episode_metric(ep, metric) for ep in per_seed]
                     finite = [v for v in vals if math.isfinite(v)]
@@ -579,7 +581,78 @@ def report_rows(suite: Suite, units: list[Unit], root: Path) -> tuple[list[dict]
                                  "mean": None if not math.isfinite(mean) else round(mean, 4),
                                  "std": None if not finite else round(std, 4), "seeds": len(per_seed),
                                  "episodes": episodes})
+        if "lbm" in e.agents:
+            rows += _differences(e, labels, pooled)
     return rows, missing
+
+
+DIFF_METRICS = ("success", "collision", "time_taken", "mean_abs_jerk")
+BOOTSTRAP = 2000
+
+
+def _episode_values(rows: list[dict], metric: str):
+    """Per-episode values whose mean (ignoring NaN) is ``_episode_metric``'s run value, for the
+    bootstrap: rates as 0 or 100, time taken NaN where the episode failed."""
+    import numpy as np
+
+    if metric in ("collision", "success"):
+        return np.array([100.0 * bool(r[metric]) for r in rows])
+    if metric == "time_taken":
+        return np.array([r["time_taken"] if r["success"] else np.nan for r in rows], dtype=float)
+    return np.array([np.nan if r.get(metric) is None else r[metric] for r in rows], dtype=float)
+
+
+def _differences(e: Experiment, labels: list[str], pooled: dict) -> list[dict]:
+    """LBM minus each other agent, per sub-environment, for success, collision, time and jerk: the
+    observed difference of the agents' values (run values averaged over training seeds) with a
+    95 % hierarchical bootstrap interval (training seeds resampled, then episodes within each; a
+    fixed seed, so the report is reproducible). Rows of table ``<experiment>:lbm-minus``."""
+    import warnings
+
+    import numpy as np
+
+    rng = np.random.default_rng(0)
+    out = []
+
+    def table(runs: list[list[dict]], metric: str):
+        n = max(len(r) for r in runs)
+        x = np.full((len(runs), n), np.nan)
+        for i, r in enumerate(runs):
+            x[i, :len(r)] = _episode_values(r, metric)
+        return x, np.array([len(r) for r in runs])
+
+    def observed(x):
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)
+            return float(np.nanmean(np.nanmean(x, axis=1)))
+
+    def boot(x, sizes):
+        seeds = rng.integers(len(sizes), size=(BOOTSTRAP, len(sizes)))                     # (B, S)
+        eps = (rng.random((BOOTSTRAP, len(sizes), x.shape[1])) * sizes[seeds][..., None]).astype(np.intp)
+        vals = x[seeds[..., None], eps]                                                     # (B, S, n)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)
+            return np.nanmean(np.nanmean(vals, axis=2), axis=1)                             # (B,)
+
+    for label in labels:
+        lbm = pooled.get((label, "lbm"))
+        if not lbm:
+            continue
+        for (other_label, agent), runs in pooled.items():
+            if other_label != label or agent == "lbm":
+                continue
+            for metric in DIFF_METRICS:
+                (xa, na), (xb, nb) = table(lbm, metric), table(runs, metric)
+                diff = observed(xa) - observed(xb)
+                d = boot(xa, na) - boot(xb, nb)
+                d = d[np.isfinite(d)]
+                fin = math.isfinite(diff) and len(d) > 0
+                lo, hi = np.percentile(d, [2.5, 97.5]) if fin else (math.nan, math.nan)
+                out.append({"table": f"{e.name}:lbm-minus", "scenario": label, "agent": agent, "metric": metric,
+                            "mean": round(diff, 4) if fin else None, "std": round(float(d.std()), 4) if fin else None,
+                            "seeds": len(lbm), "episodes": len(lbm[0]),
+                            "ci_low": round(float(lo), 4) if fin else None, "ci_high": round(float(hi), 4) if fin else None})
+    return out
 
 
 def report_markdown(suite: Suite, rows: list[dict], missing: dict, units: list[Unit], root: Path) -> str:
@@ -614,6 +687,24 @@ def report_markdown(suite: Suite, rows: list[dict], missing: dict, units: list[U
                     else:
                         cells.append(f"{r['mean']:.{digits}f}")
                 out.append(f"| {label if k == 0 else ''} | {title} | " + " | ".join(cells) + " |")
+        diffs = [r for r in rows if r["table"] == f"{e.name}:lbm-minus"]
+        if diffs:
+            others = list(dict.fromkeys(r["agent"] for r in diffs))
+            by = {(r["scenario"], r["agent"], r["metric"]): r for r in diffs}
+            out += ["", "LBM minus each agent (95 % hierarchical bootstrap interval over training seeds and episodes):", "",
+                    "| scenario | metric | " + " | ".join(f"lbm − {a}" for a in others) + " |",
+                    "|---|---|" + "---:|" * len(others)]
+            for label in labels:
+                if not any((label, a, m) in by for a in others for m in DIFF_METRICS):
+                    continue
+                for k, metric in enumerate(DIFF_METRICS):
+                    title, digits = METRICS[metric]
+                    cells = []
+                    for a in others:
+                        r = by.get((label, a, metric))
+                        cells.append("–" if r is None or r["mean"] is None else
+                                     f"{r['mean']:+.{digits}f} [{r['ci_low']:+.{digits}f}, {r['ci_high']:+.{digits}f}]")
+                    out.append(f"| {label if k == 0 else ''} | {title} | " + " | ".join(cells) + " |")
         gaps = [f"{label} / {agent}: {why}" for (t, label, agent), why in missing.items() if t == e.name]
         out.append("")
         if e.claim:

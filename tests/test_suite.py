@@ -183,3 +183,23 @@ def test_the_report_fills_what_is_done_says_what_is_missing_and_keeps_the_rest_o
     assert "(paper/trajectories_crossroad_merge_25.png)" in text
     write_report(suite, units, out, results)                      # the section is replaced, not appended again
     assert (results / "results.md").read_text().count(BEGIN) == 1
+
+
+def test_differences_carry_a_bootstrap_interval_that_covers_what_was_planted():
+    from moddec.suite import Experiment, _differences
+
+    def runs(success_rate: float, jerk: float, seeds: int) -> list[list[dict]]:
+        return [[{"success": i < 100 * success_rate, "collision": False, "time_taken": 40.0 + (i % 5),
+                  "mean_abs_jerk": jerk + 0.01 * (i % 7)} for i in range(100)] for _ in range(seeds)]
+
+    e = Experiment("t", "t", ("crossroad_merge@25",), {"lbm": (0, 1, 2)})
+    pooled = {("crossroad_merge@25", "lbm"): runs(1.0, 1.0, 3), ("crossroad_merge@25", "rule-based"): runs(0.5, 0.5, 1)}
+    rows = {r["metric"]: r for r in _differences(e, ["crossroad_merge@25"], pooled)}
+    assert set(rows) == {"success", "collision", "time_taken", "mean_abs_jerk"}
+    s = rows["success"]
+    assert s["table"] == "t:lbm-minus" and s["agent"] == "rule-based" and s["mean"] == pytest.approx(50.0)
+    assert 30.0 < s["ci_low"] < 50.0 < s["ci_high"] < 70.0                      # covers it, excludes no difference
+    assert rows["collision"]["mean"] == 0.0 and rows["collision"]["ci_low"] == rows["collision"]["ci_high"] == 0.0
+    assert rows["mean_abs_jerk"]["mean"] == pytest.approx(0.5) and rows["mean_abs_jerk"]["ci_low"] > 0.45
+    again = {r["metric"]: r for r in _differences(e, ["crossroad_merge@25"], pooled)}
+    assert again == rows                                                       # a fixed seed: the same report

@@ -64,6 +64,8 @@ class Experiment:
     # also evaluated on, never trained on (another town, other scenarios)
     joint: bool = False                 # one policy over all the scenarios (distillation, several speeds)
     unseen: tuple[str, ...] = ()        # joint: sub-environments the policy is evaluated on, never trained on
+    curves: tuple[int, int] | None = None  # (every, episodes): the trained agents evaluate held-out episodes every
+    # `every` updates while they train; the experiment reports learning curves instead of final evaluations
 
     def policies(self) -> list[tuple[str, tuple[str, ...], list[str]]]:
         """(name, scenarios trained on, sub-environments evaluated on) of each trained policy."""
@@ -80,6 +82,18 @@ class Experiment:
     def policy_of(self, label: str) -> str:
         """The policy that is evaluated on ``label`` in this experiment (the first that is)."""
         return next(name for name, _, labels in self.policies() if label in labels)
+
+
+def _curves(spec, path, name) -> tuple[int, int] | None:
+    if spec is None:
+        return None
+    try:
+        every, episodes = int(spec["every"]), int(spec["episodes"])
+    except (KeyError, TypeError, ValueError):
+        raise SuiteError(f"{path}: experiment {name!r}: curves must be {{ every = UPDATES, episodes = N }}, got {spec!r}") from None
+    if every < 1 or episodes < 1:
+        raise SuiteError(f"{path}: experiment {name!r}: curves' every and episodes must be >= 1")
+    return every, episodes
 
 
 def eval_name(agent: str, label: str, policy: str | None = None, seed: int | None = None, greedy: bool = False) -> str:
@@ -143,7 +157,7 @@ def load_suite(path: Path = SUITE_FILE) -> Suite:
                              "per-scenario policies name theirs in 'transfer'")
         experiments.append(Experiment(name, e.get("title", name), tuple(e["scenarios"]), trained,
                                       tuple(e.get("fixed", FIXED_AGENTS)), tuple(e.get("greedy", [])), e.get("claim", ""),
-                                      transfer, bool(e.get("joint", False)), unseen))
+                                      transfer, bool(e.get("joint", False)), unseen, _curves(e.get("curves"), path, name)))
     names = [e.name for e in experiments]
     if len(set(names)) != len(names):
         raise SuiteError(f"{path}: experiment names repeat: {names}")
@@ -223,9 +237,11 @@ def plan_units(suite: Suite, root: Path, code: str, only: tuple[str, ...] = ()) 
                 for seed in seeds:
                     cfg = {**suite.agents[agent], "scenarios": list(trained_on), "seed": seed}
                     cfg.setdefault("steps", suite.steps)
-                    train = add(Unit("train", f"train/{agent}/{policy}/seed{seed}",
+                    if e.curves:
+                        cfg["eval_every"], cfg["eval_episodes"] = e.curves
+                    train = add(Unit("train", f"train/{agent}/{policy}/seed{seed}" + ("/curve" if e.curves else ""),
                                      {"agent": agent, "train": cfg, "dataset": demos.key}, (demos.key,), code), seed)
-                    for label in labels:
+                    for label in () if e.curves else labels:
                         for greedy in (False, True) if agent in e.greedy else (False,):
                             add(Unit("eval", eval_name(agent, label, policy, seed, greedy),
                                      {"agent": agent, "algo": cfg.get("algo", "lbm"), "run": train.key,
@@ -553,7 +569,8 @@ def report_rows(suite: Suite, units: list[Unit], root: Path) -> tuple[list[dict]
     for e in suite.experiments:
         pooled: dict[tuple[str, str], list[list[dict]]] = {}   # (label, agent) -> episodes per training seed
         labels = e.all_labels()
-        agents = [(a, False) for a in e.agents] + [(a, True) for a in e.greedy] + [(a, False) for a in e.fixed]
+        agents = ([] if e.curves else [(a, False) for a in e.agents] + [(a, True) for a in e.greedy]) \
+            + [(a, False) for a in e.fixed]
         for label in labels:
             for agent, greedy in agents:
                 shown = agent + (" (greedy)" if greedy else "")
@@ -581,9 +598,95 @@ def report_rows(suite: Suite, units: list[Unit], root: Path) -> tuple[list[dict]
                                  "mean": None if not math.isfinite(mean) else round(mean, 4),
                                  "std": None if not finite else round(std, 4), "seeds": len(per_seed),
                                  "episodes": episodes})
-        if "lbm" in e.agents:
+        if e.curves:
+            rows += _curve_rows(e, by_name, root, rows)
+        elif "lbm" in e.agents:
             rows += _differences(e, labels, pooled)
     return rows, missing
+
+
+def _learning_curves(e: Experiment, by_name: dict, root: Path, policy: str, agent: str) -> list[list[dict]]:
+    """The held-out evaluations logged while each finished training run of ``agent`` trained (per seed)."""
+    import csv
+
+    out = []
+    for seed in e.agents[agent]:
+        u = by_name.get(f"train/{agent}/{policy}/seed{seed}/curve")
+        if u is None or not is_done(root, u):
+            continue
+        with open(unit_folder(root, u) / "metrics.csv") as fh:
+            rows, wall = [], 0.0
+            for r in csv.DictReader(fh):
+                wall += float(r["wall_s"])
+                if r.get("eval_success_rate") not in (None, ""):
+                    rows.append({"env_steps": int(r["env_steps"]), "wall_s": wall,
+                                 "success": 100.0 * float(r["eval_success_rate"]), "jerk": float(r["eval_jerk"])})
+        out.append(rows)
+    return out
+
+
+def _curve_rows(e: Experiment, by_name: dict, root: Path, rows: list[dict]) -> list[dict]:
+    """Per trained policy and agent: environment steps until the held-out success during training
+    first reached 90 % of the expert's (on the policy's hardest sub-environment), mean over the seeds
+    that reached it; ``reached`` says how many of the finished seeds did."""
+    expert = {r["scenario"]: r["mean"] for r in rows
+              if r["table"] == e.name and r["agent"] == "expert" and r["metric"] == "success"}
+    out = []
+    for policy, _, labels in e.policies():
+        if not all(lb in expert for lb in labels):
+            continue
+        target = 0.9 * min(expert[lb] for lb in labels)
+        for agent in e.agents:
+            curves = _learning_curves(e, by_name, root, policy, agent)
+            if not curves:
+                continue
+            hits = [next((r["env_steps"] for r in c if r["success"] >= target - 1e-9), None) for c in curves]
+            reached = [h for h in hits if h is not None]
+            mean = sum(reached) / len(reached) if reached else None
+            std = math.sqrt(sum((h - mean) ** 2 for h in reached) / len(reached)) if reached else None
+            out.append({"table": e.name, "scenario": policy, "agent": agent, "metric": "steps_to_90pct_expert_success",
+                        "mean": mean, "std": std, "seeds": len(curves), "episodes": e.curves[1], "reached": len(reached),
+                        "target": round(target, 2)})
+    return out
+
+
+def plot_curves(suite: Suite, units: list[Unit], root: Path, folder: Path) -> list[Path]:
+    """Learning curves of the experiments with ``curves``: held-out success and jerk against
+    environment steps and against wall-clock, mean over seeds with the min-max band;
+    ``folder/curves_<policy>.png``."""
+    import numpy as np
+
+    from moddec.common.sim.plots import plt, save_figure
+
+    by_name = {u.name: u for u in units}
+    written = []
+    for e in suite.experiments:
+        if not e.curves:
+            continue
+        for policy, _, _ in e.policies():
+            per_agent = {a: c for a in e.agents if (c := _learning_curves(e, by_name, root, policy, a))}
+            if not per_agent:
+                continue
+            fig, axes = plt.subplots(2, 2, figsize=(11, 7), squeeze=False)
+            for agent, curves in per_agent.items():
+                n = min(len(c) for c in curves)
+                if n == 0:
+                    continue
+                for row, key in enumerate(("success", "jerk")):
+                    y = np.array([[r[key] for r in c[:n]] for c in curves])
+                    for col, xkey in enumerate(("env_steps", "wall_s")):
+                        x = np.mean([[r[xkey] for r in c[:n]] for c in curves], axis=0)
+                        ax = axes[row][col]
+                        (line,) = ax.plot(x, y.mean(axis=0), lw=1.4, label=f"{agent} ({len(curves)} seeds)")
+                        ax.fill_between(x, y.min(axis=0), y.max(axis=0), color=line.get_color(), alpha=0.2)
+            for row, name in enumerate(("held-out success %", "held-out |jerk| m/s³")):
+                axes[row][0].set_ylabel(name)
+            axes[1][0].set_xlabel("environment steps")
+            axes[1][1].set_xlabel("wall-clock s (one core)")
+            axes[0][0].legend(fontsize=7)
+            fig.suptitle(f"{policy}: every {e.curves[0]} updates, {e.curves[1]} episodes per sub-environment", fontsize=10)
+            written.append(save_figure(fig, folder / f"curves_{policy.replace('@', '_').replace('+', '-')}.png"))
+    return written
 
 
 DIFF_METRICS = ("success", "collision", "time_taken", "mean_abs_jerk")
@@ -671,9 +774,23 @@ def report_markdown(suite: Suite, rows: list[dict], missing: dict, units: list[U
            f"whose evaluations are not done yet, and the list under each table says which.", ""]
     for e in suite.experiments:
         labels = e.all_labels()
-        agents = ([(a, f"{a} (n={len(s)})") for a, s in e.agents.items()] + [(f"{a} (greedy)", f"{a} greedy (n={len(e.agents[a])})") for a in e.greedy]
-                  + [(a, a) for a in e.fixed])
-        out += [f"### {e.title}", "", "| scenario | metric | " + " | ".join(h for _, h in agents) + " |",
+        trained = [] if e.curves else ([(a, f"{a} (n={len(s)})") for a, s in e.agents.items()]
+                                       + [(f"{a} (greedy)", f"{a} greedy (n={len(e.agents[a])})") for a in e.greedy])
+        agents = trained + [(a, a) for a in e.fixed]
+        out += [f"### {e.title}", ""]
+        if e.curves:
+            reach = [r for r in rows if r["table"] == e.name and r["metric"] == "steps_to_90pct_expert_success"]
+            out += [f"Environment steps until the held-out success during training (every {e.curves[0]} updates, "
+                    f"{e.curves[1]} episodes per sub-environment) first reached 90 % of the expert's success on the "
+                    "policy's hardest sub-environment; mean ± std over the seeds that reached it.", "",
+                    "| policy | agent | target % | steps | seeds that reached it |", "|---|---|---:|---:|---:|"]
+            for r in reach:
+                steps = "not reached" if r["mean"] is None else f"{r['mean']:,.0f} ± {r['std']:,.0f}"
+                out.append(f"| {r['scenario']} | {r['agent']} | {r['target']:.0f} | {steps} | {r['reached']} of {r['seeds']} |")
+            if not reach:
+                out.append("| – | – | – | not measured yet | – |")
+            out += ["", "The expert's success, for the targets:", ""]
+        out += ["| scenario | metric | " + " | ".join(h for _, h in agents) + " |",
                 "|---|---|" + "---:|" * len(agents)]
         for label in labels:
             for k, (metric, (title, digits)) in enumerate(METRICS.items()):
@@ -762,15 +879,16 @@ def write_report(suite: Suite, units: list[Unit], root: Path, results: Path) -> 
     """``results/results.json`` (the rows), the suite's section of ``results/results.md`` and the
     trajectory figures in ``results/paper/``."""
     rows, missing = report_rows(suite, units, root)
-    figures = plot_trajectories(suite, units, root, results / "paper")
+    figures = plot_trajectories(suite, units, root, results / "paper") + plot_curves(suite, units, root, results / "paper")
     results.mkdir(parents=True, exist_ok=True)
     js = results / "results.json"
     js.write_text(json.dumps(rows, indent=1) + "\n")
     md = results / "results.md"
     section = report_markdown(suite, rows, missing, units, root)
     if figures:   # the figures, linked under the section's last table
-        links = " · ".join(f"[{f.stem.replace('trajectories_', '')}](paper/{f.name})" for f in figures)
-        section = section.replace(END, f"Trajectories (the paper's Fig. 4), first evaluation episode per agent: {links}\n\n{END}")
+        links = " · ".join(f"[{f.stem}](paper/{f.name})" for f in figures)
+        section = section.replace(END, f"Figures (trajectories: the paper's Fig. 4, each agent's first evaluation episode; "
+                                       f"curves: learning curves): {links}\n\n{END}")
     text = md.read_text() if md.exists() else ""
     if BEGIN in text and END in text:
         text = text[:text.index(BEGIN)] + section + text[text.index(END) + len(END) + 1:]

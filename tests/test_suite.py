@@ -203,3 +203,54 @@ def test_differences_carry_a_bootstrap_interval_that_covers_what_was_planted():
     assert rows["mean_abs_jerk"]["mean"] == pytest.approx(0.5) and rows["mean_abs_jerk"]["ci_low"] > 0.45
     again = {r["metric"]: r for r in _differences(e, ["crossroad_merge@25"], pooled)}
     assert again == rows                                                       # a fixed seed: the same report
+
+
+CURVES = """
+[defaults]
+episodes = 2
+[agents.lbm]
+algo = "lbm"
+[[experiments]]
+name = "curves"
+scenarios = ["crossroad_merge@25"]
+curves = { every = 2, episodes = 5 }
+fixed = ["expert"]
+[experiments.train]
+lbm = [0, 1]
+"""
+
+
+def _done(out: Path, u, **extra) -> Path:
+    folder = unit_folder(out, u)
+    folder.mkdir(parents=True)
+    (out / "units").mkdir(exist_ok=True)
+    (out / "units" / f"{u.key}.json").write_text(json.dumps({"state": "done", "commit": "abc1234",
+                                                             "finished": "2026-12-17T10:00:00Z", **extra}))
+    return folder
+
+
+def test_learning_curves_give_the_steps_to_reach_the_experts_success_and_a_figure(tmp_path):
+    suite = load_suite(_suite_file(tmp_path, CURVES))
+    out, results = tmp_path / "out", tmp_path / "docs"
+    units = plan_units(suite, out, "c")
+    names = {u.name: u for u in units}
+    assert set(names) == {"demos/crossroad_merge@25", "train/lbm/crossroad_merge@25/seed0/curve",
+                          "train/lbm/crossroad_merge@25/seed1/curve", "eval/expert/crossroad_merge@25"}
+    assert names["train/lbm/crossroad_merge@25/seed0/curve"].config["train"]["eval_every"] == 2
+    folder = _done(out, names["eval/expert/crossroad_merge@25"])
+    ep = {"scenario": "crossroad_merge@25", "reason": "success", "success": True, "collision": False, "time_taken": 35.0,
+          "route_completion": 1.0, "mean_abs_accel": 0.5, "mean_abs_jerk": 1.9, "min_ttc": None}
+    (folder / "episodes.jsonl").write_text((json.dumps(ep) + "\n") * 2)          # the expert succeeds: target 90 %
+    for seed, curve in ((0, (0.2, 0.6, 0.9, 1.0)), (1, (0.4, 1.0, 1.0, 1.0))):
+        folder = _done(out, names[f"train/lbm/crossroad_merge@25/seed{seed}/curve"])
+        lines = ["iteration,env_steps,wall_s,eval_success_rate,eval_collision_rate,eval_jerk"]
+        for k, success in enumerate(curve):     # an evaluation every second update
+            lines += [f"{2 * k + 1},{(2 * k + 1) * 512},1.5,,,", f"{2 * k + 2},{(2 * k + 2) * 512},1.5,{success},0,{3 - success}"]
+        (folder / "metrics.csv").write_text("\n".join(lines) + "\n")
+    write_report(suite, units, out, results)
+    rows = json.loads((results / "results.json").read_text())
+    reach = next(r for r in rows if r["metric"] == "steps_to_90pct_expert_success")
+    # seed 0 first reaches 90 % at its third evaluation (update 6), seed 1 at its second (update 4)
+    assert reach["target"] == 90.0 and reach["reached"] == 2 and reach["mean"] == pytest.approx((6 * 512 + 4 * 512) / 2)
+    assert (results / "paper" / "curves_crossroad_merge_25.png").stat().st_size > 0
+    assert "| crossroad_merge@25 | lbm | 90 |" in (results / "results.md").read_text()

@@ -52,7 +52,7 @@ def test_the_paper_suite_plans_every_table1_cell_and_keys_follow_the_configurati
     assert "eval/rule-based/roundabout_merge@35" in names and "demos/overtake" in names
     place = {u.key: i for i, u in enumerate(units)}
     assert all(place[d] < place[u.key] for u in units for d in u.deps)      # dependencies first
-    seed_of = [int(u.name.rsplit("seed", 1)[1]) if "/seed" in u.name else 0 for u in units]
+    seed_of = [int(u.name.rsplit("/seed", 1)[1].split("/")[0]) if "/seed" in u.name else 0 for u in units]
     assert seed_of == sorted(seed_of)                                       # a whole seed-0 table before seed 1
     # a unit's key is its configuration, its dependencies' keys and the code: another code version renames them all
     again = {u.name: u.key for u in plan_units(suite, tmp_path, "code-a")}

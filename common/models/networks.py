@@ -57,30 +57,41 @@ class DecisionPolicy(nn.Module):
         self.net = mlp(obs_size, sum(head_sizes), cfg, out_gain=0.01)
 
     def distributions(self, obs: torch.Tensor, masks: list[torch.Tensor] | None = None) -> list[Categorical]:
-        logits = torch.split(self.net(obs), self.head_sizes, dim=-1)
+        """The heads as torch distributions (for inspection; acting and evaluating use ``_heads``)."""
+        return [Categorical(logits=logp) for logp, _ in self._heads(obs, masks)]
+
+    def _heads(self, obs: torch.Tensor, masks: list[torch.Tensor] | None) -> list[tuple[torch.Tensor, torch.Tensor]]:
+        """Per head, the log-probabilities and probabilities exactly as ``Categorical(logits=...)``
+        computes them (normalised logits, their softmax), without building distribution objects: a
+        decision is taken at every tick, and the objects cost more than the network."""
         out = []
-        for k, lg in enumerate(logits):
+        for k, lg in enumerate(torch.split(self.net(obs), self.head_sizes, dim=-1)):
             if masks is not None:
                 lg = torch.where(masks[k], lg, torch.full_like(lg, MASKED_LOGIT))
-            out.append(Categorical(logits=lg))
+            logp = lg - lg.logsumexp(dim=-1, keepdim=True)
+            out.append((logp, torch.softmax(logp, dim=-1)))
         return out
 
-    def evaluate(self, obs: torch.Tensor, actions: torch.Tensor, masks: list[torch.Tensor] | None = None) -> HeadOutput:
-        dists = self.distributions(obs, masks)
-        lp = torch.stack([d.log_prob(actions[:, k]) for k, d in enumerate(dists)], dim=-1)
-        ent = torch.stack([d.entropy() for d in dists], dim=-1)
+    @staticmethod
+    def _output(heads, actions: torch.Tensor) -> HeadOutput:
+        """Log-probabilities and entropies (Categorical's formulas) of ``actions`` under ``heads``."""
+        lp = torch.stack([logp.gather(-1, actions[:, k:k + 1].long()).squeeze(-1) for k, (logp, _) in enumerate(heads)],
+                         dim=-1)
+        ent = torch.stack([-(torch.clamp(logp, min=torch.finfo(logp.dtype).min) * p).sum(-1) for logp, p in heads], dim=-1)
         return HeadOutput(actions, lp, ent)
+
+    def evaluate(self, obs: torch.Tensor, actions: torch.Tensor, masks: list[torch.Tensor] | None = None) -> HeadOutput:
+        return self._output(self._heads(obs, masks), actions)
 
     @torch.no_grad()
     def act(self, obs: torch.Tensor, masks: list[torch.Tensor] | None = None, deterministic: bool = False,
             generator: torch.Generator | None = None) -> HeadOutput:
-        dists = self.distributions(obs, masks)
+        heads = self._heads(obs, masks)
         if deterministic:
-            acts = [d.probs.argmax(dim=-1) for d in dists]
+            acts = [p.argmax(dim=-1) for _, p in heads]
         else:
-            acts = [torch.multinomial(d.probs, 1, generator=generator).squeeze(-1) for d in dists]
-        actions = torch.stack(acts, dim=-1)
-        return self.evaluate(obs, actions, masks)
+            acts = [torch.multinomial(p, 1, generator=generator).squeeze(-1) for _, p in heads]
+        return self._output(heads, torch.stack(acts, dim=-1))
 
 
 LOG_STD_RANGE = (-3.0, 0.0)
@@ -107,12 +118,12 @@ class GaussianControlPolicy(nn.Module):
 
     @torch.no_grad()
     def act(self, obs: torch.Tensor, deterministic: bool = False, generator: torch.Generator | None = None) -> HeadOutput:
-        d = self.distribution(obs)
+        d = self.distribution(obs)   # one forward pass serves the sample and its log-probability
         if deterministic:
             a = d.mean
         else:
             a = d.mean + d.stddev * torch.randn(d.mean.shape, generator=generator)
-        return self.evaluate(obs, a)
+        return HeadOutput(a, d.log_prob(a), d.entropy())
 
 
 class ValueNet(nn.Module):

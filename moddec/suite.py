@@ -451,7 +451,7 @@ def _run_eval(u: Unit, root: Path, folder: Path, log) -> None:
                 row = metrics.as_dict()
                 if i == 0:   # the trajectory figure's path, every ``path_stride`` ticks
                     stride = max(1, len(ego_path) // 400)
-                    row["path"] = [[round(float(x), 2), round(float(y), 2)] for x, y in ego_path[::stride]]
+                    row["path"] = [[round(float(x), 3), round(float(y), 3)] for x, y in ego_path[::stride]]   # mm: speeds from it
                     row["path_stride"] = stride
                 fh.write(json.dumps(row) + "\n")
                 fh.flush()

@@ -618,7 +618,8 @@ def _learning_curves(e: Experiment, by_name: dict, root: Path, policy: str, agen
             rows, wall = [], 0.0
             for r in csv.DictReader(fh):
                 wall += float(r["wall_s"])
-                if r.get("eval_success_rate") not in (None, ""):
+                value = r.get("eval_success_rate") or "nan"     # "nan" on the updates without an evaluation
+                if math.isfinite(float(value)):
                     rows.append({"env_steps": int(r["env_steps"]), "wall_s": wall,
                                  "success": 100.0 * float(r["eval_success_rate"]), "jerk": float(r["eval_jerk"])})
         out.append(rows)

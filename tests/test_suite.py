@@ -245,7 +245,8 @@ def test_learning_curves_give_the_steps_to_reach_the_experts_success_and_a_figur
         folder = _done(out, names[f"train/lbm/crossroad_merge@25/seed{seed}/curve"])
         lines = ["iteration,env_steps,wall_s,eval_success_rate,eval_collision_rate,eval_jerk"]
         for k, success in enumerate(curve):     # an evaluation every second update
-            lines += [f"{2 * k + 1},{(2 * k + 1) * 512},1.5,,,", f"{2 * k + 2},{(2 * k + 2) * 512},1.5,{success},0,{3 - success}"]
+            lines += [f"{2 * k + 1},{(2 * k + 1) * 512},1.5,nan,nan,nan",      # as the trainer logs it
+                      f"{2 * k + 2},{(2 * k + 2) * 512},1.5,{success},0,{3 - success}"]
         (folder / "metrics.csv").write_text("\n".join(lines) + "\n")
     write_report(suite, units, out, results)
     rows = json.loads((results / "results.json").read_text())

@@ -523,6 +523,22 @@ def _duration(s: float) -> str:
     return f"{s:.0f} s" if s < 120 else f"{s / 60:.0f} min" if s < 7200 else f"{s / 3600:.1f} h"
 
 
+def _share_done(root: Path, u: Unit) -> float:
+    """How far a started unit has come: updates logged of a training run, episodes of an evaluation."""
+    folder = unit_folder(root, u)
+    try:
+        if u.kind == "train":
+            t = u.config["train"]
+            total = t["steps"] // t.get("batch", 512)
+            with open(folder / "metrics.csv") as fh:
+                return min(1.0, max(0, sum(1 for _ in fh) - 1) / total) if total else 0.0
+        if u.kind == "eval":
+            return min(1.0, len(_episode_rows(folder / "episodes.jsonl")) / u.config["episodes"])
+    except OSError:
+        pass
+    return 0.0
+
+
 def status_lines(units: list[Unit], root: Path, jobs: int) -> list[str]:
     rates = measured_rates(root, units)
     lines, left = [], 0.0
@@ -531,9 +547,11 @@ def status_lines(units: list[Unit], root: Path, jobs: int) -> list[str]:
         st = unit_status(root, u)
         counts[st] = counts.get(st, 0) + 1
         s = read_state(root, u)
-        cost = f"took {_duration(s['wall_s'])}" if st == "done" else f"about {_duration(estimate_s(u, rates))}"
+        share = 0.0 if st == "done" else _share_done(root, u)
+        cost = (f"took {_duration(s['wall_s'])}" if st == "done" else
+                f"about {_duration(estimate_s(u, rates))}" + (f", {100 * share:.0f} % done" if share else ""))
         if st != "done":
-            left += estimate_s(u, rates)
+            left += (1.0 - share) * estimate_s(u, rates)
         lines.append(f"{st:11s} {u.kind:5s} {u.name:58s} {u.key}  {cost}")
     summary = ", ".join(f"{n} {k}" for k, n in sorted(counts.items()))
     lines.append(f"{len(units)} units: {summary}; left: about {_duration(left)} of one core, "

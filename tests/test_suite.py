@@ -127,6 +127,7 @@ def test_a_killed_suite_resumes_without_redoing_anything_and_gives_the_uninterru
                              "--status"], capture_output=True, text=True, timeout=120)
     assert status.returncode == 0, status.stderr
     assert "interrupted" in status.stdout and "1 done" in status.stdout
+    assert "33 % done" in next(line for line in status.stdout.splitlines() if second.name in line)   # 1 of 3 episodes
 
     again = _paper(["--suite", str(suite_file), "--out", str(out), "--results", str(results), "-j", "1"])
     log, _ = again.communicate(timeout=300)

@@ -64,8 +64,11 @@ class DecisionPolicy(nn.Module):
         """Per head, the log-probabilities and probabilities exactly as ``Categorical(logits=...)``
         computes them (normalised logits, their softmax), without building distribution objects: a
         decision is taken at every tick, and the objects cost more than the network."""
+        raw = self.net(obs)
+        if not torch.isfinite(raw).all():   # what Categorical's argument check caught: stop with a clear error
+            raise FloatingPointError("the decision policy's logits are not finite (NaN or inf in its weights or input)")
         out = []
-        for k, lg in enumerate(torch.split(self.net(obs), self.head_sizes, dim=-1)):
+        for k, lg in enumerate(torch.split(raw, self.head_sizes, dim=-1)):
             if masks is not None:
                 lg = torch.where(masks[k], lg, torch.full_like(lg, MASKED_LOGIT))
             logp = lg - lg.logsumexp(dim=-1, keepdim=True)

@@ -797,6 +797,9 @@ def report_markdown(suite: Suite, rows: list[dict], missing: dict, units: list[U
                                        + [(f"{a} (greedy)", f"{a} greedy (n={len(e.agents[a])})") for a in e.greedy])
         agents = trained + [(a, a) for a in e.fixed]
         out += [f"### {e.title}", ""]
+        if not any(r["table"] in (e.name, f"{e.name}:lbm-minus") for r in rows):
+            out += ["None of this table's evaluations is done yet.", ""] + ([e.claim, ""] if e.claim else [])
+            continue
         if e.curves:
             reach = [r for r in rows if r["table"] == e.name and r["metric"] == "steps_to_90pct_expert_success"]
             out += [f"Environment steps until the held-out success during training (every {e.curves[0]} updates, "
@@ -812,6 +815,8 @@ def report_markdown(suite: Suite, rows: list[dict], missing: dict, units: list[U
         out += ["| scenario | metric | " + " | ".join(h for _, h in agents) + " |",
                 "|---|---|" + "---:|" * len(agents)]
         for label in labels:
+            if not any((e.name, label, a, m) in cell for a, _ in agents for m in METRICS):
+                continue    # nothing measured here yet: the list under the table names it
             for k, (metric, (title, digits)) in enumerate(METRICS.items()):
                 cells = []
                 for a, _ in agents:
@@ -841,12 +846,17 @@ def report_markdown(suite: Suite, rows: list[dict], missing: dict, units: list[U
                         cells.append("–" if r is None or r["mean"] is None else
                                      f"{r['mean']:+.{digits}f} [{r['ci_low']:+.{digits}f}, {r['ci_high']:+.{digits}f}]")
                     out.append(f"| {label if k == 0 else ''} | {title} | " + " | ".join(cells) + " |")
-        gaps = [f"{label} / {agent}: {why}" for (t, label, agent), why in missing.items() if t == e.name]
+        gaps: dict[str, list[str]] = {}          # agent -> the sub-environments it misses
+        for (t, label, agent), why in missing.items():
+            if t == e.name:
+                gaps.setdefault(agent, []).append(label)
         out.append("")
         if e.claim:
             out += [e.claim, ""]
         if gaps:
-            out += ["Not yet measured: " + "; ".join(gaps) + ".", ""]
+            out += ["Not yet measured (evaluations not done): " + "; ".join(
+                f"{agent} on {'every sub-environment' if len(ls) == len(labels) else ', '.join(ls)}"
+                for agent, ls in gaps.items()) + ".", ""]
     out.append(END)
     return "\n".join(out) + "\n"
 

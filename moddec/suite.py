@@ -603,7 +603,7 @@ def report_rows(suite: Suite, units: list[Unit], root: Path) -> tuple[list[dict]
                     per_seed.append(ep)
                     episodes = len(ep)
                 if len(per_seed) < len(names):
-                    missing[(e.name, label, shown)] = f"{len(per_seed)} of {len(names)} runs evaluated"
+                    missing[(e.name, label, shown)] = (len(per_seed), len(names))   # runs evaluated, runs planned
                 if not per_seed:
                     continue
                 pooled[(label, shown)] = per_seed
@@ -787,7 +787,8 @@ def report_markdown(suite: Suite, rows: list[dict], missing: dict, units: list[U
            f"{', '.join(commits) or '–'}, finished {dates[0] if dates else '–'} to {dates[-1] if dates else '–'}. "
            f"{suite.episodes} held-out episodes per sub-environment (seeds {suite.eval_seed}–"
            f"{suite.eval_seed + suite.episodes - 1}, disjoint from demonstrations and training); trained agents "
-           f"as mean ± std over their training seeds (n in the agent's column head); per run, rates over all "
+           f"as mean ± std over their training seeds (the number planned in the agent's column head, the number "
+           f"measured after a cell that has fewer); per run, rates over all "
            f"episodes, time over successes, comfort over all, route completion over all, minimum time-to-collision "
            f"the median over episodes with a car ahead; a dash is a cell "
            f"whose evaluations are not done yet, and the list under each table says which.", ""]
@@ -823,10 +824,11 @@ def report_markdown(suite: Suite, rows: list[dict], missing: dict, units: list[U
                     r = cell.get((e.name, label, a, metric))
                     if r is None or r["mean"] is None:
                         cells.append("–")
-                    elif r["seeds"] > 1:
-                        cells.append(f"{r['mean']:.{digits}f} ± {r['std']:.{digits}f}")
                     else:
-                        cells.append(f"{r['mean']:.{digits}f}")
+                        planned = len(e.agents.get(a.replace(" (greedy)", ""), (0,)))
+                        text = (f"{r['mean']:.{digits}f} ± {r['std']:.{digits}f}" if r["seeds"] > 1
+                                else f"{r['mean']:.{digits}f}")
+                        cells.append(text + (f" (n={r['seeds']})" if r["seeds"] < planned else ""))
                 out.append(f"| {label if k == 0 else ''} | {title} | " + " | ".join(cells) + " |")
         diffs = [r for r in rows if r["table"] == f"{e.name}:lbm-minus"]
         if diffs:
@@ -846,17 +848,22 @@ def report_markdown(suite: Suite, rows: list[dict], missing: dict, units: list[U
                         cells.append("–" if r is None or r["mean"] is None else
                                      f"{r['mean']:+.{digits}f} [{r['ci_low']:+.{digits}f}, {r['ci_high']:+.{digits}f}]")
                     out.append(f"| {label if k == 0 else ''} | {title} | " + " | ".join(cells) + " |")
-        gaps: dict[str, list[str]] = {}          # agent -> the sub-environments it misses
-        for (t, label, agent), why in missing.items():
+        gaps: dict[str, list[tuple[str, int, int]]] = {}   # agent -> (sub-environment, runs evaluated, planned)
+        for (t, label, agent), (got, planned) in missing.items():
             if t == e.name:
-                gaps.setdefault(agent, []).append(label)
+                gaps.setdefault(agent, []).append((label, got, planned))
         out.append("")
         if e.claim:
             out += [e.claim, ""]
         if gaps:
-            out += ["Not yet measured (evaluations not done): " + "; ".join(
-                f"{agent} on {'every sub-environment' if len(ls) == len(labels) else ', '.join(ls)}"
-                for agent, ls in gaps.items()) + ".", ""]
+            def gap(agent: str, ls: list[tuple[str, int, int]]) -> str:
+                none = [lb for lb, got, _ in ls if got == 0]
+                if len(none) == len(labels):
+                    return f"{agent}: not evaluated yet"
+                part = [f"{lb} ({got} of {planned} training seeds)" for lb, got, planned in ls if got]
+                return f"{agent}: " + "; ".join(([f"nothing yet on {', '.join(none)}"] if none else []) + part)
+            out += ["Not yet measured (evaluations not done), per agent: " + " · ".join(
+                gap(agent, ls) for agent, ls in gaps.items()) + ".", ""]
     out.append(END)
     return "\n".join(out) + "\n"
 

@@ -179,7 +179,7 @@ def test_the_report_fills_what_is_done_says_what_is_missing_and_keeps_the_rest_o
     assert {r["agent"] for r in rows} == {"rule-based"}          # the expert's evaluation is not done: no row
     text = (results / "results.md").read_text()
     assert text.startswith("# Results\n\nhand-written benchmarks\n") and "abc1234" in text
-    assert "Not yet measured (evaluations not done): expert on every sub-environment." in text
+    assert "Not yet measured (evaluations not done), per agent: expert: not evaluated yet." in text
     assert (results / "paper" / "trajectories_crossroad_merge_25.png").stat().st_size > 0     # the paper's Fig. 4
     assert "(paper/trajectories_crossroad_merge_25.png)" in text
     write_report(suite, units, out, results)                      # the section is replaced, not appended again

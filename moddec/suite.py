@@ -307,14 +307,36 @@ def unit_folder(root: Path, u: Unit) -> Path:
     return root / u.kind / u.key
 
 
+def _rate_keys(u: Unit) -> list[str]:
+    """Where a unit's measured rate is looked up, most specific first: its kind and algorithm on its
+    sub-environment (Empty Town's episodes last five times a merge's; E2E trains faster than LBM),
+    its kind and algorithm, its kind."""
+    if u.kind == "train":
+        algo, where = u.config["train"].get("algo", "lbm"), "+".join(u.config["train"]["scenarios"])
+    elif u.kind == "eval":
+        algo, where = u.config["algo"], u.config["scenario"]
+    else:
+        return ["demos"]
+    return [f"{u.kind}:{algo}:{where}", f"{u.kind}:{algo}", u.kind]
+
+
+def _size(u: Unit) -> float:
+    if u.kind == "train":
+        return u.config["train"]["steps"]
+    if u.kind == "eval":
+        return u.config["episodes"]
+    return u.config["keep"] * len(u.config["variants"])
+
+
+DEFAULT_RATES = {"train": 1 / 250.0, "eval": 4.0, "demos": 5.0}   # s per step, per episode, per demonstration
+
+
 def estimate_s(u: Unit, rates: dict[str, float]) -> float:
     """Seconds one core needs for the unit: from the rates measured on this suite's finished units
-    (per environment step, per evaluation episode, per demonstration), else rough defaults."""
-    if u.kind == "train":
-        return u.config["train"]["steps"] * rates.get("train", 1 / 250.0) + 120.0
-    if u.kind == "eval":
-        return u.config["episodes"] * rates.get("eval", 4.0)
-    return u.config["keep"] * len(u.config["variants"]) * rates.get("demos", 5.0)
+    (per environment step, per evaluation episode, per demonstration; the most specific one there
+    is), else rough defaults."""
+    rate = next((rates[k] for k in _rate_keys(u) if k in rates), DEFAULT_RATES[u.kind])
+    return _size(u) * rate + (120.0 if u.kind == "train" else 0.0)
 
 
 def measured_rates(root: Path, units: list[Unit]) -> dict[str, float]:
@@ -323,11 +345,10 @@ def measured_rates(root: Path, units: list[Unit]) -> dict[str, float]:
         s = read_state(root, u)
         if s.get("state") != "done" or not s.get("wall_s"):
             continue
-        size = (u.config["train"]["steps"] if u.kind == "train" else u.config["episodes"] if u.kind == "eval"
-                else u.config["keep"] * len(u.config["variants"]))
-        t = totals.setdefault(u.kind, [0.0, 0.0])
-        t[0] += s["wall_s"]
-        t[1] += size
+        for key in _rate_keys(u):
+            t = totals.setdefault(key, [0.0, 0.0])
+            t[0] += s["wall_s"]
+            t[1] += _size(u)
     return {k: w / n for k, (w, n) in totals.items() if n}
 
 

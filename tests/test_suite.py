@@ -256,3 +256,21 @@ def test_learning_curves_give_the_steps_to_reach_the_experts_success_and_a_figur
     assert reach["target"] == 90.0 and reach["reached"] == 2 and reach["mean"] == pytest.approx((6 * 512 + 4 * 512) / 2)
     assert (results / "paper" / "curves_crossroad_merge_25.png").stat().st_size > 0
     assert "| crossroad_merge@25 | lbm | 90 |" in (results / "results.md").read_text()
+
+
+def test_estimates_use_the_most_specific_rate_measured(tmp_path):
+    from moddec.suite import DEFAULT_RATES, estimate_s, measured_rates
+
+    suite = load_suite(_suite_file(tmp_path, CURVES.replace('curves = { every = 2, episodes = 5 }\n', '')))
+    out = tmp_path / "out"
+    units = {u.name: u for u in plan_units(suite, out, "c")}
+    fresh = measured_rates(out, list(units.values()))
+    train0, train1 = units["train/lbm/crossroad_merge@25/seed0"], units["train/lbm/crossroad_merge@25/seed1"]
+    assert estimate_s(train1, fresh) == pytest.approx(train1.config["train"]["steps"] * DEFAULT_RATES["train"] + 120.0)
+    _done(out, train0, wall_s=0.01 * train0.config["train"]["steps"])          # 0.01 s per step, measured
+    _done(out, units["eval/expert/crossroad_merge@25"], wall_s=2 * 30.0)      # 30 s per expert episode
+    rates = measured_rates(out, list(units.values()))
+    assert rates["train:lbm:crossroad_merge@25"] == pytest.approx(0.01) and rates["eval:expert"] == pytest.approx(30.0)
+    assert estimate_s(train1, rates) == pytest.approx(train1.config["train"]["steps"] * 0.01 + 120.0)
+    lbm_eval = units["eval/lbm/crossroad_merge@25/crossroad_merge@25/seed1"]
+    assert estimate_s(lbm_eval, rates) == pytest.approx(lbm_eval.config["episodes"] * 30.0)   # only the kind's rate

@@ -184,7 +184,7 @@ def bench() -> None:
 @click.option("--zombies", default="1,5,10,20,50", show_default=True, help="Traffic sizes for the scaling run.")
 @click.option("--scenario", "-s", "name", default="all", show_default=True)
 @click.option("--peer/--no-peer", default=True, show_default=True,
-              help="Also time highway-env's roundabout on the same core, when it is installed (moddec[bench]).")
+              help="Also time highway-env's roundabout on the same core, when it is installed (pip install --no-deps highway-env).")
 def bench_sim(ticks: int, zombies: str, name: str, peer: bool) -> None:
     """Scene step rate per scenario on one core, its growth with the number of zombies, and the
     real-time factor against highway-env's roundabout measured in the same run."""

@@ -3,8 +3,9 @@
 A suite file (TOML; ``moddec/paper.toml`` is the paper's) names agents and experiments. It expands
 into units of three kinds:
 
-- ``demos``: the expert demonstrations of one scenario (all its sub-environments), collected
-  deterministically into ``OUT/demos/<scenario>`` (regenerated, never committed);
+- ``demos``: the expert demonstrations of one scenario (all its sub-environments) or of a joint
+  policy's scenarios, collected deterministically into ``OUT/demos/<key>`` (regenerated, never
+  committed);
 - ``train``: one training run (a ``TrainConfig``) of one agent on one scenario with one seed;
 - ``eval``: held-out episodes of one agent (a trained run, or a fixed one: rule-based, expert) on
   one sub-environment, sampling or greedy.
@@ -208,7 +209,7 @@ class Unit:
         object.__setattr__(self, "key", hashlib.sha256(blob.encode()).hexdigest()[:16])
 
 
-def plan_units(suite: Suite, root: Path, code: str, only: tuple[str, ...] = ()) -> list[Unit]:
+def plan_units(suite: Suite, code: str, only: tuple[str, ...] = ()) -> list[Unit]:
     """Every unit the suite's experiments (or those named in ``only``) need, dependencies first."""
     from moddec.common.scenarios import expand_scenarios
 
@@ -304,7 +305,12 @@ def unit_status(root: Path, u: Unit) -> str:
 
 
 def unit_folder(root: Path, u: Unit) -> Path:
-    return root / u.kind / u.key
+    return _folder(root, u.kind, u.key)
+
+
+def _folder(root: Path, kind: str, key: str) -> Path:
+    """Where the unit of ``kind`` keyed ``key`` keeps its files (also a dependency's, by its key)."""
+    return root / kind / key
 
 
 def _rate_keys(u: Unit) -> list[str]:
@@ -411,7 +417,8 @@ def build_config(cls, values: dict, where: str = ""):
 def _train_config(u: Unit, root: Path):
     from moddec.learner.trainer import TrainConfig
 
-    values = {**u.config["train"], "dataset": str(root / "demos" / u.config["dataset"]), "out": str(unit_folder(root, u))}
+    values = {**u.config["train"], "dataset": str(_folder(root, "demos", u.config["dataset"])),
+              "out": str(unit_folder(root, u))}
     return build_config(TrainConfig, values, u.name)
 
 
@@ -458,7 +465,7 @@ def _run_eval(u: Unit, root: Path, folder: Path, log) -> None:
     from moddec.common.sim.scene import Scene
 
     c = u.config
-    checkpoint = None if c["run"] is None else str(root / "train" / c["run"] / "checkpoint.pt")
+    checkpoint = None if c["run"] is None else str(_folder(root, "train", c["run"]) / "checkpoint.pt")
     runner = make_runner(c["algo"], checkpoint, c["greedy"])
     path = folder / "episodes.jsonl"
     rows = _episode_rows(path)
@@ -503,6 +510,7 @@ def run_suite(units: list[Unit], root: Path, jobs: int, progress=None, echo=prin
     from multiprocessing import get_context
 
     commit = git_commit()
+    by_key = {u.key: u for u in units}
     todo = [u for u in units if not is_done(root, u)]
     rates = measured_rates(root, units)
     failed: set[str] = set()
@@ -516,7 +524,7 @@ def run_suite(units: list[Unit], root: Path, jobs: int, progress=None, echo=prin
                     todo.remove(u)
                     failed.add(u.key)
                     echo(f"skipped {u.name}: a unit it needs failed")
-                elif all(is_done(root, d) for d in (v for v in units if v.key in u.deps)):
+                elif all(is_done(root, by_key[d]) for d in u.deps):
                     todo.remove(u)
                     running[pool.submit(run_unit, u, root, commit)] = u
                     echo(f"started {u.name} ({u.key}; about {_duration(estimate_s(u, rates))})")
@@ -582,22 +590,17 @@ def status_lines(units: list[Unit], root: Path, jobs: int) -> list[str]:
 
 # ---- the report -------------------------------------------------------------------------------
 def _episode_metric(rows: list[dict], metric: str) -> float:
-    """One run's value of ``metric`` over its episodes: rates in %, time taken over successes, the
-    minimum time-to-collision as the median over the episodes that had a car to collide with (a
-    mean would be ruled by a few episodes that only ever saw a distant, barely closing car)."""
-    if metric in ("collision", "success"):
-        return 100.0 * sum(bool(r[metric]) for r in rows) / len(rows)
-    if metric == "min_ttc":
-        vals = sorted(r["min_ttc"] for r in rows if r.get("min_ttc") is not None)
-        return float(vals[len(vals) // 2] if len(vals) % 2 else (vals[len(vals) // 2 - 1] + vals[len(vals) // 2]) / 2) \
-            if vals else math.nan
-    if metric == "time_taken":
-        vals = [r["time_taken"] for r in rows if r["success"]]
-    elif metric == "route_completion":
-        vals = [100.0 * r["route_completion"] for r in rows]
-    else:
-        vals = [r[metric] for r in rows if r.get(metric) is not None]
-    return float(sum(vals) / len(vals)) if vals else math.nan
+    """One run's value of ``metric`` over its episodes (``_episode_values``, NaN left out): rates
+    in %, time taken over successes, the minimum time-to-collision as the median over the episodes
+    that had a car to collide with (a mean would be ruled by a few episodes that only ever saw a
+    distant, barely closing car), the others as means."""
+    import numpy as np
+
+    vals = _episode_values(rows, metric)
+    vals = vals[np.isfinite(vals)]
+    if not len(vals):
+        return math.nan
+    return float(np.median(vals) if metric == "min_ttc" else vals.mean())
 
 
 def report_rows(suite: Suite, units: list[Unit], root: Path) -> tuple[list[dict], dict]:
@@ -734,15 +737,16 @@ BOOTSTRAP = 2000
 
 
 def _episode_values(rows: list[dict], metric: str):
-    """Per-episode values whose mean (ignoring NaN) is ``_episode_metric``'s run value, for the
-    bootstrap: rates as 0 or 100, time taken NaN where the episode failed."""
+    """Per-episode values of ``metric``, NaN where an episode has none: rates as 0 or 100, time
+    taken NaN where the episode failed, route completion in %."""
     import numpy as np
 
     if metric in ("collision", "success"):
         return np.array([100.0 * bool(r[metric]) for r in rows])
     if metric == "time_taken":
         return np.array([r["time_taken"] if r["success"] else np.nan for r in rows], dtype=float)
-    return np.array([np.nan if r.get(metric) is None else r[metric] for r in rows], dtype=float)
+    scale = 100.0 if metric == "route_completion" else 1.0
+    return np.array([np.nan if r.get(metric) is None else scale * r[metric] for r in rows], dtype=float)
 
 
 def _differences(e: Experiment, labels: list[str], pooled: dict) -> list[dict]:
@@ -979,7 +983,7 @@ def paper(suite_file, out, results, only, jobs, status, report_only) -> None:
 
     try:
         suite = load_suite(suite_file)
-        units = plan_units(suite, out, code_version(), tuple(only))
+        units = plan_units(suite, code_version(), tuple(only))
     except SuiteError as e:
         raise ModdecError(str(e)) from None
     if status:

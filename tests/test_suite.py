@@ -42,7 +42,7 @@ def _paper(args: list[str], **kw) -> subprocess.Popen:
 
 def test_the_paper_suite_plans_every_table1_cell_and_keys_follow_the_configuration(tmp_path):
     suite = load_suite()
-    units = plan_units(suite, tmp_path, "code-a")
+    units = plan_units(suite, "code-a")
     names = {u.name for u in units}
     assert "train/lbm/crossroad_merge/seed2" in names and "eval/lbm-greedy/crossroad_merge/crossroad_merge@21/seed0" in names
     assert "eval/lbm/empty_town/empty_town_b/seed0" in names   # the town transfer is evaluated, never trained on
@@ -55,8 +55,8 @@ def test_the_paper_suite_plans_every_table1_cell_and_keys_follow_the_configurati
     seed_of = [int(u.name.rsplit("/seed", 1)[1].split("/")[0]) if "/seed" in u.name else 0 for u in units]
     assert seed_of == sorted(seed_of)                                       # a whole seed-0 table before seed 1
     # a unit's key is its configuration, its dependencies' keys and the code: another code version renames them all
-    again = {u.name: u.key for u in plan_units(suite, tmp_path, "code-a")}
-    other = {u.name: u.key for u in plan_units(suite, tmp_path, "code-b")}
+    again = {u.name: u.key for u in plan_units(suite, "code-a")}
+    other = {u.name: u.key for u in plan_units(suite, "code-b")}
     assert again == {u.name: u.key for u in units} and not set(again.values()) & set(other.values())
     assert len({u.key for u in units}) == len(units)
 
@@ -82,7 +82,7 @@ def test_a_suite_file_that_cannot_run_is_refused_naming_the_problem(tmp_path, te
 
 def test_an_unknown_experiment_in_only_is_refused(tmp_path):
     with pytest.raises(SuiteError, match="no experiment named nope"):
-        plan_units(load_suite(_suite_file(tmp_path)), tmp_path, "c", only=("nope",))
+        plan_units(load_suite(_suite_file(tmp_path)), "c", only=("nope",))
 
 
 def _wait_for(predicate, timeout: float, proc: subprocess.Popen) -> None:
@@ -101,7 +101,7 @@ def test_a_killed_suite_resumes_without_redoing_anything_and_gives_the_uninterru
     suite_file = _suite_file(tmp_path, TINY.replace("episodes = 2", "episodes = 3"))
     suite = load_suite(suite_file)
     out, results = tmp_path / "out", tmp_path / "results"
-    units = plan_units(suite, out, _code())        # the keys `moddec paper` computes from the same code
+    units = plan_units(suite, _code())        # the keys `moddec paper` computes from the same code
     first, second = units                          # rule-based first, then the expert
 
     def state(name: str) -> dict:
@@ -158,7 +158,7 @@ def _code() -> str:
 def test_the_report_fills_what_is_done_says_what_is_missing_and_keeps_the_rest_of_results_md(tmp_path):
     suite = load_suite(_suite_file(tmp_path))
     out, results = tmp_path / "out", tmp_path / "docs"
-    units = plan_units(suite, out, "c")
+    units = plan_units(suite, "c")
     rb = next(u for u in units if u.name == "eval/rule-based/crossroad_merge@25")
     folder = unit_folder(out, rb)
     folder.mkdir(parents=True)
@@ -233,7 +233,7 @@ def _done(out: Path, u, **extra) -> Path:
 def test_learning_curves_give_the_steps_to_reach_the_experts_success_and_a_figure(tmp_path):
     suite = load_suite(_suite_file(tmp_path, CURVES))
     out, results = tmp_path / "out", tmp_path / "docs"
-    units = plan_units(suite, out, "c")
+    units = plan_units(suite, "c")
     names = {u.name: u for u in units}
     assert set(names) == {"demos/crossroad_merge@25", "train/lbm/crossroad_merge@25/seed0/curve",
                           "train/lbm/crossroad_merge@25/seed1/curve", "eval/expert/crossroad_merge@25"}
@@ -263,7 +263,7 @@ def test_estimates_use_the_most_specific_rate_measured(tmp_path):
 
     suite = load_suite(_suite_file(tmp_path, CURVES.replace('curves = { every = 2, episodes = 5 }\n', '')))
     out = tmp_path / "out"
-    units = {u.name: u for u in plan_units(suite, out, "c")}
+    units = {u.name: u for u in plan_units(suite, "c")}
     fresh = measured_rates(out, list(units.values()))
     train0, train1 = units["train/lbm/crossroad_merge@25/seed0"], units["train/lbm/crossroad_merge@25/seed1"]
     assert estimate_s(train1, fresh) == pytest.approx(train1.config["train"]["steps"] * DEFAULT_RATES["train"] + 120.0)

@@ -10,7 +10,7 @@ from dataclasses import dataclass
 
 import torch
 from torch import nn
-from torch.distributions import Categorical, Normal
+from torch.distributions import Normal
 
 MASKED_LOGIT = -1e9  # a masked decision gets this logit: probability 0, never sampled
 
@@ -55,10 +55,6 @@ class DecisionPolicy(nn.Module):
         super().__init__()
         self.obs_size, self.head_sizes = obs_size, tuple(head_sizes)
         self.net = mlp(obs_size, sum(head_sizes), cfg, out_gain=0.01)
-
-    def distributions(self, obs: torch.Tensor, masks: list[torch.Tensor] | None = None) -> list[Categorical]:
-        """The heads as torch distributions (for inspection; acting and evaluating use ``_heads``)."""
-        return [Categorical(logits=logp) for logp, _ in self._heads(obs, masks)]
 
     def _heads(self, obs: torch.Tensor, masks: list[torch.Tensor] | None) -> list[tuple[torch.Tensor, torch.Tensor]]:
         """Per head, the log-probabilities and probabilities exactly as ``Categorical(logits=...)``

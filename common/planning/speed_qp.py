@@ -81,13 +81,14 @@ The exact path: the equality-constrained optimum
 Most plans leave every soft bound inactive. Their optimum is then the optimum of the problem with
 only the equalities (slacks at zero, the bounds dropped): one linear KKT system in the 5n
 coefficients, whose matrix depends on D alone. ``solve`` factors that matrix once per D (D takes
-few values: T is quantised), solves it, and accepts the answer when every Bernstein bound holds
+few values: T is quantised) into a linear map from the request's vectors to the coefficients,
+applies it, and accepts the answer when every Bernstein bound holds
 with the slacks at zero; the answer then satisfies the full problem's KKT conditions (inactive
 bounds have zero multipliers; each slack sits at its bound 0 with multiplier equal to its positive
 linear weight) and is its optimum exactly, not to OSQP's tolerance. Only plans with an active bound
 go to OSQP. ``SpeedProfile.solver`` says which one answered. ``solve_many`` does the same for many
 plans from one state at once (decision inference plans every legal decision of a tick): one
-factorisation and one triangular solve per group of equal D.
+batched product for all of them, whatever their D.
 
 Solver outcome
 --------------
@@ -163,11 +164,11 @@ class SpeedQPConfig:
     eps_rel: float = 1e-6
     refine_eps: float = 1e-9              # tolerance of the follow-up solve when polishing fails; 0 = none
     max_iter: int = 4000
+    check_termination: int = 5            # OSQP checks convergence every k iterations (warm solves take ~25)
+    time_limit_s: float | None = None     # OSQP time limit per solve (s); None = none
     exact_path: bool = True               # answer from the equality-constrained KKT system when no bound is
     # active (the exact optimum, see the module's docstring); False: OSQP for every plan
     kkt_tolerance: float = 1e-9           # m/s or m/s^2 a bound may be exceeded by on that path (rounding)
-    check_termination: int = 5            # OSQP checks convergence every k iterations (warm solves take ~25)
-    time_limit_s: float | None = None     # OSQP time limit per solve (s); None = none
 
     def __post_init__(self) -> None:
         if self.n_segments < 1:
@@ -332,7 +333,7 @@ class SpeedQP:
         self._B_v = dense[self._rows_v:self._rows_a:2, :nc]
         self._B_a = dense[self._rows_a:self._rows_slack:2, :nc]
         self._kkt: dict[float, np.ndarray] = {}  # D -> the equality-constrained optimum's linear map
-        self._basis: dict[float, tuple] = {}     # D -> the output grid's polynomial bases
+        self._basis: dict[tuple, tuple] = {}     # (D, T) -> the output grid's polynomial bases
 
         # ---- P components on one fixed upper-triangular pattern -------------------------------
         comp = np.zeros((5, nvar, nvar))   # acc, jerk, fit, speed-slack, acc-slack (dense: tiny)
@@ -414,8 +415,8 @@ class SpeedQP:
 
     def solve_many(self, v_now: float, a_now: float, requests) -> list[SpeedProfile]:
         """Profiles from one state for many (v_goal, v_limit, ref_s, ref_u) requests, as ``solve``
-        would give them one by one: the exact path for all requests of equal D at once, OSQP (in
-        request order, carrying its warm start) for those with an active bound."""
+        would give them one by one: the exact path for all requests at once, OSQP (in request order,
+        carrying its warm start) for those with an active bound."""
         _check_state(v_now, a_now)
         cfg = self.cfg
         prepared = [self._prepare(v_now, *req) for req in requests]
@@ -519,8 +520,8 @@ class SpeedQP:
         x = res.x
         if status == _SOLVED or (status == _SOLVED_INACCURATE and self._sane(x, D, v_now, a_now)):
             viol = max(float(x[self._iv:self._ia].max()) / D, float(x[self._ia:].max()) / (D * D), 0.0)
-            return self._sample(x[:5 * self.n].reshape(self.n, 5), D, T, t_goal, v_goal, res.info.status,
-                                iters, viol, "osqp")
+            return self._sample_many(x[None, :5 * self.n].reshape(1, self.n, 5), D, T, [t_goal], [v_goal],
+                                     res.info.status, iters, viol, "osqp")[0]
         # a failed solve leaves an iterate that would poison the next warm start: start it from zero
         self._solver.warm_start(x=np.zeros(self.n_var), y=np.zeros(self.n_con))
         return self._fallback(v_now, a_now, v_goal, v_limit, T, t_goal, f"fallback ({res.info.status})")
@@ -546,13 +547,10 @@ class SpeedQP:
             grid = self._basis[key] = (k, i, basis, _inv_powers(D)[:, None])
         return grid
 
-    def _sample(self, C, D, T, t_goal, v_goal, status, iters, viol, solver) -> SpeedProfile:
-        """s, v, a, jerk on the output grid: the polynomials up to T, constant v_goal after it."""
-        return self._sample_many(C[None], D, T, [t_goal], [v_goal], status, iters, viol, solver)[0]
-
     def _sample_many(self, Cs, D, T, t_goals, v_goals, status="solved", iters=0, viol=0.0,
                      solver="kkt") -> list[SpeedProfile]:
-        """``_sample`` for (m, n, 5) coefficient sets sharing D and T, in one evaluation."""
+        """s, v, a, jerk on the output grid for (m, n, 5) coefficient sets sharing D and T, in one
+        evaluation: the polynomials up to T, constant v_goal after it."""
         t = self._t
         k, i, basis, scale = self._grid(D, T)
         v_goal = np.asarray(v_goals, dtype=float)[:, None]

@@ -111,15 +111,17 @@ class Scene:
 
     def memo(self, key: str, compute):
         """``compute()``, once per state of the scene: what several drivers and checks ask about the
-        same tick (the traffic on the route, seen from the ego) is worked out once. A reset, a step,
-        a moved ego or new traffic poses (``traffic_xy`` replaced, as crafted situations do) forget it."""
+        same tick (the traffic on the route, seen from the ego) is worked out once. A value is kept
+        while the ego's state and the traffic poses are the same objects: a step, a reset or a moved
+        ego replaces the state, and new poses (``traffic_xy`` replaced, as crafted situations do) the
+        poses."""
         entry = self._memo.get(key)
         if entry is None or entry[0] is not self.traffic_xy or entry[1] is not self.state:
             entry = self._memo[key] = (self.traffic_xy, self.state, compute())
         return entry[2]
 
     def reset(self, seed: int | None = None) -> StepReport:
-        self._memo: dict = {}
+        self._memo: dict = {}   # (what the memo was computed from is checked on every use)
         self.rng = np.random.default_rng(seed)
         self.seed = seed
         cfg = self.config
@@ -155,7 +157,6 @@ class Scene:
     def place_ego(self, x: float, y: float, yaw: float, speed: float) -> None:
         """Put the ego somewhere else mid-episode (crafted situations, tests): the route position is
         searched from the start and the progress counters (stall, distance, start) restart."""
-        self._memo = {}
         self.ego.reset(x, y, yaw, speed)
         self.state = self.ego.state()
         best = min((self.route.locate(x, y, i) for i in range(len(self.route))),
@@ -227,7 +228,6 @@ class Scene:
         if self.done is not None:
             raise RuntimeError(f"episode already ended ({self.done.value}); call reset()")
         steer, throttle = validate_control(u)
-        self._memo = {}
         self.ego.apply_control(steer, throttle)
         for _ in range(self.sim.physics_substeps):
             self.ego.before_substep()

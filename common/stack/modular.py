@@ -81,13 +81,10 @@ class ModularDriver:
 
     def preview(self, target: Target, scene) -> ControlOutput:
         """The control this target would give now, without advancing the controller."""
-        plan = self.plan(target, scene)
-        self.last_plan = plan
-        return control(self.controller_config, scene.ego.model, scene.sim.tick, plan, scene.state,
-                       self.controller_state)
+        return self.preview_many([target], scene)[0]
 
     def preview_many(self, targets: list[Target], scene) -> list[ControlOutput]:
-        """``preview`` for many targets from the same state (decision inference)."""
+        """``preview`` for many targets from the same state (decision inference), planned together."""
         plans = self.plan_many(targets, scene)
         if plans:
             self.last_plan = plans[-1]

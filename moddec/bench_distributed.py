@@ -136,3 +136,97 @@ def run_bench(scenario: str, steps: int, actors: int, chunk_steps: int, port: in
         click.echo(f"  {dist:.0f} steps/s; policy lag mean {status.get('lag', {}).get('mean', float('nan')):.2f} versions; "
                    f"rejected {status.get('rejected', {})}")
         click.echo(f"distributed / single process: {100 * dist / single:.0f} % (target >= 90 %)")
+
+
+STARTUP_PHASES = ("starting", "waiting_weights", "building_scene", "running")
+
+
+def startup(scenario: str, repeats: int, chunk_steps: int, port: int, logs: Path, on_start=lambda: None) -> list[dict]:
+    """Actor processes started one after another against a router and a stand-in learner (a weights
+    queryable and a chunk subscriber in this process): per start, the seconds from exec to each
+    state its heartbeats announce and to its first chunk's arrival."""
+    import subprocess
+    import sys
+
+    from moddec.common.stack.decision import DecisionSpace
+    from moddec.common.stack.observation import LAYOUT, LAYOUT_VERSION
+    from moddec.common.wire.keys import Keys
+    from moddec.common.wire.messages import decode, encode, weights_message
+    from moddec.common.wire.session import SessionConfig, open_session
+    from moddec.learner.algo import Learner, LearnerConfig
+    from moddec.launch import Processes, wait_for_port
+
+    keys, endpoint = Keys("bench"), f"tcp/127.0.0.1:{port}"
+    lr = Learner(LAYOUT.size, DecisionSpace().sizes, LearnerConfig())
+    payload = encode(weights_message("bench", 0, "lbm", lr.policy, lr.norm, lr.cfg.net, lr.obs_size, lr.head_sizes,
+                                     LAYOUT_VERSION))
+    procs, seen, lock = Processes(logs), {}, threading.Lock()
+    first_chunk = threading.Event()
+
+    def mark(name: str) -> None:
+        with lock:
+            seen.setdefault(name, time.perf_counter())
+
+    def on_heartbeat(sample) -> None:
+        mark(decode(sample.payload.to_bytes(), "heartbeat")["state"])
+
+    def on_chunk(_sample) -> None:
+        mark("first_chunk")
+        first_chunk.set()
+
+    rows = []
+    try:
+        wait_for_port(port, procs.start("router", ["router", "--listen", endpoint]))
+        session = open_session(SessionConfig(connect=(endpoint,)))
+        ents = [session.declare_queryable(keys.weights, lambda q: q.reply(q.key_expr, payload)),
+                session.declare_subscriber(keys.heartbeat(), on_heartbeat),
+                session.declare_subscriber(keys.traj(), on_chunk)]
+        for i in range(repeats):
+            seen.clear()
+            first_chunk.clear()
+            t0 = time.perf_counter()
+            with open(logs / f"actor-{i}.log", "w") as out:
+                p = subprocess.Popen([sys.executable, "-m", "moddec", "actor", "--run", "bench", "--router", endpoint,
+                                      "--actor-id", "actor-0", "--index", "0", "--restart", str(i + 1), "-s", scenario,
+                                      "--chunk-steps", str(chunk_steps), "--max-chunks", "1", "--drain", "0"],
+                                     stdout=out, stderr=subprocess.STDOUT)
+                try:
+                    if not first_chunk.wait(120):
+                        raise RuntimeError(f"actor start {i} sent no chunk within 120 s (log: {logs / f'actor-{i}.log'})")
+                    with lock:
+                        rows.append({k: t - t0 for k, t in seen.items()})
+                finally:
+                    p.terminate()
+                    p.wait(30)
+            on_start()
+        for e in ents:
+            e.undeclare()
+        session.close()
+    finally:
+        procs.stop(["router"])
+    return rows
+
+
+def run_startup_bench(scenario: str, repeats: int, chunk_steps: int, port: int) -> None:
+    """Print exec → first chunk of an actor, phase by phase (medians), against the bare interpreter's start."""
+    import subprocess
+    import sys
+
+    bare = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        subprocess.run([sys.executable, "-c", "pass"], check=True)
+        bare.append(time.perf_counter() - t0)
+    with tempfile.TemporaryDirectory() as tmp, click.progressbar(length=repeats, label="actor starts") as bar:
+        rows = startup(scenario, repeats, chunk_steps, port, Path(tmp), on_start=lambda: bar.update(1))
+    med = {k: statistics.median(r[k] for r in rows) for k in (*STARTUP_PHASES, "first_chunk")}
+    before = 0.0
+    click.echo(f"actor exec to first chunk ({chunk_steps} steps of {scenario}), median of {repeats} starts:")
+    labels = {"starting": "imports, Zenoh session", "waiting_weights": "declaring keys",
+              "building_scene": "weights fetched and decoded", "running": "scene built",
+              "first_chunk": f"{chunk_steps} steps, chunk sent"}
+    for k in (*STARTUP_PHASES, "first_chunk"):
+        click.echo(f"  {labels[k]:<30} {med[k] - before:6.2f} s   (at {med[k]:.2f} s)")
+        before = med[k]
+    click.echo(f"exec to first chunk: {med['first_chunk']:.2f} s (target <= 2 s); "
+               f"the bare interpreter starts in {statistics.median(bare):.3f} s")

@@ -295,6 +295,18 @@ def bench_distributed(scenario, steps, actors, chunk_steps, port) -> None:
     run_bench(scenario, steps, actors, chunk_steps, port)
 
 
+@click.command("startup")
+@click.option("--scenario", "-s", default="crossroad_merge@25", show_default=True)
+@click.option("--repeats", "-n", type=int, default=5, show_default=True, help="Actor starts to time.")
+@config_option("--chunk-steps", source=f"{ACTOR}.chunk_steps")
+@click.option("--port", type=int, default=17462, show_default=True)
+def bench_startup(scenario, repeats, chunk_steps, port) -> None:
+    """Actor exec to first chunk, phase by phase, against a stand-in learner that serves weights."""
+    from moddec.bench_distributed import run_startup_bench
+
+    run_startup_bench(scenario, repeats, chunk_steps, port)
+
+
 @click.command()
 @click.argument("service", type=click.Choice(["router", "learner", "watchdog", "recorder", "actor"]))
 @client_options
@@ -424,4 +436,4 @@ def send(command, target, run_id, session) -> None:
 
 
 COMMANDS = (router, learner, actor, watchdog, recorder, replay, check_recording, status, access, send)
-BENCH_COMMANDS = (bench_distributed,)
+BENCH_COMMANDS = (bench_distributed, bench_startup)

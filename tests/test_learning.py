@@ -109,6 +109,20 @@ def test_masked_decisions_are_never_sampled_and_carry_no_probability():
     assert torch.allclose(out.log_prob[:, 1], torch.zeros(500))
 
 
+def test_acting_gives_what_evaluating_the_same_actions_gives_to_the_last_bit():
+    # act takes a fast path without distribution objects; evaluate (the training graph) goes through Categorical
+    policy = DecisionPolicy(6, HEADS)
+    obs = torch.randn(300, 6) * 3
+    masks = [torch.rand(300, k) < 0.7 for k in HEADS]
+    for m in masks:
+        m[:, 0] = True
+    for deterministic in (False, True):
+        out = policy.act(obs, masks, deterministic=deterministic, generator=torch.Generator().manual_seed(2))
+        with torch.no_grad():
+            ref = policy.evaluate(obs, out.actions, masks)
+        assert torch.equal(out.log_prob, ref.log_prob) and torch.equal(out.entropy, ref.entropy)
+
+
 @pytest.mark.slow
 def test_discriminator_loss_falls_on_a_fixed_batch():
     torch.manual_seed(0)

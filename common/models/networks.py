@@ -10,7 +10,7 @@ from dataclasses import dataclass
 
 import torch
 from torch import nn
-from torch.distributions import Normal
+from torch.distributions import Categorical, Normal
 
 MASKED_LOGIT = -1e9  # a masked decision gets this logit: probability 0, never sampled
 
@@ -56,41 +56,41 @@ class DecisionPolicy(nn.Module):
         self.obs_size, self.head_sizes = obs_size, tuple(head_sizes)
         self.net = mlp(obs_size, sum(head_sizes), cfg, out_gain=0.01)
 
-    def _heads(self, obs: torch.Tensor, masks: list[torch.Tensor] | None) -> list[tuple[torch.Tensor, torch.Tensor]]:
-        """Per head, the log-probabilities and probabilities exactly as ``Categorical(logits=...)``
-        computes them (normalised logits, their softmax), without building distribution objects: a
-        decision is taken at every tick, and the objects cost more than the network."""
+    def _logits(self, obs: torch.Tensor, masks: list[torch.Tensor] | None) -> list[torch.Tensor]:
+        """Per head, the logits with masked classes at ``MASKED_LOGIT``."""
         raw = self.net(obs)
         if not torch.isfinite(raw).all():   # what Categorical's argument check caught: stop with a clear error
             raise FloatingPointError("the decision policy's logits are not finite (NaN or inf in its weights or input)")
-        out = []
-        for k, lg in enumerate(torch.split(raw, self.head_sizes, dim=-1)):
-            if masks is not None:
-                lg = torch.where(masks[k], lg, torch.full_like(lg, MASKED_LOGIT))
-            logp = lg - lg.logsumexp(dim=-1, keepdim=True)
-            out.append((logp, torch.softmax(logp, dim=-1)))
-        return out
-
-    @staticmethod
-    def _output(heads, actions: torch.Tensor) -> HeadOutput:
-        """Log-probabilities and entropies (Categorical's formulas) of ``actions`` under ``heads``."""
-        lp = torch.stack([logp.gather(-1, actions[:, k:k + 1].long()).squeeze(-1) for k, (logp, _) in enumerate(heads)],
-                         dim=-1)
-        ent = torch.stack([-(torch.clamp(logp, min=torch.finfo(logp.dtype).min) * p).sum(-1) for logp, p in heads], dim=-1)
-        return HeadOutput(actions, lp, ent)
+        heads = torch.split(raw, self.head_sizes, dim=-1)
+        if masks is None:
+            return list(heads)
+        return [torch.where(masks[k], lg, torch.full_like(lg, MASKED_LOGIT)) for k, lg in enumerate(heads)]
 
     def evaluate(self, obs: torch.Tensor, actions: torch.Tensor, masks: list[torch.Tensor] | None = None) -> HeadOutput:
-        return self._output(self._heads(obs, masks), actions)
+        """Log-probabilities and entropies of ``actions``, differentiable. Through torch's
+        ``Categorical``: its graph fixes the order in which gradients add up, so training is the
+        same to the last bit as it has always been (a hand-written graph with the same values
+        sums the gradients in another order)."""
+        dists = [Categorical(logits=lg, validate_args=False) for lg in self._logits(obs, masks)]
+        lp = torch.stack([d.log_prob(actions[:, k]) for k, d in enumerate(dists)], dim=-1)
+        ent = torch.stack([d.entropy() for d in dists], dim=-1)
+        return HeadOutput(actions, lp, ent)
 
     @torch.no_grad()
     def act(self, obs: torch.Tensor, masks: list[torch.Tensor] | None = None, deterministic: bool = False,
             generator: torch.Generator | None = None) -> HeadOutput:
-        heads = self._heads(obs, masks)
-        if deterministic:
-            acts = [p.argmax(dim=-1) for _, p in heads]
-        else:
-            acts = [torch.multinomial(p, 1, generator=generator).squeeze(-1) for _, p in heads]
-        return self._output(heads, torch.stack(acts, dim=-1))
+        """One forward pass and no distribution objects (a decision is taken at every tick, and the
+        objects cost more than the network); the values are Categorical's to the last bit:
+        normalised logits, their softmax, the entropy of clamped log-probabilities."""
+        acts, lps, ents = [], [], []
+        for lg in self._logits(obs, masks):
+            logp = lg - lg.logsumexp(dim=-1, keepdim=True)
+            p = torch.softmax(logp, dim=-1)
+            a = p.argmax(dim=-1) if deterministic else torch.multinomial(p, 1, generator=generator).squeeze(-1)
+            acts.append(a)
+            lps.append(logp.gather(-1, a.unsqueeze(-1)).squeeze(-1))
+            ents.append(-(torch.clamp(logp, min=torch.finfo(logp.dtype).min) * p).sum(-1))
+        return HeadOutput(torch.stack(acts, dim=-1), torch.stack(lps, dim=-1), torch.stack(ents, dim=-1))
 
 
 LOG_STD_RANGE = (-3.0, 0.0)

@@ -73,6 +73,10 @@ def policy_runner(policy, greedy: bool = False, hold: int = 1, safety_masks: boo
     episode seed so that episodes repeat, or takes the most likely ones with ``greedy``."""
     if policy.algorithm.acts_through_stack:
         agent, driver = PolicyAgent(policy, deterministic=greedy), stack_driver(safety_masks)
+        heads = tuple(getattr(policy.policy, "head_sizes", driver.space.sizes))
+        if heads != driver.space.sizes:
+            raise ValueError(f"the policy decides over heads of sizes {heads}, this decision space has {driver.space.sizes}"
+                             " (a policy of another decision space: evaluate it with the moddec that trained it)")
 
         def run(scene: Scene, seed: int, on_tick=None, progress=None):
             policy.generator.manual_seed(seed)

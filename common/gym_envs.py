@@ -59,6 +59,7 @@ camera). ``close()`` disconnects the episode's PyBullet client.
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 import gymnasium as gym
@@ -222,11 +223,12 @@ class DecisionEnv(_ScenarioEnv):
 def nearest_allowed_decision(space: DecisionSpace, decision: tuple[int, int, int],
                              masks: DecisionMasks) -> tuple[int, int, int]:
     """The decision with each masked choice replaced: lateral by keep (never masked), distance and
-    speed by the allowed value nearest at or below the one asked for, else the smallest allowed."""
+    speed by the allowed value nearest at or below the one asked for, else the smallest allowed
+    (a masked follow class, no car ahead, counts as faster than every fixed speed)."""
     lateral, distance, speed = decision
     return (lateral if masks.lateral[lateral] else KEEP,
             _nearest_allowed(space.goal_distances, masks.distance, distance),
-            _nearest_allowed(space.target_speeds, masks.speed, speed))
+            _nearest_allowed((*space.target_speeds, math.inf)[:len(masks.speed)], masks.speed, speed))
 
 
 def _nearest_allowed(values: tuple[float, ...], mask: np.ndarray, index: int) -> int:

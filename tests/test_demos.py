@@ -26,6 +26,7 @@ from moddec.common.recording.mcap_file import RecordingError, salvage
 from moddec.common.scenarios import get_scenario
 from moddec.common.sim.outcome import EpisodeMetrics
 from moddec.common.sim.scene import Scene
+from moddec.common.stack.decision import DecisionSpace
 from moddec.common.stack.observation import LAYOUT
 from moddec.cli import main
 
@@ -234,7 +235,7 @@ def test_oracle_records_its_planted_decisions_in_a_separate_channel(tmp_path):
     assert plain.oracle is None  # what the learner reads has no decisions in it
     ep = read_episode(path, oracle=True)
     assert ep.oracle.shape == (len(ep), 3) and (ep.oracle >= 0).all()
-    assert [m.shape for m in ep.oracle_masks] == [(len(ep), 3), (len(ep), 4), (len(ep), 5)]
+    assert [m.shape for m in ep.oracle_masks] == [(len(ep), 3), (len(ep), 4), (len(ep), DecisionSpace().sizes[2])]
     rows = np.arange(len(ep))
     assert all(ep.oracle_masks[k][rows, ep.oracle[:, k]].all() for k in range(3))  # planted decisions were allowed
     assert json.loads(ep.meta["decision_space"])["goal_distances"] == [10.0, 20.0, 30.0, 40.0]

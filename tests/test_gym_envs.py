@@ -74,11 +74,11 @@ def test_spaces():
     env = gym.make("moddec/Overtake-v0")
     try:
         assert isinstance(env.action_space, gym.spaces.MultiDiscrete)
-        assert tuple(env.action_space.nvec) == DecisionSpace().sizes == (3, 4, 5)
+        assert tuple(env.action_space.nvec) == DecisionSpace().sizes == (3, 4, 6)   # five speeds and follow
         assert env.observation_space.shape == (LAYOUT.size,) and env.observation_space.dtype == np.float32
         _, info = env.reset(seed=0)
         masks = info["action_masks"]
-        assert masks.dtype == bool and masks.shape == (12,)
+        assert masks.dtype == bool and masks.shape == (13,)
         per_head = env.unwrapped.decision_masks()
         assert np.array_equal(masks, np.concatenate(per_head.heads()))
         assert np.array_equal(env.get_wrapper_attr("action_masks")(), masks)  # how MaskablePPO reads it

@@ -133,13 +133,13 @@ def test_the_anchor_keeps_fitting_the_inferred_decisions_during_gail(oracle_data
 
 
 class Fastest:
-    """Always the fastest allowed speed: what a policy that learned nothing about gaps might do."""
+    """Always the fastest allowed fixed speed: what a policy that learned nothing about gaps might do."""
 
     def reset(self, scene):
         pass
 
     def act(self, obs, masks, scene):
-        return AgentOutput((1, 1, int(np.flatnonzero(masks.speed).max())))
+        return AgentOutput((1, 1, int(np.flatnonzero(masks.speed[:len(DecisionSpace().target_speeds)]).max())))
 
 
 @pytest.mark.slow
@@ -148,7 +148,7 @@ def test_safety_masks_keep_even_a_reckless_policy_off_the_car_ahead():
     capped = []
 
     def watch(scene):
-        if not compute_masks(DecisionSpace(), scene).speed[-1]:
+        if not compute_masks(DecisionSpace(), scene).speed[len(DecisionSpace().target_speeds) - 1]:
             lane, offset = scene.route.lane_at(scene.route_pos)
             capped.append(lane_neighbours(scene, offset, lane.width)[0])
 

@@ -152,7 +152,7 @@ def test_a_masked_proposal_is_refused_before_the_car_moves(scenes, name, at):
 @pytest.mark.parametrize("decision,message", [
     ((1, 4, 0), "distance index 4 out of range"),
     ((-1, 0, 0), "lateral index -1 out of range"),
-    ((1, 0, 5), "speed index 5 out of range"),
+    ((1, 0, 6), "speed index 6 out of range"),
     ((1, 0), "three integers"),
     ((1, float("nan"), 0), "three integers"),
     ("keep", "three integers"),
@@ -220,7 +220,7 @@ def test_rollout_records(scenes):
     assert T == r.metrics.ticks
     shapes = {"obs": (T, LAYOUT.size), "decision": (T, 3), "log_prob": (T, 3), "decided": (T,),
               "mask_lateral": (T, 3), "mask_distance": (T, len(SPACE.goal_distances)),
-              "mask_speed": (T, len(SPACE.target_speeds)), "control": (T, 2), "path": (T + 1, 2)}
+              "mask_speed": (T, SPACE.sizes[2]), "control": (T, 2), "path": (T + 1, 2)}
     dtypes = {"obs": np.float32, "decision": np.int64, "log_prob": np.float32, "decided": np.bool_,
               "mask_lateral": np.bool_, "mask_distance": np.bool_, "mask_speed": np.bool_, "control": np.float32}
     for name, shape in shapes.items():

@@ -5,9 +5,13 @@ import math
 import numpy as np
 import pytest
 
-from moddec.common.scenarios import get_scenario
+from moddec.common.scenarios import ZombieGroup, get_scenario
+from moddec.common.sim.perception import Neighbour, lane_neighbours
 from moddec.common.sim.scene import Scene
-from moddec.common.stack.decision import DecisionSpace, check_decision, compute_masks
+from moddec.common.stack.agent import AgentOutput
+from moddec.common.stack.decision import Decision, DecisionSpace, check_decision, compute_masks, follow_speed
+from moddec.common.stack.modular import ModularDriver
+from moddec.common.stack.rollout import generate_traj
 from moddec.common.stack.observation import LAYOUT, LAYOUT_VERSION, SLOT_DISTANCES, LocalMapObserver, validate_observation
 
 
@@ -92,7 +96,7 @@ def test_masks_follow_lanes_lines_and_junctions(overtake):
         assert compute_masks(space, single).lateral.tolist() == [False, True, False]
     finally:
         single.close()
-    limited = DecisionSpace(target_speeds=(0.0, 30.0, 70.0))
+    limited = DecisionSpace(target_speeds=(0.0, 30.0, 70.0), follow=False)
     assert compute_masks(limited, overtake).speed.tolist() == [True, True, False]  # 60 km/h road
 
 
@@ -132,3 +136,76 @@ def test_check_decision_refuses_masked_and_out_of_range(overtake):
         check_decision(space, (1, 2), m)
     with pytest.raises(ValueError, match="positive"):
         DecisionSpace(goal_distances=(0.0, 10.0))
+
+
+def _behind(first_s: float, speed_kmh: float, time_limit: float = 60.0):
+    """Single-lane following with one leader at ``first_s`` m along the ego's route, at a constant speed."""
+    base = get_scenario("single_lane_following")
+    group = ZombieGroup(path=base.ego_route, count=1, first_s=first_s, start_speed=speed_kmh, speed=speed_kmh,
+                        speed_std=0.0)
+    return base.model_copy(update={"zombies": (group,), "time_limit": time_limit})
+
+
+def test_the_follow_class_targets_the_leaders_speed_corrected_towards_a_time_gap():
+    space = DecisionSpace()
+    f = space.follow_index
+    assert f == len(space.target_speeds) and space.sizes[2] == f + 1
+    scene = Scene(_behind(60.0, 15.0), visuals=False)
+    try:
+        scene.reset(0)
+        lane, offset = scene.route.lane_at(scene.route_pos)
+        leader, _ = lane_neighbours(scene, offset, lane.width)
+        assert leader is not None and leader.gap < space.follow_range
+        assert compute_masks(space, scene).speed[f]
+        v = leader.speed   # about 15 km/h; by hand: 3 m + 1.5 s of the leader's speed, the error closed in 4 s
+        expected = v + (leader.gap - (3.0 + 1.5 * v)) / 4.0
+        assert follow_speed(space, leader) == pytest.approx(expected)
+        target = ModularDriver(space=DecisionSpace(safety=False)).target(Decision(1, 0, f), scene)
+        assert target.speed == pytest.approx(expected)
+        # with the safety masks: never above it (capped where the gap is below their RSS distance)
+        assert ModularDriver(space=space).target(Decision(1, 0, f), scene).speed <= max(expected, 0.0)
+    finally:
+        scene.close()
+    assert follow_speed(space, Neighbour(0, 1.0, 5.0)) == pytest.approx(5.0 + (1.0 - 10.5) / 4.0)  # slower than it
+    assert follow_speed(space, Neighbour(0, 1.0, 0.0)) == 0.0       # a stopped car 1 m ahead: stand, never reverse
+    far = Scene(_behind(180.0, 15.0), visuals=False)   # a car beyond follow_range: nothing to follow
+    try:
+        far.reset(0)
+        assert not compute_masks(space, far).speed[f]
+        assert compute_masks(DecisionSpace(follow=False), far).speed.shape == (len(space.target_speeds),)
+    finally:
+        far.close()
+
+
+class _Follow:
+    """One decision for the whole episode: keep the lane, 20 m, follow."""
+
+    def reset(self, scene):
+        pass
+
+    def act(self, obs, masks, scene):
+        assert masks.speed[DecisionSpace().follow_index]
+        return AgentOutput((1, 1, DecisionSpace().follow_index))
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("speed_kmh", [12.0, 27.0])
+def test_one_held_follow_decision_follows_a_leader_between_the_fixed_speeds(speed_kmh):
+    scene, track = Scene(_behind(40.0, speed_kmh, 50.0), visuals=False), []
+
+    def on_tick(sc):
+        lane, offset = sc.route.lane_at(sc.route_pos)
+        leader, _ = lane_neighbours(sc, offset, lane.width)
+        track.append((sc.time, sc.state.speed, leader.gap, leader.speed))
+
+    try:
+        r = generate_traj(scene, _Follow(), 0, on_tick=on_tick)
+    finally:
+        scene.close()
+    assert not r.metrics.collision and (r.decision[:, 2] == DecisionSpace().follow_index).all()
+    t, v, gap, v_lead = np.array(track).T
+    late = t > t[-1] - 15.0
+    assert np.abs(v[late] - v_lead[late]).max() < 0.5 / 3.6          # at the leader's speed ...
+    desired = 3.0 + 1.5 * v_lead[late]
+    assert np.abs(gap[late] - desired).max() < 1.5                     # ... at about the time gap
+    assert r.metrics.mean_abs_jerk < 0.3, r.metrics   # the expert drives at 1.0-1.9

@@ -1,6 +1,10 @@
 """The decision space: which lane, how far, how fast — three independent categoricals.
 
-A decision is three indices (lateral, goal distance, target speed). Masks remove what is illegal
+A decision is three indices (lateral, goal distance, target speed). The speed head holds fixed
+speeds and, with ``follow``, a last class that follows the car ahead: its speed, corrected
+towards a time gap (``follow_speed``), so that one decision, held, follows a leader at any speed
+(with fixed speeds alone a leader between two of them is followed only by switching between
+them). Masks remove what is illegal
 at the current state (no lane on that side, a solid line, inside or close to a junction, a speed
 above the limit) and, with ``safety``, what is unsafe by RSS: while the gap to the car ahead is
 below the RSS distance only speeds up to the leader's stay allowed (below half of it only the
@@ -37,6 +41,11 @@ class DecisionSpace(Frozen):
     safety: bool = Field(True, description="mask RSS-unsafe speeds and lane changes (see the module docstring)")
     safety_response: float = Field(0.5, ge=0.0, description="s, RSS response time of the safety masks")
     safety_accel: float = Field(2.0, ge=0.0, description="m/s^2, RSS acceleration during the response time")
+    follow: bool = Field(True, description="the speed head's last class follows the car ahead (see the module docstring)")
+    follow_range: float = Field(80.0, gt=0.0, description="m: the follow class is allowed with a car ahead within this")
+    follow_headway: float = Field(1.5, gt=0.0, description="s, the time gap to the car ahead the follow class keeps")
+    follow_min_gap: float = Field(3.0, ge=0.0, description="m, bumper to bumper, the follow class's gap at standstill")
+    follow_close_time: float = Field(4.0, gt=0.0, description="s in which the follow class closes a gap error")
 
     @field_validator("goal_distances")
     @classmethod
@@ -54,7 +63,12 @@ class DecisionSpace(Frozen):
 
     @property
     def sizes(self) -> tuple[int, int, int]:
-        return len(LATERAL), len(self.goal_distances), len(self.target_speeds)
+        return len(LATERAL), len(self.goal_distances), len(self.target_speeds) + int(self.follow)
+
+    @property
+    def follow_index(self) -> int | None:
+        """The speed head's follow class, None without one."""
+        return len(self.target_speeds) if self.follow else None
 
     @property
     def rss(self) -> rss.RSSParams:
@@ -105,7 +119,39 @@ def compute_masks(space: DecisionSpace, scene) -> DecisionMasks:
         speed &= speeds <= _safe_speed_cap(space, scene) * 3.6 + 1e-6
     if not speed.any():
         speed[int(np.argmin(space.target_speeds))] = True
+    if space.follow:
+        lane, offset = route.lane_at(rp)
+        leader, _ = lane_neighbours(scene, offset, lane.width)
+        speed = np.append(speed, leader is not None and leader.gap <= space.follow_range)
     return DecisionMasks(lateral, np.ones(len(space.goal_distances), dtype=bool), speed)
+
+
+def follow_speed(space: DecisionSpace, leader) -> float:
+    """m/s, the follow class's target behind ``leader`` (a Neighbour ahead): the leader's speed
+    plus the gap's error against ``follow_min_gap + follow_headway * leader speed``, closed in
+    ``follow_close_time``; never below 0."""
+    v = max(leader.speed, 0.0)
+    desired = space.follow_min_gap + space.follow_headway * v
+    return max(0.0, v + (leader.gap - desired) / space.follow_close_time)
+
+
+def follow_target(space: DecisionSpace, scene, offset: float | None = None) -> float:
+    """m/s, the follow class made concrete: behind the car ahead in the lane at ``offset`` from the
+    route lane (the ego's lane when None or when that lane has none within ``follow_range``),
+    capped by the safety masks' speed cap; the ego's speed if no lane has one (the mask allowed the
+    class, so this happens only when the target lane's car is out of range)."""
+    route, rp = scene.route, scene.route_pos
+    own, own_offset = route.lane_at(rp)
+    leader = None
+    if offset is not None and abs(offset - own_offset) > 1e-9:
+        leader, _ = lane_neighbours(scene, offset, own.width)
+        leader = leader if leader is not None and leader.gap <= space.follow_range else None
+    if leader is None:
+        leader, _ = lane_neighbours(scene, own_offset, own.width)
+    if leader is None:
+        return max(scene.state.speed, 0.0)
+    v = follow_speed(space, leader)
+    return min(v, _safe_speed_cap(space, scene)) if space.safety else v
 
 
 def _safe_speed_cap(space: DecisionSpace, scene) -> float:

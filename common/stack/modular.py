@@ -12,7 +12,7 @@ from dataclasses import dataclass, field
 
 from moddec.common.control.pid import ControllerConfig, ControllerState, ControlOutput, control
 from moddec.common.planning.planner import Planner, PlannerConfig, Trajectory
-from moddec.common.stack.decision import KEEP, Decision, DecisionMasks, DecisionSpace, check_decision
+from moddec.common.stack.decision import KEEP, Decision, DecisionMasks, DecisionSpace, check_decision, follow_target
 
 
 @dataclass(frozen=True)
@@ -57,8 +57,11 @@ class ModularDriver:
             i = next(k for k, (ln, _) in enumerate(section) if ln is lane)
             j = i - 1 if decision.lateral == 0 else i + 1  # section runs left to right
             offset = section[j][1]
-        return Target(offset, self.space.goal_distances[decision.distance],
-                      self.space.target_speeds[decision.speed] / 3.6)
+        if decision.speed == self.space.follow_index:
+            speed = follow_target(self.space, scene, offset)
+        else:
+            speed = self.space.target_speeds[decision.speed] / 3.6
+        return Target(offset, self.space.goal_distances[decision.distance], speed)
 
     def plan(self, target: Target, scene) -> Trajectory:
         """Re-plan from the measured pose and speed (receding horizon, as the authors did) and from

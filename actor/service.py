@@ -57,6 +57,7 @@ class ActorConfig:
     seed: int = 0
     chunk_steps: int = field(default=128, metadata={"help": "Steps per published chunk (a segment of the trainer's kind)."})
     hold: int = field(default=1, metadata={"help": "LBM: a new decision every N ticks (the learner's --hold)."})
+    commit: bool = field(default=False, metadata={"help": "LBM: committed decisions, --hold ticks at most (the learner's --commit)."})
     max_chunks: int | None = field(default=None, metadata={"help": "Stop after this many chunks (tests, benchmarks)."})
     weights_query_s: float = 2.0       # while waiting for the first weights: how long one query waits for the
     weights_retry_s: float = 0.5       # learner's answer (a busy host answers late), and the pause between queries
@@ -222,7 +223,7 @@ class Actor:
             if found := self.outbox.recover():
                 log.info("%s: %d unacknowledged chunks of earlier incarnations found in the spool", cfg.actor_id, found)
             self._enter("building_scene")   # one blocking call: no heartbeat until it returns
-            collector = Collector(scenario, self.policy, seed=cfg.episode_seed, hold=cfg.hold)
+            collector = Collector(scenario, self.policy, seed=cfg.episode_seed, hold=cfg.hold, commit=cfg.commit)
             self._enter("running")
             log.info("%s (%s) driving %s with weights v%d", cfg.actor_id, self.incarnation, scenario.label, self.policy.version)
             while not self.stop.is_set() and (cfg.max_chunks is None or self.chunks_sent < cfg.max_chunks):

@@ -66,7 +66,8 @@ def _expert(checkpoint: str | None = None, greedy: bool = False) -> EpisodeRunne
     return run
 
 
-def policy_runner(policy, greedy: bool = False, hold: int = 1, safety_masks: bool = True) -> EpisodeRunner:
+def policy_runner(policy, greedy: bool = False, hold: int = 1, safety_masks: bool = True,
+                  commit: bool = False) -> EpisodeRunner:
     """Episodes driven by a learned policy (anything with ``algorithm``, ``act`` and a
     ``generator``): through the modular stack when its algorithm acts through it (LBM), on the
     controls directly otherwise (E2E, BC). It samples its actions as in training, seeded by the
@@ -80,7 +81,8 @@ def policy_runner(policy, greedy: bool = False, hold: int = 1, safety_masks: boo
 
         def run(scene: Scene, seed: int, on_tick=None, progress=None):
             policy.generator.manual_seed(seed)
-            r = generate_traj(scene, agent, seed, driver=driver, hold=hold, on_tick=on_tick, progress=progress)
+            r = generate_traj(scene, agent, seed, driver=driver, hold=hold, on_tick=on_tick, progress=progress,
+                              commit=commit)
             return r.metrics, r.path
         return run
     driver, observer = ControlPolicyDriver(policy, deterministic=greedy), LocalMapObserver()
@@ -100,7 +102,8 @@ def _learned(algorithm: type[Algorithm]):
         if policy.algorithm is not algorithm:
             raise ValueError(f"{checkpoint} holds a {policy.algorithm.name} policy, not {algorithm.name}")
         # decide as often as in training, under the masks it was trained with
-        return policy_runner(policy, greedy, hold=extra.get("hold", 1), safety_masks=extra.get("safety_masks", True))
+        return policy_runner(policy, greedy, hold=extra.get("hold", 1), safety_masks=extra.get("safety_masks", True),
+                             commit=extra.get("commit", False))
     return factory
 
 

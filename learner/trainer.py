@@ -56,6 +56,8 @@ class TrainConfig:
                                    # as in the paper). Single-process training only
     hold: int = 1                  # LBM: a new decision every `hold` ticks (re-planned every tick); held ticks train
                                    # the value only, the policy learns from the ticks where it decided
+    commit: bool = False           # LBM: a decision holds until done or void (its goal driven, another car ahead, a
+                                   # junction entered or left, masked), `hold` ticks at most (StackDriver)
     seed: int = 0
     dataset: str | None = None     # an existing dataset; None: the one in demos_dir, collected on first use
     demos_dir: str = "outputs/demos/expert"
@@ -91,7 +93,7 @@ class TrainConfig:
         """What defines the run (config.json; ``moddec compare`` reuses a finished run whose summary matches)."""
         warm = self.algorithm.warm_starts
         return {"scenarios": list(self.scenarios), "algo": self.algo, "steps": self.steps, "batch": self.batch,
-                "envs": self.envs, "seed": self.seed, "hold": self.hold,
+                "envs": self.envs, "seed": self.seed, "hold": self.hold, "commit": self.commit,
                 "warm_start": self.warm_start if warm else 0,
                 "dataset": self.dataset or self.demos_dir, "eval_every": self.eval_every,
                 "eval_episodes": self.eval_episodes, "window": self.learner.gail.window,
@@ -338,7 +340,7 @@ class Trainer:
         scenarios = expand_scenarios(self.cfg.scenarios)
         for i in range(self.cfg.envs):
             self.collectors.append(Collector(scenarios[i % len(scenarios)], self.learner, seed=self.cfg.seed * 7919 + i,
-                                             hold=self.cfg.hold, safety_masks=self.cfg.safety_masks,
+                                             hold=self.cfg.hold, commit=self.cfg.commit, safety_masks=self.cfg.safety_masks,
                                              first_episode=first_episodes[i] if i < len(first_episodes) else 0))
 
     def _require_prepared(self) -> None:
@@ -353,7 +355,7 @@ class Trainer:
         self._require_prepared()
         extra = {"iteration": self.iteration, "env_steps": self.env_steps, "dataset_hash": self.dataset.content_hash,
                  "scenarios": list(self.cfg.scenarios), "algo": self.cfg.algo, "history": self.history,
-                 "hold": self.cfg.hold, "safety_masks": self.cfg.safety_masks,
+                 "hold": self.cfg.hold, "commit": self.cfg.commit, "safety_masks": self.cfg.safety_masks,
                  "collector_episodes": [c.episode for c in self.collectors], "caller": self.checkpoint_extra}
         return save_checkpoint(self.out / name, self.learner, extra)
 
@@ -407,7 +409,7 @@ class Trainer:
         """The current policy on held-out seeds (sampling, as it trains, with an RNG of its own so
         training's random stream is untouched): success and collision rates, mean |jerk|."""
         lr = self.learner
-        runner = policy_runner(ActingPolicy(lr.algorithm, lr.policy, lr.norm), hold=self.cfg.hold,
+        runner = policy_runner(ActingPolicy(lr.algorithm, lr.policy, lr.norm), hold=self.cfg.hold, commit=self.cfg.commit,
                                safety_masks=self.cfg.safety_masks)
         metrics = []
         for variant in expand_scenarios(self.cfg.scenarios):

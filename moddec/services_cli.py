@@ -146,12 +146,13 @@ def learner(run_id, session, max_lag, checkpoint_every, resume, drain_s, **opts)
 @config_option("--seed", envvar="MODDEC_SEED", source=f"{ACTOR}.seed", help="Part of the episode seeds (the learner's --seed).")
 @config_option("--chunk-steps", envvar="MODDEC_CHUNK_STEPS", source=f"{ACTOR}.chunk_steps")
 @config_option("--hold", envvar="MODDEC_HOLD", source=f"{ACTOR}.hold")
+@config_option("--commit/--no-commit", envvar="MODDEC_COMMIT", source=f"{ACTOR}.commit")
 @config_option("--max-chunks", type=int, source=f"{ACTOR}.max_chunks")
 @config_option("--health-file", type=click.Path(dir_okay=False), envvar="MODDEC_HEALTH_FILE", source=f"{ACTOR}.health_file")
 @config_option("--debug-commands/--no-debug-commands", source=f"{ACTOR}.debug_commands")
 @config_option("--spool-dir", envvar="MODDEC_SPOOL_DIR", source=f"{ACTOR}.spool_dir")
 @config_option("--drain", "drain_s", type=float, source=f"{ACTOR}.drain_s")
-def actor(run_id, session, actor_id, index, restart, scenarios, seed, chunk_steps, hold, max_chunks, health_file,
+def actor(run_id, session, actor_id, index, restart, scenarios, seed, chunk_steps, hold, commit, max_chunks, health_file,
           debug_commands, spool_dir, drain_s) -> None:
     """One actor: a PyBullet scene driven through the modular stack by the latest weights."""
     import torch
@@ -170,7 +171,7 @@ def actor(run_id, session, actor_id, index, restart, scenarios, seed, chunk_step
         logging.getLogger("moddec.actor").info("no --restart given: seeds from restart number %d", restart)
     try:
         cfg = ActorConfig(run=run_id, actor_id=actor_id, index=index, restart=restart, scenarios=tuple(scenarios),
-                          seed=seed, chunk_steps=chunk_steps, hold=hold, max_chunks=max_chunks, health_file=health_file,
+                          seed=seed, chunk_steps=chunk_steps, hold=hold, commit=commit, max_chunks=max_chunks, health_file=health_file,
                           debug_commands=debug_commands, spool_dir=spool_dir or None, drain_s=drain_s, session=session)
     except (KeyError, ValueError) as e:
         raise ModdecError(str(e).strip('"')) from None

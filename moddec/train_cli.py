@@ -15,7 +15,7 @@ TC = "moddec.learner.trainer:TrainConfig"   # the defaults of every training opt
 
 def _train_option(flag: str, field: str, help: str, *decls, env: bool = True, **kw):
     """An option of TrainConfig's ``field`` (dotted into nested configs); env var MODDEC_<FLAG>."""
-    envvar = "MODDEC_" + flag.lstrip("-").replace("-", "_").upper() if env else None
+    envvar = "MODDEC_" + flag.split("/")[0].lstrip("-").replace("-", "_").upper() if env else None
     return config_option(flag, *decls, source=f"{TC}.{field}", help=help, envvar=envvar, **kw)
 
 
@@ -57,6 +57,9 @@ TRAIN_OPTIONS = [
                   "The fraction of --anchor that its halving stops at (1: constant; 0: fades out)."),
     _train_option("--hold", "hold",
                   "LBM: a new decision every N ticks (re-planned every tick in between; held ticks train the value only)."),
+    _train_option("--commit/--no-commit", "commit",
+                  "LBM: a decision holds until its goal is driven, another car is ahead, a junction is entered or left "
+                  "or the masks forbid it, --hold ticks at most (--no-commit: every --hold ticks)."),
     _train_option("--infer-episodes", "infer.max_episodes",
                   "Warm start: demonstrations per sub-environment to infer decisions from (0: all; cached)."),
 ]

@@ -305,3 +305,44 @@ def test_the_episode_loop_calls_its_hooks_in_order_and_hands_on_the_observation(
     again = generate_traj(scene, RuleBasedAgent(), 4)  # GENERATE-TRAJ is the same loop
     assert again.metrics == metrics
     assert np.array_equal(again.control, np.array([e[3].control for e in ticks[1::2]], dtype=np.float32))
+
+
+def test_a_committed_decision_holds_until_its_goal_is_driven(scenes):
+    scene = scenes("empty_town", 20.0)   # no traffic: nothing voids the decision but its goal and junctions
+    s_at = []
+    agent = Scripted(lambda masks: AgentOutput((KEEP, 0, 3)))   # 10 m at 30 km/h
+
+    def on_tick(sc):
+        s_at.append((sc.route_pos.s, sc.route.lanes[sc.route_pos.index].junction is not None))
+
+    r = generate_traj(scene, agent, 0, hold=10_000, commit=True, on_tick=on_tick)
+    s, junction = np.array(s_at)[:, 0], np.array(s_at)[:, 1].astype(bool)
+    ticks = np.flatnonzero(r.decided)
+    assert ticks[0] == 0 and len(ticks) > 3
+    for a, b in zip(ticks[:-1], ticks[1:]):
+        driven = s[b] - s[a]   # (s before tick t is s_at[t])
+        voided = junction[b] != junction[a] or not _masks(r, b).speed[3]   # (or 30 km/h masked: a lower limit)
+        assert driven >= 10.0 or voided, (a, b, driven)
+        assert driven < 10.0 + 1.0 or voided   # and no longer than the first tick past its goal
+    uncommitted = generate_traj(scene, agent, 0, hold=1)
+    assert uncommitted.decided.all()
+
+
+def test_commitment_ends_at_the_hold_limit_and_on_a_new_car_ahead():
+    from moddec.common.stack.modular import Target
+    from moddec.common.stack.rollout import Situation, commitment_over
+    goal = Target(0.0, 20.0, 5.0)
+    taken = Situation(100.0, 3, False)
+    assert not commitment_over(taken, Situation(119.0, 3, False), goal)
+    assert commitment_over(taken, Situation(120.0, 3, False), goal)      # its goal driven
+    assert commitment_over(taken, Situation(101.0, 4, False), goal)      # another car ahead
+    assert commitment_over(taken, Situation(101.0, None, False), goal)   # the car ahead gone
+    assert commitment_over(Situation(100.0, None, False), Situation(101.0, 2, False), goal)  # a car ahead now
+    assert commitment_over(taken, Situation(101.0, 3, True), goal)       # into a junction
+
+
+def test_a_commitment_lasts_hold_ticks_at_most(scenes):
+    scene = scenes("crossroad_merge@25", 8.0)
+    r = generate_traj(scene, Scripted(lambda masks: AgentOutput((KEEP, 3, 0))), 0, hold=7, commit=True)  # stop in 40 m
+    gaps = np.diff(np.flatnonzero(r.decided))
+    assert len(gaps) and gaps.max() <= 7 and (gaps == 7).any()

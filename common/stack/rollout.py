@@ -10,16 +10,17 @@ ends with its termination and metrics.
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
 from moddec.common.sim.bench import whole_episode_rate
 from moddec.common.sim.episode import EpisodeLoop, EpisodeObserver, PathRecorder, SceneCallback, Tick, TickCounter
 from moddec.common.sim.outcome import EpisodeMetrics
+from moddec.common.sim.perception import lane_neighbours
 from moddec.common.sim.scene import Scene
 from moddec.common.stack.agent import AgentOutput, DecisionAgent
-from moddec.common.stack.decision import Decision, DecisionMasks, check_decision, compute_masks
+from moddec.common.stack.decision import Decision, DecisionMasks, check_decision, compute_masks, follow_target
 from moddec.common.stack.modular import ModularDriver, Target
 from moddec.common.stack.observation import LocalMapObserver, validate_observation
 from moddec.common.stack.rule_based import RuleBasedAgent
@@ -58,16 +59,20 @@ class TickRecord:
 
 
 class StackDriver:
-    """The modular stack as a control-level driver: every tick observe, decide (a new decision
-    every ``hold`` ticks, or at once when the masks forbid the held one), plan and control.
-    GENERATE-TRAJ, the oracle demonstration expert and the learner's collectors drive through it;
-    as an episode loop's driver (``reset``, ``act``) it keeps the last tick's record in ``last``."""
+    """The modular stack as a control-level driver: every tick observe, decide when a decision is
+    due, plan and control. GENERATE-TRAJ, the oracle demonstration expert and the learner's
+    collectors drive through it; as an episode loop's driver (``reset``, ``act``) it keeps the last
+    tick's record in ``last``.
+
+    When a decision is due: every ``hold`` ticks; with ``commit``, instead, when the held decision
+    is done or the situation it was taken in has gone (``commitment_over``), and after ``hold``
+    ticks at the latest. Either way at once when the masks forbid the held decision."""
 
     def __init__(self, agent: DecisionAgent, driver: ModularDriver | None = None,
-                 observer: LocalMapObserver | None = None, hold: int = 1) -> None:
+                 observer: LocalMapObserver | None = None, hold: int = 1, commit: bool = False) -> None:
         if hold < 1:
             raise ValueError(f"hold must be >= 1 tick, got {hold}")
-        self.agent, self.hold = agent, hold
+        self.agent, self.hold, self.commit = agent, hold, commit
         self.driver = driver or ModularDriver()
         self.observer = observer or LocalMapObserver()
 
@@ -75,7 +80,8 @@ class StackDriver:
         self.driver.reset()
         self.agent.reset(scene)
         self._held: tuple[Decision, Target, AgentOutput] | None = None
-        self._tick = 0
+        self._taken: Situation | None = None
+        self._tick = self._since = 0
         self.fallbacks = 0
         self.last: TickRecord | None = None
 
@@ -84,29 +90,65 @@ class StackDriver:
         self.last = self.tick(scene, obs)
         return self.last.control
 
+    def _due(self, scene: Scene, masks: DecisionMasks) -> bool:
+        if self._held is None:
+            return True
+        try:
+            check_decision(self.driver.space, self._held[0], masks)
+        except ValueError:
+            return True
+        if not self.commit:
+            return self._tick % self.hold == 0
+        return self._since >= self.hold or commitment_over(self._taken, situation(scene), self._held[1])
+
     def tick(self, scene: Scene, obs: np.ndarray | None = None) -> TickRecord:
         """One tick's decision and control (the controller state advances; the scene does not)."""
         obs = validate_observation(self.observer.observe(scene) if obs is None else obs)
         space = self.driver.space
         masks = compute_masks(space, scene)
-        decide = self._held is None or self._tick % self.hold == 0
-        if not decide:
-            try:
-                check_decision(space, self._held[0], masks)
-            except ValueError:
-                decide = True
+        decide = self._due(scene, masks)
         if decide:
             out = self.agent.act(obs, masks, scene)
             d = check_decision(space, out.decision, masks)
             if np.shape(out.log_prob) != (3,):
                 raise ValueError(f"log_prob must be three numbers (one per head), got {out.log_prob!r}")
             self._held = (d, self.driver.target(d, scene), out)
+            self._since = 0
+            if self.commit:
+                self._taken = situation(scene)
         d, target, out = self._held
+        if not decide and d.speed == space.follow_index:   # a held follow decision follows the leader as it is now
+            target = replace(target, speed=follow_target(space, scene, target.lateral_offset))
         control = self.driver.preview(target, scene)
         self.fallbacks += int(self.driver.last_plan.used_fallback)
         u = self.driver.commit(control)
         self._tick += 1
+        self._since += 1
         return TickRecord(obs, masks, d, out, decide, u)
+
+
+@dataclass(frozen=True)
+class Situation:
+    """What a committed decision was taken in: where along the route, behind which car, whether
+    inside a junction."""
+
+    s: float
+    leader: int | None
+    in_junction: bool
+
+
+def situation(scene: Scene) -> Situation:
+    lane, offset = scene.route.lane_at(scene.route_pos)
+    leader, _ = lane_neighbours(scene, offset, lane.width)
+    rp = scene.route_pos
+    return Situation(rp.s, None if leader is None else leader.slot, scene.route.lanes[rp.index].junction is not None)
+
+
+def commitment_over(taken: Situation, now: Situation, target: Target) -> bool:
+    """A committed decision is done when the ego has driven its goal distance, and void when the
+    car ahead is another one (or none, or one where there was none) or the ego has entered or
+    left a junction."""
+    return now.s - taken.s >= target.goal_distance or now.leader != taken.leader or now.in_junction != taken.in_junction
 
 
 class RolloutRecorder(EpisodeObserver):
@@ -140,11 +182,11 @@ class RolloutRecorder(EpisodeObserver):
 
 def generate_traj(scene: Scene, agent: DecisionAgent, seed: int, driver: ModularDriver | None = None,
                   observer: LocalMapObserver | None = None, hold: int = 1,
-                  on_tick: Callable[[Scene], None] | None = None, progress=None) -> Rollout:
-    """One episode. A decision is taken every ``hold`` ticks and re-planned from the current state
-    every tick in between; a held decision that the masks now forbid is replaced at once.
-    ``on_tick`` sees the scene after reset and after every tick; ``progress`` counts the ticks."""
-    stack = StackDriver(agent, driver, observer, hold)
+                  on_tick: Callable[[Scene], None] | None = None, progress=None, commit: bool = False) -> Rollout:
+    """One episode. A decision is taken when due (``StackDriver``: every ``hold`` ticks, or with
+    ``commit`` when it is done or void) and re-planned from the current state every tick in
+    between. ``on_tick`` sees the scene after reset and after every tick; ``progress`` counts the ticks."""
+    stack = StackDriver(agent, driver, observer, hold, commit)
     recorder, path = RolloutRecorder(stack), PathRecorder()
     observers: list[EpisodeObserver] = [recorder, path]
     observers += [TickCounter(progress)] if progress is not None else []

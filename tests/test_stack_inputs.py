@@ -209,3 +209,64 @@ def test_one_held_follow_decision_follows_a_leader_between_the_fixed_speeds(spee
     desired = 3.0 + 1.5 * v_lead[late]
     assert np.abs(gap[late] - desired).max() < 1.5                     # ... at about the time gap
     assert r.metrics.mean_abs_jerk < 0.3, r.metrics   # the expert drives at 1.0-1.9
+
+
+def _at_a_junction(name: str, to_stop: float, ego_speed: float, car_before_point: float | None, car_speed: float):
+    """A scene of ``name`` without its traffic: the ego ``to_stop`` m before the stop line of the
+    first conflict its route yields at, and (unless None) one car on the priority lane that many
+    m before the conflict point. Returns the scene and the conflict."""
+    cfg = get_scenario(name).model_copy(update={"zombies": ()})
+    scene = Scene(cfg, visuals=False)
+    scene.reset(0)
+    route, tr, net = scene.route, scene.traffic, scene.network
+    k, c = next((k, c) for k, c in enumerate(tr.conflicts) if c.yield_lane in route.lane_ids and c.stop_lane in route.lane_ids)
+    if car_before_point is not None:
+        path, behind = [c.priority_lane], 0.0   # back along the priority lane's predecessors far enough
+        while behind + c.priority_s < car_before_point + 1.0:
+            path.insert(0, net.predecessors(path[0])[0])
+            behind += net.lane(path[0]).length
+        path += net.successors(c.priority_lane)[:1]
+        tr.spawn(path, behind + c.priority_s - car_before_point, car_speed, car_speed)
+        scene.traffic_xy, scene.traffic_yaw = tr.poses()
+    s = route.starts[route.lane_ids.index(c.stop_lane)] - to_stop
+    x, y = route.position(s)[0]
+    scene.place_ego(float(x), float(y), float(route.heading(s)[0]), ego_speed)
+    return scene, c
+
+
+JUNCTIONS = ["crossroad_merge@25", "crossroad_turn_left@26", "roundabout_merge@25"]
+
+
+@pytest.mark.parametrize("name", JUNCTIONS)
+def test_junction_safety_masks_yield_to_a_car_with_priority_near_the_conflict_point(name):
+    from moddec.common.stack.decision import junction_stop, stoppable_speed
+    space = DecisionSpace(junction_safety=True)
+    scene, c = _at_a_junction(name, 15.0, 4.0, 15.0, 8.0)   # it reaches the point in about 2 s, the ego needs more
+    try:
+        assert junction_stop(space, scene) == pytest.approx(15.0, abs=0.3)
+        m = compute_masks(space, scene)
+        cap_kmh = stoppable_speed(space, 15.0 + 1.0) * 3.6
+        speeds = np.asarray(space.target_speeds)
+        assert m.speed[:len(speeds)].tolist() == (speeds <= cap_kmh).tolist() and m.speed[0]
+        assert not m.speed[:len(speeds)].all()
+        assert m.distance.tolist() == (np.asarray(space.goal_distances) <= 16.0).tolist()
+        off = compute_masks(DecisionSpace(), scene)         # the default: no junction check
+        assert off.distance.all() and off.speed[:len(speeds)].sum() > m.speed[:len(speeds)].sum()
+    finally:
+        scene.close()
+
+
+@pytest.mark.parametrize("name", JUNCTIONS)
+def test_junction_safety_masks_stay_open_for_a_far_car_an_empty_junction_and_a_committed_ego(name):
+    from moddec.common.stack.decision import junction_stop
+    space = DecisionSpace(junction_safety=True)
+    for setup in [(15.0, 4.0, 120.0, 8.0),    # the car is 15 s away
+                  (15.0, 4.0, None, 0.0),     # nobody
+                  (3.0, 10.0, 15.0, 8.0)]:    # 3 m before the line at 36 km/h: too late to stop, committed
+        scene, _ = _at_a_junction(name, *setup)
+        try:
+            assert junction_stop(space, scene) is None, setup
+            m = compute_masks(space, scene)
+            assert m.distance.all()
+        finally:
+            scene.close()

@@ -8,7 +8,11 @@ them). Masks remove what is illegal
 at the current state (no lane on that side, a solid line, inside or close to a junction, a speed
 above the limit) and, with ``safety``, what is unsafe by RSS: while the gap to the car ahead is
 below the RSS distance only speeds up to the leader's stay allowed (below half of it only the
-lowest), and a lane change needs an RSS-safe gap in the lane it goes to. ``check_decision``
+lowest), and a lane change needs an RSS-safe gap in the lane it goes to; with ``junction_safety``
+also, before a stop line where a car with priority would reach the conflict point before the ego
+has cleared it (a crossing, with ``safety_response`` to spare) or would be closer than the RSS
+distance behind or ahead of it (a merge), only speeds from which the ego can still stop before
+the line (``safety_response`` then ``safety_brake``) and goal distances up to the line. ``check_decision``
 refuses a masked or out-of-range decision, so a masked decision can never reach the planner.
 
 The safety masks are the modular pipeline's hard constraint (the paper's "strict enforcement of
@@ -21,6 +25,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import math
+
 import numpy as np
 from pydantic import Field, field_validator
 
@@ -28,6 +34,7 @@ from moddec.common.config import Frozen
 from moddec.common.road.network import LineType
 from moddec.common.sim.perception import lane_neighbours
 from moddec.common.stack import rss
+from moddec.common.stack.junction import conflicts_ahead
 
 LATERAL = ("left", "keep", "right")
 KEEP = 1
@@ -41,6 +48,10 @@ class DecisionSpace(Frozen):
     safety: bool = Field(True, description="mask RSS-unsafe speeds and lane changes (see the module docstring)")
     safety_response: float = Field(0.5, ge=0.0, description="s, RSS response time of the safety masks")
     safety_accel: float = Field(2.0, ge=0.0, description="m/s^2, RSS acceleration during the response time")
+    junction_safety: bool = Field(False, description="safety masks also at junctions: yield to priority traffic at the "
+                                  "conflict points (see the module docstring)")
+    junction_range: float = Field(60.0, gt=0.0, description="m: stop lines this close are checked by junction_safety")
+    safety_brake: float = Field(3.0, gt=0.0, description="m/s^2, the braking junction_safety counts on to stop before a line")
     follow: bool = Field(True, description="the speed head's last class follows the car ahead (see the module docstring)")
     follow_range: float = Field(80.0, gt=0.0, description="m: the follow class is allowed with a car ahead within this")
     follow_headway: float = Field(1.5, gt=0.0, description="s, the time gap to the car ahead the follow class keeps")
@@ -119,11 +130,15 @@ def compute_masks(space: DecisionSpace, scene) -> DecisionMasks:
         speed &= speeds <= _safe_speed_cap(space, scene) * 3.6 + 1e-6
     if not speed.any():
         speed[int(np.argmin(space.target_speeds))] = True
+    distance = np.ones(len(space.goal_distances), dtype=bool)
+    if space.safety and space.junction_safety and (stop := junction_stop(space, scene)) is not None:
+        goals = np.asarray(space.goal_distances, dtype=float)
+        distance = goals <= max(stop + JUNCTION_SLACK, float(goals.min())) + 1e-9
     if space.follow:
         lane, offset = route.lane_at(rp)
         leader, _ = lane_neighbours(scene, offset, lane.width)
         speed = np.append(speed, leader is not None and leader.gap <= space.follow_range)
-    return DecisionMasks(lateral, np.ones(len(space.goal_distances), dtype=bool), speed)
+    return DecisionMasks(lateral, distance, speed)
 
 
 def follow_speed(space: DecisionSpace, leader) -> float:
@@ -156,15 +171,76 @@ def follow_target(space: DecisionSpace, scene, offset: float | None = None) -> f
 
 def _safe_speed_cap(space: DecisionSpace, scene) -> float:
     """m/s: no cap while the gap to the car ahead in the ego's lane is RSS-safe; the leader's speed
-    inside the RSS distance (brake to match it); 0 inside half of it."""
+    inside the RSS distance (brake to match it); 0 inside half of it. With ``junction_safety``
+    and a stop line to yield at, also the fastest speed from which the ego still stops before it."""
+    cap = float("inf")
+    if space.junction_safety and (stop := junction_stop(space, scene)) is not None:
+        cap = stoppable_speed(space, stop + JUNCTION_SLACK)
     lane, offset = scene.route.lane_at(scene.route_pos)
     leader, _ = lane_neighbours(scene, offset, lane.width)
     if leader is None:
-        return float("inf")
+        return cap
     d_min = rss.longitudinal_same_direction(max(scene.state.speed, 0.0), max(leader.speed, 0.0), space.rss)
     if leader.gap >= d_min:
-        return float("inf")
-    return 0.0 if leader.gap < 0.5 * d_min else max(leader.speed, 0.0)
+        return cap
+    return min(cap, 0.0 if leader.gap < 0.5 * d_min else max(leader.speed, 0.0))
+
+
+JUNCTION_SLACK = 1.0   # m past the stop line (the ego's centre) that a yielding stop may end; the conflict point is further
+
+
+def stopping_distance(space: DecisionSpace, v: float) -> float:
+    """m driven from speed ``v`` (m/s) to rest: the response time at v, then ``safety_brake``."""
+    return v * space.safety_response + v * v / (2.0 * space.safety_brake)
+
+
+def stoppable_speed(space: DecisionSpace, distance: float) -> float:
+    """m/s, the fastest speed whose ``stopping_distance`` is at most ``distance`` (0 if none)."""
+    if distance <= 0.0:
+        return 0.0
+    b, rho = space.safety_brake, space.safety_response
+    return b * (-rho + math.sqrt(rho * rho + 2.0 * distance / b))
+
+
+def _time_to_cover(d: float, v: float, a: float, v_max: float) -> float:
+    """s to drive ``d`` m from speed ``v`` accelerating at ``a`` up to ``v_max``."""
+    v_max = max(v_max, v, 0.1)
+    t_up = (v_max - v) / a
+    d_up = 0.5 * (v + v_max) * t_up
+    if d_up >= d:
+        return (-v + math.sqrt(v * v + 2.0 * a * d)) / a
+    return t_up + (d - d_up) / v_max
+
+
+def junction_stop(space: DecisionSpace, scene) -> float | None:
+    """m to the nearest stop line ahead (the ego's centre, >= 0) where the ego must yield now, or
+    None: a crossing car with priority that reaches the conflict point before the ego has cleared
+    it (its length and 2 m past the point, accelerating at ``safety_accel`` up to the limit) with
+    ``safety_response`` to spare; at a merge, a car that would be closer than the RSS distance
+    behind the ego there, or is that close ahead of it. A line the ego can no longer stop before
+    is not checked: it is committed."""
+    v = max(scene.state.speed, 0.0)
+    tr, length = scene.traffic, scene.ego.model.length
+    limit = scene.route.lanes[scene.route_pos.index].speed_limit
+    a = max(space.safety_accel, 0.1)
+    stop = None
+    for c in conflicts_ahead(scene, space.junction_range):
+        if stopping_distance(space, v) > c.to_stop + JUNCTION_SLACK:
+            continue
+        d = max(c.to_point, 0.0) + length + 2.0
+        t_clear = _time_to_cover(d, v, a, limit)
+        v_out = min(math.sqrt(v * v + 2.0 * a * d), max(limit, v))
+        for i, dist in zip(c.slots, c.dists):
+            v_z = max(float(tr.v[i]), 0.0)
+            if c.merge:
+                blocked = (-dist < rss.longitudinal_same_direction(v_out, v_z, space.rss) if dist < 0.0 else
+                           dist < v_z * t_clear + rss.longitudinal_same_direction(v_z, v_out, space.rss))
+            else:
+                blocked = 0.0 <= dist < v_z * (t_clear + space.safety_response)
+            if blocked:
+                stop = max(c.to_stop, 0.0) if stop is None else min(stop, max(c.to_stop, 0.0))
+                break
+    return stop
 
 
 def _mask_unsafe_lane_changes(space: DecisionSpace, scene, lateral: np.ndarray) -> None:

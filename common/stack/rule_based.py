@@ -6,7 +6,6 @@ for the same planner and controller as the learned module.
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -14,6 +13,7 @@ import numpy as np
 from moddec.common.sim.perception import Neighbour, lane_neighbours
 from moddec.common.sim.scene import Scene
 from moddec.common.stack.decision import KEEP, DecisionMasks, DecisionSpace
+from moddec.common.stack.junction import conflicts_ahead
 from moddec.common.stack.agent import AgentOutput
 from moddec.common.stack import rss
 
@@ -125,33 +125,23 @@ class RuleBasedAgent:
         conflict: a merge needs the RSS gap to the car that will be behind it once merged, a
         crossing needs the car to arrive ``crossing_margin`` after the ego has cleared the point.
         Several stop lines ahead: the lowest cap holds."""
-        route, rp, tr = scene.route, scene.route_pos, scene.traffic
+        tr = scene.traffic
         cap = None
-        for k, c in enumerate(tr.conflicts):
-            if c.yield_lane not in route.lane_ids[rp.index:rp.index + 6] or c.stop_lane not in route.lane_ids:
-                continue
-            yield_idx = route.lane_ids.index(c.yield_lane)
-            to_stop = route.starts[route.lane_ids.index(c.stop_lane)] - rp.s
-            to_point = route.starts[yield_idx] + c.yield_s - rp.s
-            if to_stop > self.cfg.junction_lookahead or to_stop < -0.5:
-                continue  # too far to care, or past the stop line: committed
-            slots, dists = tr.approach_distances(k)
-            if len(slots) == 0:
-                continue
+        for c in conflicts_ahead(scene, self.cfg.junction_lookahead):
+            to_stop, to_point = c.to_stop, c.to_point
             if to_stop > self.cfg.decision_zone:
                 v_cap = self.cfg.approach_speed if to_stop > self.cfg.creep_zone else self.cfg.creep_speed
                 cap = v_cap if cap is None else min(cap, v_cap)
                 continue
             v_avg = max(0.5 * (scene.state.speed + self.cfg.cruise_speed), 2.0)
             t_clear = (max(to_point, 0.0) + scene.ego.model.length + 2.0) / v_avg
-            merge = math.isclose(c.yield_s, route.lanes[yield_idx].length)
-            for i, dist in zip(slots, dists):
+            for i, dist in zip(c.slots, c.dists):
                 v_z = float(tr.v[i])
                 if dist < 0.0:
-                    if merge and -dist < rss.longitudinal_same_direction(self.cfg.cruise_speed, v_z, self.cfg.rss):
+                    if c.merge and -dist < rss.longitudinal_same_direction(self.cfg.cruise_speed, v_z, self.cfg.rss):
                         return max(to_stop, 0.0), cap  # just merged ahead of us: let it get away first
                     continue
-                if merge:
+                if c.merge:
                     need = v_z * t_clear + rss.longitudinal_same_direction(v_z, self.cfg.cruise_speed, self.cfg.rss,
                                                                            rho=self.cfg.merge_response)  # it is behind us
                 else:

@@ -1,0 +1,40 @@
+"""The conflict points ahead on the ego's route with the priority traffic approaching them: what
+the rule-based module's gap acceptance and the safety masks' junction check both read."""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterator
+from dataclasses import dataclass
+
+import numpy as np
+
+ROUTE_LANES_AHEAD = 6   # conflicts are looked for on this many route lanes from the ego's
+
+
+@dataclass(frozen=True)
+class ConflictAhead:
+    k: int               # index into the traffic's conflicts
+    to_stop: float       # m from the ego to the stop line where a yielding car waits (< 0: past it)
+    to_point: float      # m from the ego to the conflict point
+    merge: bool          # the lanes merge at the point (else they cross)
+    slots: np.ndarray    # priority cars approaching the point ...
+    dists: np.ndarray    # ... and their distances to it (m, negative once past)
+
+
+def conflicts_ahead(scene, lookahead: float) -> Iterator[ConflictAhead]:
+    """Every conflict the ego's route yields at, whose stop line is at most ``lookahead`` m ahead
+    and at most 0.5 m behind (further past it the ego is committed), with cars approaching it."""
+    route, rp, tr = scene.route, scene.route_pos, scene.traffic
+    for k, c in enumerate(tr.conflicts):
+        if c.yield_lane not in route.lane_ids[rp.index:rp.index + ROUTE_LANES_AHEAD] or c.stop_lane not in route.lane_ids:
+            continue
+        yield_idx = route.lane_ids.index(c.yield_lane)
+        to_stop = route.starts[route.lane_ids.index(c.stop_lane)] - rp.s
+        if to_stop > lookahead or to_stop < -0.5:
+            continue
+        slots, dists = tr.approach_distances(k)
+        if len(slots) == 0:
+            continue
+        yield ConflictAhead(k, to_stop, route.starts[yield_idx] + c.yield_s - rp.s,
+                            math.isclose(c.yield_s, route.lanes[yield_idx].length), slots, dists)

@@ -35,6 +35,7 @@ from moddec.common.collector import Collector
 from moddec.common.models.acting import ActingPolicy
 from moddec.common.scenarios import expand_scenarios
 from moddec.common.stack.observation import LAYOUT_VERSION
+from moddec.common.stack.rollout import check_schedule
 from moddec.common.wire.keys import DEFAULT_RUN, Keys, check_name
 from moddec.common.wire.messages import (ChunkId, TrajChunk, WireError, command_callback, decode, decode_acks, encode,
                                          encode_chunk, message, now, policy_from_weights)
@@ -57,7 +58,7 @@ class ActorConfig:
     seed: int = 0
     chunk_steps: int = field(default=128, metadata={"help": "Steps per published chunk (a segment of the trainer's kind)."})
     hold: int = field(default=1, metadata={"help": "LBM: a new decision every N ticks (the learner's --hold)."})
-    commit: bool = field(default=False, metadata={"help": "LBM: committed decisions, --hold ticks at most (the learner's --commit)."})
+    commit: int = field(default=0, metadata={"help": "LBM: committed decisions, N ticks at most (the learner's --commit)."})
     max_chunks: int | None = field(default=None, metadata={"help": "Stop after this many chunks (tests, benchmarks)."})
     weights_query_s: float = 2.0       # while waiting for the first weights: how long one query waits for the
     weights_retry_s: float = 0.5       # learner's answer (a busy host answers late), and the pause between queries
@@ -77,8 +78,7 @@ class ActorConfig:
 
     def __post_init__(self) -> None:
         check_name("actor id", self.actor_id)
-        if self.hold < 1:
-            raise ValueError(f"hold must be >= 1 tick, got {self.hold}")
+        check_schedule(self.hold, self.commit)
         expand_scenarios(self.scenarios)  # unknown names fail here, listing the valid ones
 
     @property

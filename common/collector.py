@@ -74,7 +74,7 @@ class Segment:
 
 class Collector:
     def __init__(self, scenario: ScenarioConfig, learner: Policy, seed: int, stride: int = 1_000_003, hold: int = 1,
-                 first_episode: int = 0, safety_masks: bool = True, commit: bool = False) -> None:
+                 first_episode: int = 0, safety_masks: bool = True, commit: int = 0) -> None:
         """``first_episode``: the index of the episode to start with (a resumed run continues
         with the seeds its collectors had not used yet); ``safety_masks`` False leaves the
         decisions masked by the road's rules only (the paper's decision space); ``hold`` and
@@ -142,7 +142,7 @@ class Collector:
         batch = Batch(np.array(rec["obs"], np.float32), np.array(rec["act"]), np.array(rec["lp"], np.float32),
                       np.array(rec["u"], np.float32), np.array(starts), np.array(rec["done"]), np.array(rec["term"]),
                       rec["reason"], np.array(rec["final"], np.float32), heads,
-                      np.array(decided) if heads is not None and (self.hold > 1 or self.commit) else None)
+                      np.array(decided) if heads is not None and (self.hold > 1 or self.commit > 0) else None)
         return Segment(batch, episodes)
 
     def close(self) -> None:

@@ -37,6 +37,7 @@ from moddec.common.scenarios import expand_scenarios, get_scenario
 from moddec.common.sim.scene import Scene
 from moddec.common.stack.decision import DecisionSpace
 from moddec.common.stack.observation import LAYOUT
+from moddec.common.stack.rollout import check_schedule
 from moddec.learner.algo import Learner, LearnerConfig
 from moddec.learner.checkpoint import load_checkpoint, save_checkpoint
 from moddec.learner.gail import control_windows
@@ -56,8 +57,8 @@ class TrainConfig:
                                    # as in the paper). Single-process training only
     hold: int = 1                  # LBM: a new decision every `hold` ticks (re-planned every tick); held ticks train
                                    # the value only, the policy learns from the ticks where it decided
-    commit: bool = False           # LBM: a decision holds until done or void (its goal driven, another car ahead, a
-                                   # junction entered or left, masked), `hold` ticks at most (StackDriver)
+    commit: int = 0                # LBM: a decision holds until done or void (its goal driven, another car ahead, a
+                                   # junction entered or left, masked), this many ticks at most (0: no commitment)
     seed: int = 0
     dataset: str | None = None     # an existing dataset; None: the one in demos_dir, collected on first use
     demos_dir: str = "outputs/demos/expert"
@@ -121,8 +122,7 @@ class TrainConfig:
                              f"anchor_halflife ({self.anchor_halflife}) >= 1")
         if not 0.0 <= self.anchor_floor <= 1.0:
             raise ValueError(f"anchor_floor must be a fraction in [0, 1] of the anchor's weight, got {self.anchor_floor}")
-        if self.hold < 1:
-            raise ValueError(f"hold must be >= 1 tick, got {self.hold}")
+        check_schedule(self.hold, self.commit)
         if self.steps < self.batch and not (self.steps == 0 and self.uses_inferred_decisions):
             raise ValueError(f"steps ({self.steps}) must be at least one batch ({self.batch}), or 0 for the warm "
                              "start alone (no GAIL; LBM with --warm-start > 0)")

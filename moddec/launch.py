@@ -53,7 +53,7 @@ def train_args(cfg: TrainConfig) -> list[str]:
     args += ["--demos-dir", cfg.demos_dir, "--demo-keep", str(cfg.demo_keep), "--eval-every", str(cfg.eval_every),
              "--eval-episodes", str(cfg.eval_episodes), "--warm-start", str(cfg.warm_start), "--anchor", str(cfg.anchor),
              "--anchor-floor", str(cfg.anchor_floor), "--infer-episodes", str(cfg.infer.max_episodes), "--hold", str(cfg.hold),
-             "--commit" if cfg.commit else "--no-commit"]
+             "--commit", str(cfg.commit)]
     args += ["--bc-warm-start", str(cfg.bc_warm_start)] + ([] if cfg.safety_masks else ["--no-safety-masks"])
     return args + (["--dataset", cfg.dataset] if cfg.dataset else [])
 
@@ -130,7 +130,7 @@ def launch_single_host(launch: Launch) -> int:
             procs.start("recorder", ["recorder", *common, "--out", str(out / "recordings")])
         actor_args = [a for s in cfg.scenarios for a in ("--actor-arg=-s", f"--actor-arg={s}")]
         actor_args += [f"--actor-arg=--seed={cfg.seed}", f"--actor-arg=--chunk-steps={launch.chunk_steps}",
-                       f"--actor-arg=--hold={cfg.hold}", f"--actor-arg={'--commit' if cfg.commit else '--no-commit'}", f"--actor-arg=--spool-dir={out / 'spool'}"]
+                       f"--actor-arg=--hold={cfg.hold}", f"--actor-arg=--commit={cfg.commit}", f"--actor-arg=--spool-dir={out / 'spool'}"]
         procs.start("watchdog", ["watchdog", *common, "--actors", str(launch.actors), "--log-dir", str(out / "logs"),
                                  "--hang-timeout", str(launch.watchdog.hang_timeout_s), *actor_args])
         session = open_session(SessionConfig(connect=(launch.endpoint,)))

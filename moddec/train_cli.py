@@ -57,9 +57,9 @@ TRAIN_OPTIONS = [
                   "The fraction of --anchor that its halving stops at (1: constant; 0: fades out)."),
     _train_option("--hold", "hold",
                   "LBM: a new decision every N ticks (re-planned every tick in between; held ticks train the value only)."),
-    _train_option("--commit/--no-commit", "commit",
+    _train_option("--commit", "commit",
                   "LBM: a decision holds until its goal is driven, another car is ahead, a junction is entered or left "
-                  "or the masks forbid it, --hold ticks at most (--no-commit: every --hold ticks)."),
+                  "or the masks forbid it, N ticks at most (0: no commitment, a decision every --hold ticks)."),
     _train_option("--infer-episodes", "infer.max_episodes",
                   "Warm start: demonstrations per sub-environment to infer decisions from (0: all; cached)."),
 ]

@@ -315,7 +315,7 @@ def test_a_committed_decision_holds_until_its_goal_is_driven(scenes):
     def on_tick(sc):
         s_at.append((sc.route_pos.s, sc.route.lanes[sc.route_pos.index].junction is not None))
 
-    r = generate_traj(scene, agent, 0, hold=10_000, commit=True, on_tick=on_tick)
+    r = generate_traj(scene, agent, 0, commit=10_000, on_tick=on_tick)
     s, junction = np.array(s_at)[:, 0], np.array(s_at)[:, 1].astype(bool)
     ticks = np.flatnonzero(r.decided)
     assert ticks[0] == 0 and len(ticks) > 3
@@ -341,8 +341,17 @@ def test_commitment_ends_at_the_hold_limit_and_on_a_new_car_ahead():
     assert commitment_over(taken, Situation(101.0, 3, True), goal)       # into a junction
 
 
-def test_a_commitment_lasts_hold_ticks_at_most(scenes):
+def test_a_commitment_lasts_commit_ticks_at_most(scenes):
     scene = scenes("crossroad_merge@25", 8.0)
-    r = generate_traj(scene, Scripted(lambda masks: AgentOutput((KEEP, 3, 0))), 0, hold=7, commit=True)  # stop in 40 m
+    r = generate_traj(scene, Scripted(lambda masks: AgentOutput((KEEP, 3, 0))), 0, commit=7)  # stop in 40 m
     gaps = np.diff(np.flatnonzero(r.decided))
     assert len(gaps) and gaps.max() <= 7 and (gaps == 7).any()
+
+
+def test_a_schedule_is_a_hold_or_a_commitment_and_bad_ones_are_refused():
+    from moddec.common.stack.rollout import check_schedule
+    check_schedule(1, 0), check_schedule(4, 0), check_schedule(1, 20)
+    for hold, commit, message in [(0, 0, "hold must be >= 1"), (1, -1, "commit must be >= 0"),
+                                  (4, 20, "two schedules")]:
+        with pytest.raises(ValueError, match=message):
+            StackDriver(RuleBasedAgent(), hold=hold, commit=commit)

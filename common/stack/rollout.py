@@ -64,14 +64,13 @@ class StackDriver:
     collectors drive through it; as an episode loop's driver (``reset``, ``act``) it keeps the last
     tick's record in ``last``.
 
-    When a decision is due: every ``hold`` ticks; with ``commit``, instead, when the held decision
-    is done or the situation it was taken in has gone (``commitment_over``), and after ``hold``
-    ticks at the latest. Either way at once when the masks forbid the held decision."""
+    When a decision is due: every ``hold`` ticks; with ``commit`` > 0, instead, when the held
+    decision is done or the situation it was taken in has gone (``commitment_over``), and after
+    ``commit`` ticks at the latest. Either way at once when the masks forbid the held decision."""
 
     def __init__(self, agent: DecisionAgent, driver: ModularDriver | None = None,
-                 observer: LocalMapObserver | None = None, hold: int = 1, commit: bool = False) -> None:
-        if hold < 1:
-            raise ValueError(f"hold must be >= 1 tick, got {hold}")
+                 observer: LocalMapObserver | None = None, hold: int = 1, commit: int = 0) -> None:
+        check_schedule(hold, commit)
         self.agent, self.hold, self.commit = agent, hold, commit
         self.driver = driver or ModularDriver()
         self.observer = observer or LocalMapObserver()
@@ -99,7 +98,7 @@ class StackDriver:
             return True
         if not self.commit:
             return self._tick % self.hold == 0
-        return self._since >= self.hold or commitment_over(self._taken, situation(scene), self._held[1])
+        return self._since >= self.commit or commitment_over(self._taken, situation(scene), self._held[1])
 
     def tick(self, scene: Scene, obs: np.ndarray | None = None) -> TickRecord:
         """One tick's decision and control (the controller state advances; the scene does not)."""
@@ -125,6 +124,17 @@ class StackDriver:
         self._tick += 1
         self._since += 1
         return TickRecord(obs, masks, d, out, decide, u)
+
+
+def check_schedule(hold: int, commit: int) -> None:
+    """When decisions are taken: every ``hold`` >= 1 ticks, or committed for ``commit`` ticks at
+    most (0: no commitment; then ``hold`` must be 1)."""
+    if hold < 1:
+        raise ValueError(f"hold must be >= 1 tick, got {hold}")
+    if commit < 0:
+        raise ValueError(f"commit must be >= 0 ticks (0: no commitment), got {commit}")
+    if commit and hold != 1:
+        raise ValueError(f"commit ({commit}) and hold ({hold}) are two schedules; give one of them")
 
 
 @dataclass(frozen=True)
@@ -182,9 +192,9 @@ class RolloutRecorder(EpisodeObserver):
 
 def generate_traj(scene: Scene, agent: DecisionAgent, seed: int, driver: ModularDriver | None = None,
                   observer: LocalMapObserver | None = None, hold: int = 1,
-                  on_tick: Callable[[Scene], None] | None = None, progress=None, commit: bool = False) -> Rollout:
+                  on_tick: Callable[[Scene], None] | None = None, progress=None, commit: int = 0) -> Rollout:
     """One episode. A decision is taken when due (``StackDriver``: every ``hold`` ticks, or with
-    ``commit`` when it is done or void) and re-planned from the current state every tick in
+    ``commit`` when it is done or void, ``commit`` ticks at most) and re-planned from the current state every tick in
     between. ``on_tick`` sees the scene after reset and after every tick; ``progress`` counts the ticks."""
     stack = StackDriver(agent, driver, observer, hold, commit)
     recorder, path = RolloutRecorder(stack), PathRecorder()

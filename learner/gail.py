@@ -105,4 +105,15 @@ def discriminator_update(disc: Discriminator, optimizer: torch.optim.Optimizer, 
             acc_p.append((lp > 0).float().mean().item())
             acc_e.append((le < 0).float().mean().item())
     return {"disc_loss": float(np.mean(losses)), "disc_acc_policy": float(np.mean(acc_p)),
-            "disc_acc_expert": float(np.mean(acc_e))}
+            "disc_acc_expert": float(np.mean(acc_e)), "disc_control_share": control_share(disc, po, pu)}
+
+
+def control_share(disc: Discriminator, obs: torch.Tensor, controls: torch.Tensor) -> float:
+    """How much D's judgement depends on the controls rather than the state: the mean |∂logit/∂x|
+    per control input over the same per state input plus it, on (normalised) inputs ``obs``,
+    ``controls`` (0: D ignores the controls; 0.5: one control input weighs as much as one state
+    input)."""
+    o, u = obs.detach().requires_grad_(True), controls.detach().requires_grad_(True)
+    g_o, g_u = torch.autograd.grad(disc(o, u).sum(), [o, u])
+    per_u, per_o = g_u.abs().mean().item(), g_o.abs().mean().item()
+    return per_u / max(per_u + per_o, 1e-12)

@@ -139,6 +139,11 @@ def test_discriminator_loss_falls_on_a_fixed_batch():
     assert last["disc_loss"] < 0.7 * first["disc_loss"]
     assert np.mean(losses[-50:]) < np.mean(losses[:50])
     assert last["disc_acc_policy"] > 0.7 and last["disc_acc_expert"] > 0.7
+    assert last["disc_control_share"] > 0.7   # the same states on both sides: only the controls tell them apart
+    u = torch.rand(512, 2) * 2 - 1
+    for _ in range(300):   # other states on the two sides, the same controls: it keys on the state
+        keyed = discriminator_update(disc, opt, obs + 1.0, u, obs - 1.0, u, cfg, gen)
+    assert keyed["disc_control_share"] < 0.3
 
 
 def _train_tiny_gail(seed, iterations):

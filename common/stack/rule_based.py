@@ -211,8 +211,11 @@ class RuleBasedAgent:
         self.speed_basket = k
         if space.target_speeds[k] == 0.0 and leader is not None and stop_at is None:
             goal = max(leader.gap - 3.0, 1.0)  # stopping for the car ahead: behind it
-        return AgentOutput((lateral if masks.lateral[lateral] else KEEP,
-                            _nearest_basket(space.goal_distances, goal, below=True), k))
+        g = _nearest_basket(space.goal_distances, goal, below=True)
+        if not masks.distance[g]:  # the junction safety masks allow goals up to a stop line: the farthest of those
+            allowed = np.flatnonzero(masks.distance)
+            g = int(allowed[allowed < g].max()) if (allowed < g).any() else int(allowed.min())
+        return AgentOutput((lateral if masks.lateral[lateral] else KEEP, g, k))
 
     def _speed_basket(self, kmh: float, round_down: bool) -> int:
         """The basket for ``kmh``: the nearest (or the fastest not above it when ``round_down``), but

@@ -270,3 +270,26 @@ def test_junction_safety_masks_stay_open_for_a_far_car_an_empty_junction_and_a_c
             assert m.distance.all()
         finally:
             scene.close()
+
+
+@pytest.mark.parametrize("name", JUNCTIONS)
+def test_a_committed_ego_may_not_dawdle_in_front_of_a_car_with_priority(name):
+    from moddec.common.stack.decision import clearing_speed
+    space = DecisionSpace(junction_safety=True)
+    scene, c = _at_a_junction(name, -1.0, 3.0, 25.0, 8.0)   # 1 m past the stop line; the car is 3 s away
+    try:
+        need = clearing_speed(space, scene)
+        assert need > 3.0
+        m = compute_masks(space, scene)
+        speeds = np.asarray(space.target_speeds)
+        allowed = speeds[m.speed[:len(speeds)]]
+        assert not m.speed[0] and len(allowed) >= 1          # no stopping in its way ...
+        assert allowed.min() >= min(need * 3.6, allowed.max()) - 1e-6   # ... and nothing too slow to clear it
+        assert compute_masks(DecisionSpace(), scene).speed[0]   # the default: not checked
+    finally:
+        scene.close()
+    scene, _ = _at_a_junction(name, -1.0, 3.0, None, 0.0)    # nobody coming: no hurry
+    try:
+        assert clearing_speed(space, scene) == 0.0 and compute_masks(space, scene).speed[0]
+    finally:
+        scene.close()

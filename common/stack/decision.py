@@ -12,7 +12,9 @@ lowest), and a lane change needs an RSS-safe gap in the lane it goes to; with ``
 also, before a stop line where a car with priority would reach the conflict point before the ego
 has cleared it (a crossing, with ``safety_response`` to spare) or would be closer than the RSS
 distance behind or ahead of it (a merge), only speeds from which the ego can still stop before
-the line (``safety_response`` then ``safety_brake``) and goal distances up to the line. ``check_decision``
+the line (``safety_response`` then ``safety_brake``) and goal distances up to the line; and once
+the ego is committed (past the line, or too fast to stop before it) no speed too slow to clear
+the conflict point before such a car arrives there. ``check_decision``
 refuses a masked or out-of-range decision, so a masked decision can never reach the planner.
 
 The safety masks are the modular pipeline's hard constraint (the paper's "strict enforcement of
@@ -128,6 +130,9 @@ def compute_masks(space: DecisionSpace, scene) -> DecisionMasks:
     speed = speeds <= limit_kmh
     if space.safety:
         speed &= speeds <= _safe_speed_cap(space, scene) * 3.6 + 1e-6
+    if space.safety and space.junction_safety and (need := clearing_speed(space, scene)) > 0.0:
+        fast = speed & (speeds >= min(need, limit_kmh / 3.6) * 3.6 - 1e-6)   # clear the point, do not stop in it
+        speed = fast if fast.any() else speed & (speeds == speeds[speed].max()) if speed.any() else speed
     if not speed.any():
         speed[int(np.argmin(space.target_speeds))] = True
     distance = np.ones(len(space.goal_distances), dtype=bool)
@@ -210,6 +215,25 @@ def _time_to_cover(d: float, v: float, a: float, v_max: float) -> float:
     if d_up >= d:
         return (-v + math.sqrt(v * v + 2.0 * a * d)) / a
     return t_up + (d - d_up) / v_max
+
+
+def clearing_speed(space: DecisionSpace, scene) -> float:
+    """m/s, the average speed the committed ego needs to clear a conflict point (its length and
+    2 m past it) ``safety_response`` before a car with priority gets there (0 if none needs it):
+    for conflicts whose stop line the ego is past, or can no longer stop before."""
+    v = max(scene.state.speed, 0.0)
+    tr, length = scene.traffic, scene.ego.model.length
+    need = 0.0
+    for c in conflicts_ahead(scene, space.junction_range, behind=space.junction_range):
+        d = c.to_point + length + 2.0
+        if d <= 0.0 or stopping_distance(space, v) <= c.to_stop + JUNCTION_SLACK:
+            continue   # cleared, or not committed yet (junction_stop decides)
+        for i, dist in zip(c.slots, c.dists):
+            v_z = float(tr.v[i])
+            if dist >= 0.0 and v_z > 0.1:
+                t = dist / v_z - space.safety_response
+                need = max(need, d / t if t > 0.0 else math.inf)
+    return need
 
 
 def junction_stop(space: DecisionSpace, scene) -> float | None:

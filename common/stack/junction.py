@@ -22,16 +22,16 @@ class ConflictAhead:
     dists: np.ndarray    # ... and their distances to it (m, negative once past)
 
 
-def conflicts_ahead(scene, lookahead: float) -> Iterator[ConflictAhead]:
+def conflicts_ahead(scene, lookahead: float, behind: float = 0.5) -> Iterator[ConflictAhead]:
     """Every conflict the ego's route yields at, whose stop line is at most ``lookahead`` m ahead
-    and at most 0.5 m behind (further past it the ego is committed), with cars approaching it."""
+    and at most ``behind`` m behind (further past it the ego is committed), with cars approaching it."""
     route, rp, tr = scene.route, scene.route_pos, scene.traffic
     for k, c in enumerate(tr.conflicts):
         if c.yield_lane not in route.lane_ids[rp.index:rp.index + ROUTE_LANES_AHEAD] or c.stop_lane not in route.lane_ids:
             continue
         yield_idx = route.lane_ids.index(c.yield_lane)
         to_stop = route.starts[route.lane_ids.index(c.stop_lane)] - rp.s
-        if to_stop > lookahead or to_stop < -0.5:
+        if to_stop > lookahead or to_stop < -behind:
             continue
         slots, dists = tr.approach_distances(k)
         if len(slots) == 0:

@@ -26,7 +26,6 @@ seeds, seeds, episodes) and the suite's section of ``results.md``, where a missi
 
 from __future__ import annotations
 
-import ast
 import dataclasses
 import hashlib
 import json
@@ -37,6 +36,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import click
+
+from moddec.common.provenance import code_hash
 
 SUITE_FILE = Path(__file__).with_name("paper.toml")
 FIXED_AGENTS = ("rule-based", "expert")
@@ -173,25 +174,7 @@ def code_version() -> str:
     import moddec.common
     import moddec.learner
 
-    h = hashlib.sha256()
-    for pkg in (moddec.common, moddec.learner):
-        root = Path(pkg.__path__[0])
-        for f in sorted(root.rglob("*.py")):
-            h.update(f.relative_to(root).as_posix().encode())
-            h.update(source_hash(f.read_text()).encode())
-    return h.hexdigest()[:16]
-
-
-def source_hash(source: str) -> str:
-    """The hash of a module's syntax tree without its docstrings: comments, docstrings and layout
-    do not change it, code does."""
-    tree = ast.parse(source)
-    for node in ast.walk(tree):
-        body = getattr(node, "body", None)
-        if (isinstance(body, list) and body and isinstance(body[0], ast.Expr)
-                and isinstance(body[0].value, ast.Constant) and isinstance(body[0].value.value, str)):
-            node.body = body[1:] or [ast.Pass()]
-    return hashlib.sha256(ast.dump(tree).encode()).hexdigest()
+    return code_hash(moddec.common, moddec.learner)
 
 
 @dataclass(frozen=True)

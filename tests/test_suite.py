@@ -13,7 +13,8 @@ from pathlib import Path
 
 import pytest
 
-from moddec.suite import (BEGIN, END, SuiteError, load_suite, plan_units, read_state, source_hash, unit_folder,
+from moddec.common.provenance import source_hash
+from moddec.suite import (BEGIN, END, SuiteError, load_suite, plan_units, read_state, unit_folder,
                           write_report)
 
 TINY = """

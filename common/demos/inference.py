@@ -22,6 +22,7 @@ it against planning every candidate alone with OSQP, in the same run, and compar
 from __future__ import annotations
 
 import contextlib
+import functools
 import hashlib
 import itertools
 import json
@@ -35,6 +36,7 @@ import numpy as np
 
 from moddec.common.control.pid import ControllerConfig
 from moddec.common.demos.dataset import Dataset, content_hash
+from moddec.common.provenance import code_hash
 from moddec.common.planning.planner import PlannerConfig
 from moddec.common.planning.speed_qp import SpeedQPConfig
 from moddec.common.demos.format import Episode, read_episode
@@ -205,11 +207,19 @@ def concat_labels(parts: list[InferredLabels]) -> InferredLabels:
                           np.concatenate(planted) if all(x is not None for x in planted) else None)
 
 
+@functools.cache
+def _common_code() -> str:
+    import moddec.common
+    return code_hash(moddec.common)
+
+
 def _cache_path(ds: Dataset, label: str, cfg: InferenceConfig) -> Path:
     subset = content_hash({label: ds.index["variants"][label]})  # other sub-environments do not matter
-    # the labels are what this planner and controller needed to reproduce the driver: they key the cache too
+    # the labels are what this planner and controller needed to reproduce the driver: they key the cache
+    # too, and so does the code of moddec.common (the stack, the masks and the replay compute them)
     settings = {k: v for k, v in asdict(cfg).items() if k != "plan_together"}   # the same labels either way
     key = {"dataset": subset, "labels": [label], "space": DecisionSpace().model_dump(), **settings,
+           "code": _common_code(),
            "planner": asdict(PlannerConfig()), "controller": asdict(ControllerConfig()),
            "stitch_tolerance": ModularDriver.stitch_tolerance}
     digest = hashlib.sha256(json.dumps(key, sort_keys=True).encode()).hexdigest()[:16]

@@ -293,3 +293,21 @@ def test_a_committed_ego_may_not_dawdle_in_front_of_a_car_with_priority(name):
         assert clearing_speed(space, scene) == 0.0 and compute_masks(space, scene).speed[0]
     finally:
         scene.close()
+
+
+def test_junction_safety_counts_on_no_more_speed_than_the_car_ahead_allows():
+    from moddec.common.stack.decision import junction_stop
+    space = DecisionSpace(junction_safety=True)
+    # free road beyond the merge: a car with priority 45 m away (over 5 s) leaves time to clear
+    scene, c = _at_a_junction("crossroad_merge@25", 15.0, 4.0, 45.0, 8.0)
+    try:
+        assert junction_stop(space, scene) is None
+        route = scene.route   # now a slow car just ahead on the ego's own way through the merge
+        path = route.lane_ids[route.lane_ids.index(c.stop_lane):]
+        scene.traffic.spawn(path, 6.0, 2.0, 2.0)
+        scene.traffic_xy, scene.traffic_yaw = scene.traffic.poses()
+        lane, offset = route.lane_at(scene.route_pos)
+        assert lane_neighbours(scene, offset, lane.width)[0] is not None
+        assert junction_stop(space, scene) == pytest.approx(15.0, abs=0.3)   # behind it the ego cannot clear in time
+    finally:
+        scene.close()

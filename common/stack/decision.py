@@ -241,19 +241,23 @@ def junction_stop(space: DecisionSpace, scene) -> float | None:
     None: a crossing car with priority that reaches the conflict point before the ego has cleared
     it (its length and 2 m past the point, accelerating at ``safety_accel`` up to the limit) with
     ``safety_response`` to spare; at a merge, a car that would be closer than the RSS distance
-    behind the ego there, or is that close ahead of it. A line the ego can no longer stop before
-    is not checked: it is committed."""
+    behind the ego there, or is that close ahead of it. The ego clears no faster than the car ahead
+    on its route lets it, where that car is not yet past the point by the distance to clear. A line
+    the ego can no longer stop before is not checked: it is committed."""
     v = max(scene.state.speed, 0.0)
     tr, length = scene.traffic, scene.ego.model.length
     limit = scene.route.lanes[scene.route_pos.index].speed_limit
+    lane, offset = scene.route.lane_at(scene.route_pos)
+    leader, _ = lane_neighbours(scene, offset, lane.width)
     a = max(space.safety_accel, 0.1)
     stop = None
     for c in conflicts_ahead(scene, space.junction_range):
         if stopping_distance(space, v) > c.to_stop + JUNCTION_SLACK:
             continue
         d = max(c.to_point, 0.0) + length + 2.0
-        t_clear = _time_to_cover(d, v, a, limit)
-        v_out = min(math.sqrt(v * v + 2.0 * a * d), max(limit, v))
+        v_max = limit if leader is None or leader.gap > 2.0 * d else min(limit, max(leader.speed, 0.0))
+        t_clear = _time_to_cover(d, v, a, v_max)
+        v_out = min(math.sqrt(v * v + 2.0 * a * d), max(v_max, v))
         for i, dist in zip(c.slots, c.dists):
             v_z = max(float(tr.v[i]), 0.0)
             if c.merge:

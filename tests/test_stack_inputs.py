@@ -273,6 +273,19 @@ def test_junction_safety_masks_stay_open_for_a_far_car_an_empty_junction_and_a_c
 
 
 @pytest.mark.parametrize("name", JUNCTIONS)
+def test_a_yielding_ego_creeping_up_to_its_line_still_yields(name):
+    from moddec.common.stack.decision import clearing_speed, junction_stop
+    space = DecisionSpace(junction_safety=True)
+    # 1.5 m before the line at 10 km/h: comfortable braking would end past it, hard braking does not
+    scene, _ = _at_a_junction(name, 1.5, 2.8, 15.0, 6.3)
+    try:
+        assert junction_stop(space, scene) == pytest.approx(1.5, abs=0.3) and clearing_speed(space, scene) == 0.0
+        assert compute_masks(space, scene).speed[0]
+    finally:
+        scene.close()
+
+
+@pytest.mark.parametrize("name", JUNCTIONS)
 def test_a_committed_ego_may_not_dawdle_in_front_of_a_car_with_priority(name):
     from moddec.common.stack.decision import clearing_speed
     space = DecisionSpace(junction_safety=True)

@@ -13,8 +13,8 @@ also, before a stop line where a car with priority would reach the conflict poin
 has cleared it (a crossing, with ``safety_response`` to spare) or would be closer than the RSS
 distance behind or ahead of it (a merge), only speeds from which the ego can still stop before
 the line (``safety_response`` then ``safety_brake``) and goal distances up to the line; and once
-the ego is committed (past the line, or too fast to stop before it) no speed too slow to clear
-the conflict point before such a car arrives there. ``check_decision``
+the ego is committed (past the line, or too fast to stop before it even braking hard) no speed
+too slow to clear the conflict point before such a car arrives there. ``check_decision``
 refuses a masked or out-of-range decision, so a masked decision can never reach the planner.
 
 The safety masks are the modular pipeline's hard constraint (the paper's "strict enforcement of
@@ -54,6 +54,8 @@ class DecisionSpace(Frozen):
                                   "conflict points (see the module docstring)")
     junction_range: float = Field(60.0, gt=0.0, description="m: stop lines this close are checked by junction_safety")
     safety_brake: float = Field(3.0, gt=0.0, description="m/s^2, the braking junction_safety counts on to stop before a line")
+    emergency_brake: float = Field(6.0, gt=0.0, description="m/s^2: junction_safety takes the ego as committed to a line "
+                                   "only when even this braking no longer stops it before the line")
     follow: bool = Field(True, description="the speed head's last class follows the car ahead (see the module docstring)")
     follow_range: float = Field(80.0, gt=0.0, description="m: the follow class is allowed with a car ahead within this")
     follow_headway: float = Field(1.5, gt=0.0, description="s, the time gap to the car ahead the follow class keeps")
@@ -194,9 +196,10 @@ def _safe_speed_cap(space: DecisionSpace, scene) -> float:
 JUNCTION_SLACK = 1.0   # m past the stop line (the ego's centre) that a yielding stop may end; the conflict point is further
 
 
-def stopping_distance(space: DecisionSpace, v: float) -> float:
-    """m driven from speed ``v`` (m/s) to rest: the response time at v, then ``safety_brake``."""
-    return v * space.safety_response + v * v / (2.0 * space.safety_brake)
+def stopping_distance(space: DecisionSpace, v: float, brake: float | None = None) -> float:
+    """m driven from speed ``v`` (m/s) to rest: the response time at v, then ``brake`` (m/s^2;
+    ``safety_brake`` if None)."""
+    return v * space.safety_response + v * v / (2.0 * (brake or space.safety_brake))
 
 
 def stoppable_speed(space: DecisionSpace, distance: float) -> float:
@@ -220,13 +223,13 @@ def _time_to_cover(d: float, v: float, a: float, v_max: float) -> float:
 def clearing_speed(space: DecisionSpace, scene) -> float:
     """m/s, the average speed the committed ego needs to clear a conflict point (its length and
     2 m past it) ``safety_response`` before a car with priority gets there (0 if none needs it):
-    for conflicts whose stop line the ego is past, or can no longer stop before."""
+    for conflicts whose stop line the ego is past, or can no longer stop before at ``emergency_brake``."""
     v = max(scene.state.speed, 0.0)
     tr, length = scene.traffic, scene.ego.model.length
     need = 0.0
     for c in conflicts_ahead(scene, space.junction_range, behind=space.junction_range):
         d = c.to_point + length + 2.0
-        if d <= 0.0 or stopping_distance(space, v) <= c.to_stop + JUNCTION_SLACK:
+        if d <= 0.0 or stopping_distance(space, v, space.emergency_brake) <= c.to_stop + JUNCTION_SLACK:
             continue   # cleared, or not committed yet (junction_stop decides)
         for i, dist in zip(c.slots, c.dists):
             v_z = float(tr.v[i])
@@ -243,7 +246,8 @@ def junction_stop(space: DecisionSpace, scene) -> float | None:
     ``safety_response`` to spare; at a merge, a car that would be closer than the RSS distance
     behind the ego there, or is that close ahead of it. The ego clears no faster than the car ahead
     on its route lets it, where that car is not yet past the point by the distance to clear. A line
-    the ego can no longer stop before is not checked: it is committed."""
+    the ego can no longer stop before even at ``emergency_brake`` is not checked: it is committed
+    (a yielding ego creeping up to its line is not)."""
     v = max(scene.state.speed, 0.0)
     tr, length = scene.traffic, scene.ego.model.length
     limit = scene.route.lanes[scene.route_pos.index].speed_limit
@@ -252,8 +256,8 @@ def junction_stop(space: DecisionSpace, scene) -> float | None:
     a = max(space.safety_accel, 0.1)
     stop = None
     for c in conflicts_ahead(scene, space.junction_range):
-        if stopping_distance(space, v) > c.to_stop + JUNCTION_SLACK:
-            continue
+        if stopping_distance(space, v, space.emergency_brake) > c.to_stop + JUNCTION_SLACK:
+            continue   # committed: even braking hard it would stop past the line
         d = max(c.to_point, 0.0) + length + 2.0
         v_max = limit if leader is None or leader.gap > 2.0 * d else min(limit, max(leader.speed, 0.0))
         t_clear = _time_to_cover(d, v, a, v_max)

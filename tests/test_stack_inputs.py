@@ -277,12 +277,13 @@ def test_a_yielding_ego_creeping_up_to_its_line_still_yields(name):
     from moddec.common.stack.decision import clearing_speed, junction_stop
     space = DecisionSpace(junction_safety=True)
     # 1.5 m before the line at 10 km/h: comfortable braking would end past it, hard braking does not
-    scene, _ = _at_a_junction(name, 1.5, 2.8, 15.0, 6.3)
-    try:
-        assert junction_stop(space, scene) == pytest.approx(1.5, abs=0.3) and clearing_speed(space, scene) == 0.0
-        assert compute_masks(space, scene).speed[0]
-    finally:
-        scene.close()
+    for to_stop, v in [(1.5, 2.8), (0.3, 2.1)]:   # and at walking pace 0.3 m before it
+        scene, _ = _at_a_junction(name, to_stop, v, 15.0, 6.3)
+        try:
+            assert junction_stop(space, scene) == pytest.approx(to_stop, abs=0.3), (to_stop, v)
+            assert clearing_speed(space, scene) == 0.0 and compute_masks(space, scene).speed[0]
+        finally:
+            scene.close()
 
 
 @pytest.mark.parametrize("name", JUNCTIONS)

@@ -196,10 +196,17 @@ def _safe_speed_cap(space: DecisionSpace, scene) -> float:
 JUNCTION_SLACK = 1.0   # m past the stop line (the ego's centre) that a yielding stop may end; the conflict point is further
 
 
-def stopping_distance(space: DecisionSpace, v: float, brake: float | None = None) -> float:
-    """m driven from speed ``v`` (m/s) to rest: the response time at v, then ``brake`` (m/s^2;
-    ``safety_brake`` if None)."""
-    return v * space.safety_response + v * v / (2.0 * (brake or space.safety_brake))
+def stopping_distance(space: DecisionSpace, v: float) -> float:
+    """m driven from speed ``v`` (m/s) to rest: the response time at v, then ``safety_brake``."""
+    return v * space.safety_response + v * v / (2.0 * space.safety_brake)
+
+
+def _committed(space: DecisionSpace, v: float, to_stop: float) -> bool:
+    """Past the point of no return for a stop line ``to_stop`` m ahead: even braking at once at
+    ``emergency_brake`` the ego would stop beyond the line's slack. (No response time: the stack
+    brakes the tick the masks say so; with one, a yielding ego creeping up to its line at walking
+    pace counted as committed and was sent across.)"""
+    return v * v / (2.0 * space.emergency_brake) > to_stop + JUNCTION_SLACK
 
 
 def stoppable_speed(space: DecisionSpace, distance: float) -> float:
@@ -229,7 +236,7 @@ def clearing_speed(space: DecisionSpace, scene) -> float:
     need = 0.0
     for c in conflicts_ahead(scene, space.junction_range, behind=space.junction_range):
         d = c.to_point + length + 2.0
-        if d <= 0.0 or stopping_distance(space, v, space.emergency_brake) <= c.to_stop + JUNCTION_SLACK:
+        if d <= 0.0 or not _committed(space, v, c.to_stop):
             continue   # cleared, or not committed yet (junction_stop decides)
         for i, dist in zip(c.slots, c.dists):
             v_z = float(tr.v[i])
@@ -256,8 +263,8 @@ def junction_stop(space: DecisionSpace, scene) -> float | None:
     a = max(space.safety_accel, 0.1)
     stop = None
     for c in conflicts_ahead(scene, space.junction_range):
-        if stopping_distance(space, v, space.emergency_brake) > c.to_stop + JUNCTION_SLACK:
-            continue   # committed: even braking hard it would stop past the line
+        if _committed(space, v, c.to_stop):
+            continue
         d = max(c.to_point, 0.0) + length + 2.0
         v_max = limit if leader is None or leader.gap > 2.0 * d else min(limit, max(leader.speed, 0.0))
         t_clear = _time_to_cover(d, v, a, v_max)

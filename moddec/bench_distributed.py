@@ -71,21 +71,27 @@ def distributed(cfg: TrainConfig, actors: int, chunk_steps: int, port: int, logs
     return _rate(history), status
 
 
+def default_weights(run: str) -> bytes:
+    """An encoded weights message of a fresh default LBM policy (what a starting actor fetches)."""
+    from moddec.common.stack.decision import DecisionSpace
+    from moddec.common.stack.observation import LAYOUT, LAYOUT_VERSION
+    from moddec.common.wire.messages import encode, weights_message
+    from moddec.learner.algo import Learner, LearnerConfig
+
+    lr = Learner(LAYOUT.size, DecisionSpace().sizes, LearnerConfig())
+    return encode(weights_message(run, 0, "lbm", lr.policy, lr.norm, lr.cfg.net, lr.obs_size, lr.head_sizes,
+                                  LAYOUT_VERSION))
+
+
 def broadcast_latency(port: int, logs: Path, repeats: int = 200) -> dict:
     """Weights of the default LBM policy: put by one session, received by another, via the router;
     and fetched through a queryable as a starting actor does."""
     import zenoh
 
-    from moddec.common.stack.decision import DecisionSpace
-    from moddec.common.stack.observation import LAYOUT, LAYOUT_VERSION
-    from moddec.common.wire.messages import encode, weights_message
     from moddec.common.wire.session import SessionConfig, open_session
-    from moddec.learner.algo import Learner, LearnerConfig
     from moddec.launch import Processes, wait_for_port
 
-    lr = Learner(LAYOUT.size, DecisionSpace().sizes, LearnerConfig())
-    payload = encode(weights_message("bench", 0, "lbm", lr.policy, lr.norm, lr.cfg.net, lr.obs_size, lr.head_sizes,
-                                     LAYOUT_VERSION))
+    payload = default_weights("bench")
     endpoint = f"tcp/127.0.0.1:{port}"
     procs = Processes(logs)
     try:
@@ -148,18 +154,13 @@ def startup(scenario: str, repeats: int, chunk_steps: int, port: int, logs: Path
     import subprocess
     import sys
 
-    from moddec.common.stack.decision import DecisionSpace
-    from moddec.common.stack.observation import LAYOUT, LAYOUT_VERSION
     from moddec.common.wire.keys import Keys
-    from moddec.common.wire.messages import decode, encode, weights_message
+    from moddec.common.wire.messages import decode
     from moddec.common.wire.session import SessionConfig, open_session
-    from moddec.learner.algo import Learner, LearnerConfig
     from moddec.launch import Processes, wait_for_port
 
     keys, endpoint = Keys("bench"), f"tcp/127.0.0.1:{port}"
-    lr = Learner(LAYOUT.size, DecisionSpace().sizes, LearnerConfig())
-    payload = encode(weights_message("bench", 0, "lbm", lr.policy, lr.norm, lr.cfg.net, lr.obs_size, lr.head_sizes,
-                                     LAYOUT_VERSION))
+    payload = default_weights("bench")
     procs, seen, lock = Processes(logs), {}, threading.Lock()
     first_chunk = threading.Event()
 

@@ -130,22 +130,30 @@ def compute_masks(space: DecisionSpace, scene) -> DecisionMasks:
     limit_kmh = lane.speed_limit * 3.6 + 1e-6
     speeds = np.asarray(space.target_speeds, dtype=float)
     speed = speeds <= limit_kmh
+    leader = _leader(scene)
+    junction = space.safety and space.junction_safety
+    stop = junction_stop(space, scene) if junction else None
     if space.safety:
-        speed &= speeds <= _safe_speed_cap(space, scene) * 3.6 + 1e-6
-    if space.safety and space.junction_safety and (need := clearing_speed(space, scene)) > 0.0:
-        fast = speed & (speeds >= min(need, limit_kmh / 3.6) * 3.6 - 1e-6)   # clear the point, do not stop in it
-        speed = fast if fast.any() else speed & (speeds == speeds[speed].max()) if speed.any() else speed
+        speed &= speeds <= _safe_speed_cap(space, scene, leader, stop) * 3.6 + 1e-6
+    if junction and (need := clearing_speed(space, scene)) > 0.0 and speed.any():
+        # clear the point, do not stop in it: the speeds fast enough, or else the fastest allowed
+        fast = speed & (speeds >= min(need, limit_kmh / 3.6) * 3.6 - 1e-6)
+        speed = fast if fast.any() else speed & (speeds == speeds[speed].max())
     if not speed.any():
         speed[int(np.argmin(space.target_speeds))] = True
     distance = np.ones(len(space.goal_distances), dtype=bool)
-    if space.safety and space.junction_safety and (stop := junction_stop(space, scene)) is not None:
+    if stop is not None:
         goals = np.asarray(space.goal_distances, dtype=float)
         distance = goals <= max(stop + JUNCTION_SLACK, float(goals.min())) + 1e-9
     if space.follow:
-        lane, offset = route.lane_at(rp)
-        leader, _ = lane_neighbours(scene, offset, lane.width)
         speed = np.append(speed, leader is not None and leader.gap <= space.follow_range)
     return DecisionMasks(lateral, distance, speed)
+
+
+def _leader(scene):
+    """The car ahead in the ego's lane (a Neighbour), or None."""
+    lane, offset = scene.route.lane_at(scene.route_pos)
+    return lane_neighbours(scene, offset, lane.width)[0]
 
 
 def follow_speed(space: DecisionSpace, leader) -> float:
@@ -168,23 +176,23 @@ def follow_target(space: DecisionSpace, scene, offset: float | None = None) -> f
     if offset is not None and abs(offset - own_offset) > 1e-9:
         leader, _ = lane_neighbours(scene, offset, own.width)
         leader = leader if leader is not None and leader.gap <= space.follow_range else None
-    if leader is None:
-        leader, _ = lane_neighbours(scene, own_offset, own.width)
+    own_leader = _leader(scene)
+    leader = leader or own_leader
     if leader is None:
         return max(scene.state.speed, 0.0)
     v = follow_speed(space, leader)
-    return min(v, _safe_speed_cap(space, scene)) if space.safety else v
+    if not space.safety:
+        return v
+    stop = junction_stop(space, scene) if space.junction_safety else None
+    return min(v, _safe_speed_cap(space, scene, own_leader, stop))
 
 
-def _safe_speed_cap(space: DecisionSpace, scene) -> float:
-    """m/s: no cap while the gap to the car ahead in the ego's lane is RSS-safe; the leader's speed
-    inside the RSS distance (brake to match it); 0 inside half of it. With ``junction_safety``
-    and a stop line to yield at, also the fastest speed from which the ego still stops before it."""
-    cap = float("inf")
-    if space.junction_safety and (stop := junction_stop(space, scene)) is not None:
-        cap = stoppable_speed(space, stop + JUNCTION_SLACK)
-    lane, offset = scene.route.lane_at(scene.route_pos)
-    leader, _ = lane_neighbours(scene, offset, lane.width)
+def _safe_speed_cap(space: DecisionSpace, scene, leader, stop: float | None) -> float:
+    """m/s: no cap while the gap to ``leader`` (the car ahead in the ego's lane, or None) is
+    RSS-safe; the leader's speed inside the RSS distance (brake to match it); 0 inside half of it.
+    With a stop line ``stop`` m ahead to yield at (``junction_stop``), also the fastest speed from
+    which the ego still stops before it."""
+    cap = float("inf") if stop is None else stoppable_speed(space, stop + JUNCTION_SLACK)
     if leader is None:
         return cap
     d_min = rss.longitudinal_same_direction(max(scene.state.speed, 0.0), max(leader.speed, 0.0), space.rss)
@@ -258,8 +266,7 @@ def junction_stop(space: DecisionSpace, scene) -> float | None:
     v = max(scene.state.speed, 0.0)
     tr, length = scene.traffic, scene.ego.model.length
     limit = scene.route.lanes[scene.route_pos.index].speed_limit
-    lane, offset = scene.route.lane_at(scene.route_pos)
-    leader, _ = lane_neighbours(scene, offset, lane.width)
+    leader = _leader(scene)
     a = max(space.safety_accel, 0.1)
     stop = None
     for c in conflicts_ahead(scene, space.junction_range):

@@ -63,6 +63,15 @@ def _nearest_basket(values, target: float, below: bool = False) -> int:
     return int(np.argmin(np.abs(values - target)))
 
 
+def _allowed_below(mask: np.ndarray, k: int) -> int:
+    """``k`` if ``mask`` allows it, else the largest allowed index below it, else the smallest allowed
+    (baskets are sorted: below is slower, or nearer)."""
+    if mask[k]:
+        return k
+    allowed = np.flatnonzero(mask)
+    return int(allowed[allowed < k].max()) if (allowed < k).any() else int(allowed.min())
+
+
 class RuleBasedAgent:
     def __init__(self, space: DecisionSpace | None = None, cfg: RuleConfig | None = None) -> None:
         self.space = space or DecisionSpace()
@@ -204,17 +213,12 @@ class RuleBasedAgent:
         if stop_at is not None:
             speed, round_down = 0.0, True
             goal = max(stop_at, 1.0)
-        k = self._speed_basket(speed * 3.6, round_down)
-        if not masks.speed[k]:  # the safety masks are stricter here: the fastest allowed speed below
-            allowed = np.flatnonzero(masks.speed)
-            k = int(allowed[allowed < k].max()) if (allowed < k).any() else int(allowed.min())
+        # where the safety masks are stricter: the fastest allowed speed below, the farthest allowed goal
+        k = _allowed_below(masks.speed, self._speed_basket(speed * 3.6, round_down))
         self.speed_basket = k
         if space.target_speeds[k] == 0.0 and leader is not None and stop_at is None:
             goal = max(leader.gap - 3.0, 1.0)  # stopping for the car ahead: behind it
-        g = _nearest_basket(space.goal_distances, goal, below=True)
-        if not masks.distance[g]:  # the junction safety masks allow goals up to a stop line: the farthest of those
-            allowed = np.flatnonzero(masks.distance)
-            g = int(allowed[allowed < g].max()) if (allowed < g).any() else int(allowed.min())
+        g = _allowed_below(masks.distance, _nearest_basket(space.goal_distances, goal, below=True))
         return AgentOutput((lateral if masks.lateral[lateral] else KEEP, g, k))
 
     def _speed_basket(self, kmh: float, round_down: bool) -> int:

@@ -15,14 +15,19 @@ normaliser, a learner's in the learner.
 
 from __future__ import annotations
 
-from typing import ClassVar
+import math
+from functools import lru_cache
+from typing import TYPE_CHECKING, ClassVar
 
 import numpy as np
-import torch
-from torch import nn
 
-from moddec.common.models.networks import DecisionPolicy, GaussianControlPolicy, HeadOutput, NetConfig
-from moddec.common.models.normalizer import RunningNorm
+from moddec.common.models.mlp import LOG_STD_RANGE, MASKED_LOGIT, NetConfig, mlp_shapes
+
+if TYPE_CHECKING:   # learning's side: torch is imported where a network is built or evaluated
+    import torch
+    from torch import nn
+
+    from moddec.common.models.networks import HeadOutput
 
 
 class Algorithm:
@@ -36,17 +41,13 @@ class Algorithm:
     warm_starts: ClassVar[bool]
     """Before GAIL its policy is pre-trained on decisions inferred from the demonstrations, and
     anchored to them after each update (``TrainConfig.warm_start``, ``anchor``)."""
-    action_dtype: ClassVar[torch.dtype]
-    """How a batch's actions enter the policy (decision indices or control values)."""
+    action_dtype: ClassVar[str]
+    """How a batch's actions enter the policy: the name of a torch dtype (decision indices or
+    control values)."""
 
+    # ---- learning (torch) -----------------------------------------------------------------------
     @staticmethod
     def make_policy(obs_size: int, head_sizes: tuple[int, ...], net: NetConfig) -> nn.Module:
-        raise NotImplementedError
-
-    @staticmethod
-    def sample(policy: nn.Module, obs: torch.Tensor, masks: list[torch.Tensor] | None, deterministic: bool,
-               generator: torch.Generator | None) -> HeadOutput:
-        """Actions for normalised observations (the most likely ones with ``deterministic``)."""
         raise NotImplementedError
 
     @staticmethod
@@ -56,38 +57,81 @@ class Algorithm:
         raise NotImplementedError
 
     @classmethod
-    def act(cls, policy: nn.Module, norm: RunningNorm, generator: torch.Generator, obs: np.ndarray,
-            masks: list[np.ndarray] | None = None, deterministic: bool = False) -> tuple[np.ndarray, np.ndarray]:
-        """Actions and per-component log-probabilities for a batch of raw observations: the one
-        function every policy acts through, so a policy acts identically in the trainer, in a
-        remote actor and in an evaluation."""
-        o = torch.as_tensor(norm(np.atleast_2d(obs)), dtype=torch.float32)
-        m = [torch.as_tensor(np.atleast_2d(x), dtype=torch.bool) for x in masks] if masks is not None else None
-        out = cls.sample(policy, o, m, deterministic, generator)
-        return out.actions.numpy(), out.log_prob.numpy()
-
-    @classmethod
     def action_tensor(cls, actions) -> torch.Tensor:
-        return torch.as_tensor(np.asarray(actions), dtype=cls.action_dtype)
+        import torch
+        return torch.as_tensor(np.asarray(actions), dtype=getattr(torch, cls.action_dtype))
+
+    # ---- acting (numpy) -------------------------------------------------------------------------
+    @staticmethod
+    def param_shapes(obs_size: int, head_sizes: tuple[int, ...], net: NetConfig) -> dict[str, tuple[int, ...]]:
+        """The policy network's parameters, by name and shape, as its torch ``state_dict`` has them."""
+        raise NotImplementedError
+
+    @staticmethod
+    def choose(out: np.ndarray, params: dict[str, np.ndarray], head_sizes: tuple[int, ...],
+               masks: list[np.ndarray] | None, deterministic: bool,
+               rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+        """Actions and per-component log-probabilities from the policy network's output ``out``
+        (B × outputs): sampled from ``rng``, or the most likely ones with ``deterministic``. The
+        values equal the torch network's ``evaluate`` of the same actions (a test checks them)."""
+        raise NotImplementedError
 
 
 class DecisionAlgorithm(Algorithm):
     """A policy over the modular stack's decisions: masked categorical heads."""
 
     acts_through_stack = True
-    action_dtype = torch.long
+    action_dtype = "long"
 
     @staticmethod
     def make_policy(obs_size: int, head_sizes: tuple[int, ...], net: NetConfig) -> nn.Module:
+        from moddec.common.models.networks import DecisionPolicy
         return DecisionPolicy(obs_size, head_sizes, net)
-
-    @staticmethod
-    def sample(policy, obs, masks, deterministic, generator) -> HeadOutput:
-        return policy.act(obs, masks, deterministic, generator)
 
     @staticmethod
     def evaluate(policy, obs, actions, masks) -> HeadOutput:
         return policy.evaluate(obs, actions, masks)
+
+    @staticmethod
+    def param_shapes(obs_size, head_sizes, net):
+        return mlp_shapes(obs_size, sum(head_sizes), net)
+
+    @staticmethod
+    def choose(out, params, head_sizes, masks, deterministic, rng):
+        """All heads at once, each a row of a (B, heads, widest head) array padded with -inf:
+        logits (masked ones at ``MASKED_LOGIT``), their log-softmax in float64, and the class whose
+        cumulative probability first exceeds a uniform draw (a class of probability 0, masked or
+        padding, is never drawn)."""
+        if not np.all(np.isfinite(out)):
+            raise FloatingPointError("the decision policy's logits are not finite (NaN or inf in its weights or input)")
+        index, real = _head_layout(tuple(head_sizes))
+        rows = len(out)
+        logits = np.where(real, out.astype(np.float64)[:, index], -np.inf)
+        if masks is not None:
+            allowed = np.concatenate([np.broadcast_to(m, (rows, n)) for m, n in zip(masks, head_sizes)], axis=1)[:, index]
+            logits = np.where(allowed | ~real, logits, MASKED_LOGIT)
+        z = logits - logits.max(axis=2, keepdims=True)
+        logp = z - np.log(np.exp(z).sum(axis=2, keepdims=True))
+        if deterministic:
+            actions = logits.argmax(axis=2)
+        else:
+            cum = np.cumsum(np.exp(logp), axis=2)
+            draws = rng.random((rows, len(head_sizes), 1)) * cum[:, :, -1:]
+            actions = (cum <= draws).sum(axis=2)
+        log_prob = np.take_along_axis(logp, actions[:, :, None], axis=2)[:, :, 0]
+        return actions.astype(np.int64), log_prob.astype(np.float32)
+
+
+@lru_cache(maxsize=None)
+def _head_layout(head_sizes: tuple[int, ...]) -> tuple[np.ndarray, np.ndarray]:
+    """For the heads' concatenated outputs: the column of every (head, class) slot of the padded
+    array, and which slots are real classes."""
+    widest = max(head_sizes)
+    starts = np.cumsum((0,) + head_sizes[:-1])
+    cls = np.arange(widest)
+    real = cls[None, :] < np.asarray(head_sizes)[:, None]
+    index = np.where(real, starts[:, None] + cls[None, :], 0)
+    return index, real
 
 
 class ControlAlgorithm(Algorithm):
@@ -96,19 +140,31 @@ class ControlAlgorithm(Algorithm):
 
     acts_through_stack = False
     warm_starts = False
-    action_dtype = torch.float32
+    action_dtype = "float32"
 
     @staticmethod
     def make_policy(obs_size: int, head_sizes: tuple[int, ...], net: NetConfig) -> nn.Module:
+        from moddec.common.models.networks import GaussianControlPolicy
         return GaussianControlPolicy(obs_size, 2, net)
-
-    @staticmethod
-    def sample(policy, obs, masks, deterministic, generator) -> HeadOutput:
-        return policy.act(obs, deterministic, generator)
 
     @staticmethod
     def evaluate(policy, obs, actions, masks) -> HeadOutput:
         return policy.evaluate(obs, actions)
+
+    @staticmethod
+    def param_shapes(obs_size, head_sizes, net):
+        return {"log_std": (2,), **mlp_shapes(obs_size, 2, net)}
+
+    @staticmethod
+    def choose(out, params, head_sizes, masks, deterministic, rng):
+        """The Gaussian's mean, or the mean plus its std times a standard normal draw; the
+        log-density of the (float32) action taken."""
+        log_std = np.clip(params["log_std"].astype(np.float64), *LOG_STD_RANGE)
+        mean = out.astype(np.float64)
+        a = mean if deterministic else mean + np.exp(log_std) * rng.standard_normal(mean.shape)
+        a = a.astype(np.float32)
+        log_prob = -((a - mean) ** 2) / (2 * np.exp(2 * log_std)) - log_std - 0.5 * math.log(2 * math.pi)
+        return a, log_prob.astype(np.float32)
 
     @staticmethod
     def to_control(action: np.ndarray) -> tuple[float, float]:

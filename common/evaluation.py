@@ -68,19 +68,18 @@ def _expert(checkpoint: str | None = None, greedy: bool = False) -> EpisodeRunne
 
 def policy_runner(policy, greedy: bool = False, hold: int = 1, safety_masks: bool = True,
                   commit: int = 0) -> EpisodeRunner:
-    """Episodes driven by a learned policy (anything with ``algorithm``, ``act`` and a
-    ``generator``): through the modular stack when its algorithm acts through it (LBM), on the
+    """Episodes driven by a learned policy (an ``ActingPolicy``): through the modular stack when its algorithm acts through it (LBM), on the
     controls directly otherwise (E2E, BC). It samples its actions as in training, seeded by the
     episode seed so that episodes repeat, or takes the most likely ones with ``greedy``."""
     if policy.algorithm.acts_through_stack:
         agent, driver = PolicyAgent(policy, deterministic=greedy), stack_driver(safety_masks)
-        heads = tuple(getattr(policy.policy, "head_sizes", driver.space.sizes))
+        heads = policy.head_sizes
         if heads != driver.space.sizes:
             raise ValueError(f"the policy decides over heads of sizes {heads}, this decision space has {driver.space.sizes}"
                              " (a policy of another decision space: evaluate it with the moddec that trained it)")
 
         def run(scene: Scene, seed: int, on_tick=None, progress=None):
-            policy.generator.manual_seed(seed)
+            policy.reseed(seed)
             r = generate_traj(scene, agent, seed, driver=driver, hold=hold, on_tick=on_tick, progress=progress,
                               commit=commit)
             return r.metrics, r.path
@@ -88,7 +87,7 @@ def policy_runner(policy, greedy: bool = False, hold: int = 1, safety_masks: boo
     driver, observer = ControlPolicyDriver(policy, deterministic=greedy), LocalMapObserver()
 
     def run_direct(scene: Scene, seed: int, on_tick=None, progress=None):
-        policy.generator.manual_seed(seed)
+        policy.reseed(seed)
         return run_episode(scene, driver, seed, on_tick=on_tick, progress=progress, observation=observer)
     return run_direct
 

@@ -18,7 +18,9 @@ import torch
 
 from moddec.common.algorithms import get_algorithm
 from moddec.common.batch import Batch
-from moddec.common.models.networks import Discriminator, NetConfig, ValueNet
+from moddec.common.models.acting import ActingPolicy, module_params
+from moddec.common.models.mlp import NetConfig
+from moddec.common.models.networks import Discriminator, ValueNet
 from moddec.common.models.normalizer import RunningNorm
 from moddec.learner.gail import GAILConfig, control_windows, discriminator_rewards, discriminator_update
 from moddec.learner.ppo import PPOBatch, PPOConfig, compute_gae, ppo_update
@@ -63,6 +65,10 @@ class Learner:
         self.pv_opt = torch.optim.Adam(self.pv_params, lr=cfg.ppo.lr)
         self.d_opt = torch.optim.Adam(self.disc.parameters(), lr=cfg.gail.lr)
         self.generator = torch.Generator().manual_seed(seed)
+        self.acting = ActingPolicy(self.algorithm, module_params(self.policy), self.head_sizes, cfg.net, self.norm, seed=seed)
+        """How the learner's own policy acts (the trainer's collectors): the numpy path every actor
+        takes, on the live parameters, with its own random stream."""
+        self._acting_storage = tuple(p.data_ptr() for p in self.policy.parameters())
         self.updates = 0
 
     # ---- helpers ------------------------------------------------------------------------------
@@ -174,10 +180,9 @@ class Learner:
                             for idx in torch.split(perm, minibatch)]
             if on_epoch is not None:
                 on_epoch(1)
-        with torch.no_grad():
-            greedy = self.policy.act(o, m, deterministic=True).actions
+        greedy, _ = self.act(obs, masks, deterministic=True)
         return {"pretrain_nll": float(np.mean(epoch_losses)) if epoch_losses else float("nan"),
-                "pretrain_agreement": (greedy == a).float().mean(dim=0).tolist()}
+                "pretrain_agreement": (greedy == np.asarray(decisions)).mean(axis=0).tolist()}
 
     def anchor_decisions(self, obs: np.ndarray, decisions: np.ndarray, masks: list[np.ndarray], weight: float,
                          steps: int = 4, minibatch: int = 256) -> float:
@@ -208,6 +213,17 @@ class Learner:
         return loss.item()
 
     # ---- acting -------------------------------------------------------------------------------
+    def snapshot(self, seed: int = 0) -> ActingPolicy:
+        """The policy as it is now, as an actor holds it (parameters copied), with its own stream."""
+        return ActingPolicy.from_module(self.algorithm, self.policy, self.head_sizes, self.cfg.net, self.norm, seed=seed)
+
     def act(self, obs: np.ndarray, masks: list[np.ndarray] | None = None, deterministic: bool = False):
-        """Actions and per-component log-probabilities for a batch of raw observations."""
-        return self.algorithm.act(self.policy, self.norm, self.generator, obs, masks, deterministic)
+        """Actions and per-component log-probabilities for a batch of raw observations, through
+        the acting path every actor takes. The acting policy's arrays share the parameters'
+        memory, so in-place updates reach it; an update that replaces a parameter's storage (TRPO's
+        step does) gives new views, and a resume a new normaliser."""
+        storage = tuple(p.data_ptr() for p in self.policy.parameters())
+        if storage != self._acting_storage:
+            self.acting.params, self._acting_storage = module_params(self.policy), storage
+        self.acting.norm = self.norm
+        return self.acting.act(obs, masks, deterministic)

@@ -43,6 +43,7 @@ def save_checkpoint(path: Path, learner: Learner, extra: dict) -> Path:
         "policy": learner.policy.state_dict(), "value": learner.value.state_dict(), "discriminator": learner.disc.state_dict(),
         "pv_optimizer": learner.pv_opt.state_dict(), "d_optimizer": learner.d_opt.state_dict(),
         "normalizer": learner.norm.state_dict(), "torch_rng": learner.generator.get_state(),
+        "acting_rng": json.dumps(learner.acting.rng.bit_generator.state),
         "updates": learner.updates, "extra": json.loads(json.dumps(extra)),
     })
 
@@ -58,5 +59,7 @@ def load_checkpoint(path: Path, expected_layout: str = LAYOUT_VERSION) -> tuple[
     learner.d_opt.load_state_dict(state["d_optimizer"])
     learner.norm = RunningNorm.from_state(state["normalizer"])
     learner.generator.set_state(state["torch_rng"])
+    if "acting_rng" in state:   # a checkpoint written without the acting stream starts a fresh one
+        learner.acting.rng.bit_generator.state = json.loads(state["acting_rng"])
     learner.updates = state["updates"]
     return learner, state["extra"]

@@ -35,6 +35,7 @@ import zenoh
 
 from moddec.common.algorithms import get_algorithm
 from moddec.common.batch import concat_batches
+from moddec.common.models.acting import module_params
 from moddec.common.progress import Stages, progress as progress_display
 from moddec.common.stack.observation import LAYOUT, LAYOUT_VERSION
 from moddec.common.wire.keys import DEFAULT_RUN, Keys
@@ -357,7 +358,7 @@ class LearnerService:
 
 def learner_weights(learner, run: str, version: int, training: str | None = None) -> tuple[str, bytes]:
     """The learner's policy as a weights message: (its checksum, the encoded bytes)."""
-    msg = weights_message(run, version, learner.cfg.algo, learner.policy, learner.norm, learner.cfg.net,
+    msg = weights_message(run, version, learner.cfg.algo, module_params(learner.policy), learner.norm, learner.cfg.net,
                           learner.obs_size, learner.head_sizes, LAYOUT_VERSION, training)
     return msg["checksum"], encode(msg)
 

@@ -32,7 +32,6 @@ from moddec.common.demos.collect import CollectConfig, ensure_dataset
 from moddec.common.demos.dataset import Dataset
 from moddec.common.demos.inference import InferenceConfig, InferredLabels, episode_count, infer_dataset
 from moddec.common.evaluation import policy_runner
-from moddec.common.models.acting import ActingPolicy
 from moddec.common.scenarios import expand_scenarios, get_scenario
 from moddec.common.sim.scene import Scene
 from moddec.common.stack.decision import DecisionSpace
@@ -408,8 +407,7 @@ class Trainer:
     def evaluate(self) -> dict:
         """The current policy on held-out seeds (sampling, as it trains, with an RNG of its own so
         training's random stream is untouched): success and collision rates, mean |jerk|."""
-        lr = self.learner
-        runner = policy_runner(ActingPolicy(lr.algorithm, lr.policy, lr.norm), hold=self.cfg.hold, commit=self.cfg.commit,
+        runner = policy_runner(self.learner.snapshot(), hold=self.cfg.hold, commit=self.cfg.commit,
                                safety_masks=self.cfg.safety_masks)
         metrics = []
         for variant in expand_scenarios(self.cfg.scenarios):

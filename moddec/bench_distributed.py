@@ -12,6 +12,7 @@ from pathlib import Path
 import click
 
 from moddec.common.demos.collect import CollectConfig, collect
+from moddec.common.models.acting import module_params
 from moddec.common.scenarios import get_scenario
 from moddec.learner.trainer import Trainer, TrainConfig
 
@@ -79,7 +80,7 @@ def default_weights(run: str) -> bytes:
     from moddec.learner.algo import Learner, LearnerConfig
 
     lr = Learner(LAYOUT.size, DecisionSpace().sizes, LearnerConfig())
-    return encode(weights_message(run, 0, "lbm", lr.policy, lr.norm, lr.cfg.net, lr.obs_size, lr.head_sizes,
+    return encode(weights_message(run, 0, "lbm", module_params(lr.policy), lr.norm, lr.cfg.net, lr.obs_size, lr.head_sizes,
                                   LAYOUT_VERSION))
 
 

@@ -155,12 +155,9 @@ def learner(run_id, session, max_lag, checkpoint_every, resume, drain_s, **opts)
 def actor(run_id, session, actor_id, index, restart, scenarios, seed, chunk_steps, hold, commit, max_chunks, health_file,
           debug_commands, spool_dir, drain_s) -> None:
     """One actor: a PyBullet scene driven through the modular stack by the latest weights."""
-    import torch
-
     from moddec.actor.service import ActorConfig, run_actor
 
     _logging("actor")
-    torch.set_num_threads(1)
     from moddec.common.wire.identity import process_name
 
     actor_id = actor_id or process_name()

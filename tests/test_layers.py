@@ -163,3 +163,15 @@ def test_the_built_wheel_holds_only_the_moddec_namespace_with_its_schemas(tmp_pa
                          cwd=tmp_path)
     assert out.returncode == 0, out.stderr
     assert out.stdout.strip() == "None"
+
+
+def test_acting_imports_neither_torch_nor_scipy_interpolate():
+    """An actor, an evaluation and the rule-based stack act in numpy: torch (about 2 s of an
+    actor's start) and scipy.interpolate stay out of their import graph."""
+    import subprocess
+    import sys
+
+    code = ("import sys; import moddec.actor.service, moddec.common.evaluation, moddec.common.wire.messages; "
+            "print(' '.join(m for m in ('torch', 'scipy.interpolate') if m in sys.modules))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "", f"imported by acting: {out.stdout.strip()}"

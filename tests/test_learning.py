@@ -6,6 +6,9 @@ import numpy as np
 import pytest
 import torch
 
+from moddec.common.algorithms import ALGORITHMS, LBM
+from moddec.common.models.acting import ActingPolicy, module_params
+from moddec.common.models.mlp import NetConfig, mlp_forward
 from moddec.common.models.networks import DecisionPolicy, Discriminator, ValueNet
 from moddec.common.models.normalizer import RunningNorm
 from moddec.common.batch import Batch
@@ -48,6 +51,13 @@ def test_gae_bootstraps_truncation_but_not_termination():
     assert np.allclose(adv, ret - v)
 
 
+def acting(policy, algorithm=LBM, seed: int = 0, net: NetConfig = NetConfig()) -> ActingPolicy:
+    """The numpy acting path on a torch policy's live parameters, with an identity normaliser."""
+    heads = getattr(policy, "head_sizes", ())
+    return ActingPolicy(algorithm, module_params(policy), heads, net, RunningNorm(policy.obs_size, clip=1e9, eps=0.0),
+                        seed=seed)
+
+
 def _identity_task(update, iterations: int = 40, seed: int = 0):
     """Train a two-head policy to name which planted class each observation belongs to, with
     ``update(policy, value, evaluate, batch, generator)`` as the policy step; greedy held-out accuracy per head."""
@@ -55,18 +65,21 @@ def _identity_task(update, iterations: int = 40, seed: int = 0):
     rng = np.random.default_rng(seed)
     policy, value = DecisionPolicy(6, HEADS), ValueNet(6)
     gen = torch.Generator().manual_seed(seed)
+    actor = acting(policy, seed=seed)
     results = []
     for _ in range(iterations):
         obs = rng.standard_normal((512, 6)).astype(np.float32)
         o = torch.as_tensor(obs)
-        out = policy.act(o, generator=gen)
-        reward = (out.actions.numpy() == planted(obs)).mean(axis=1)
+        actor.params = module_params(policy)   # TRPO's step replaces the parameters' storage
+        actions, log_prob = actor.act(obs)
+        reward = (actions == planted(obs)).mean(axis=1)
         adv, ret = compute_gae(reward, value(o).detach().numpy(), np.zeros(512), np.ones(512, bool), 0.99, 0.95)
-        batch = PPOBatch(out.log_prob, torch.as_tensor(adv), torch.as_tensor(ret), o)
-        acts = out.actions
+        batch = PPOBatch(torch.as_tensor(log_prob), torch.as_tensor(adv), torch.as_tensor(ret), o)
+        acts = torch.as_tensor(actions)
         results.append(update(policy, value, lambda idx: policy.evaluate(o[idx], acts[idx]), batch, gen))
     test = rng.standard_normal((2000, 6)).astype(np.float32)
-    greedy = policy.act(torch.as_tensor(test), deterministic=True).actions.numpy()
+    actor.params = module_params(policy)
+    greedy, _ = actor.act(test, deterministic=True)
     return (greedy == planted(test)).mean(axis=0), results
 
 
@@ -101,26 +114,72 @@ def test_trpo_learns_a_multi_head_identity_task_within_its_kl_limit():
 
 
 def test_masked_decisions_are_never_sampled_and_carry_no_probability():
-    policy = DecisionPolicy(6, HEADS)
-    obs = torch.randn(500, 6)
-    masks = [torch.tensor([[True, False, True]] * 500), torch.tensor([[False, False, False, True]] * 500)]
-    out = policy.act(obs, masks, generator=torch.Generator().manual_seed(1))
-    assert set(out.actions[:, 0].tolist()) <= {0, 2} and set(out.actions[:, 1].tolist()) == {3}
-    assert torch.allclose(out.log_prob[:, 1], torch.zeros(500))
+    actor = acting(DecisionPolicy(6, HEADS), seed=1)
+    obs = np.random.default_rng(0).standard_normal((500, 6)) * 5
+    masks = [np.array([[True, False, True]] * 500), np.array([[False, False, False, True]] * 500)]
+    actions, log_prob = actor.act(obs, masks)
+    assert set(actions[:, 0].tolist()) == {0, 2} and set(actions[:, 1].tolist()) == {3}
+    assert np.all(log_prob[:, 1] == 0.0)
 
 
-def test_acting_gives_what_evaluating_the_same_actions_gives_to_the_last_bit():
-    # act takes a fast path without distribution objects; evaluate (the training graph) goes through Categorical
+def test_a_decision_policy_acts_in_numpy_with_the_log_probabilities_torch_evaluates():
     policy = DecisionPolicy(6, HEADS)
-    obs = torch.randn(300, 6) * 3
-    masks = [torch.rand(300, k) < 0.7 for k in HEADS]
+    with torch.no_grad():   # logits far from uniform, so that a wrong sign or head would show
+        for p in policy.parameters():
+            p.mul_(40.0)
+    obs = np.random.default_rng(3).standard_normal((300, 6)).astype(np.float32) * 3
+    masks = [np.random.default_rng(4).random((300, k)) < 0.7 for k in HEADS]
     for m in masks:
         m[:, 0] = True
     for deterministic in (False, True):
-        out = policy.act(obs, masks, deterministic=deterministic, generator=torch.Generator().manual_seed(2))
+        actions, log_prob = acting(policy, seed=2).act(obs, masks, deterministic)
         with torch.no_grad():
-            ref = policy.evaluate(obs, out.actions, masks)
-        assert torch.equal(out.log_prob, ref.log_prob) and torch.equal(out.entropy, ref.entropy)
+            ref = policy.evaluate(torch.as_tensor(obs), torch.as_tensor(actions), [torch.as_tensor(m) for m in masks])
+        assert np.allclose(log_prob, ref.log_prob.numpy(), atol=1e-4, rtol=1e-5)
+        if deterministic:   # the most likely class of every head
+            for k in range(len(HEADS)):
+                lg = np.where(masks[k], policy.net(torch.as_tensor(obs)).detach().numpy()[:, sum(HEADS[:k]):sum(HEADS[:k + 1])], -np.inf)
+                assert np.array_equal(actions[:, k], lg.argmax(axis=1))
+
+
+def test_sampled_decisions_follow_the_policys_probabilities():
+    policy = DecisionPolicy(6, HEADS)
+    with torch.no_grad():
+        for p in policy.parameters():
+            p.mul_(20.0)
+    obs = np.tile(np.random.default_rng(5).standard_normal((1, 6)).astype(np.float32), (40_000, 1))
+    actions, _ = acting(policy, seed=6).act(obs)
+    with torch.no_grad():
+        logits = torch.split(policy.net(torch.as_tensor(obs[:1])), HEADS, dim=-1)
+    for k, lg in enumerate(logits):
+        p = torch.softmax(lg[0].double(), dim=-1).numpy()
+        freq = np.bincount(actions[:, k], minlength=HEADS[k]) / len(actions)
+        assert np.all(np.abs(freq - p) < 4 * np.sqrt(p * (1 - p) / len(actions)) + 1e-9), (freq, p)
+
+
+def test_a_control_policy_acts_in_numpy_with_the_log_densities_torch_evaluates():
+    e2e = ALGORITHMS["e2e"]
+    policy = e2e.make_policy(6, (), NetConfig())
+    obs = np.random.default_rng(7).standard_normal((20_000, 6)).astype(np.float32)
+    actions, log_prob = acting(policy, e2e, seed=8).act(obs)
+    with torch.no_grad():
+        ref = policy.evaluate(torch.as_tensor(obs), torch.as_tensor(actions))
+        mean = policy.distribution(torch.as_tensor(obs)).mean.numpy()
+    assert actions.dtype == np.float32 and np.allclose(log_prob, ref.log_prob.numpy(), atol=1e-5)
+    assert np.allclose((actions - mean).std(axis=0), np.exp(-0.7), rtol=0.03)   # the initial log-std
+    greedy, _ = acting(policy, e2e).act(obs, deterministic=True)
+    assert np.allclose(greedy, mean, atol=1e-6)
+
+
+@pytest.mark.parametrize("net", [NetConfig(), NetConfig(hidden=(16, 8, 4), activation="tanh")])
+@pytest.mark.parametrize("algo", sorted(ALGORITHMS))
+def test_the_numpy_layout_is_the_torch_networks_layout(algo, net):
+    algorithm = ALGORITHMS[algo]
+    policy = algorithm.make_policy(9, (3, 4, 6), net)
+    assert algorithm.param_shapes(9, (3, 4, 6), net) == {k: tuple(v.shape) for k, v in policy.state_dict().items()}
+    x = np.random.default_rng(9).standard_normal((5, 9)).astype(np.float32)
+    with torch.no_grad():
+        assert np.allclose(mlp_forward(module_params(policy), x, net), policy.net(torch.as_tensor(x)).numpy(), atol=1e-6)
 
 
 @pytest.mark.slow
@@ -219,3 +278,19 @@ def test_reaching_the_goal_bootstraps_while_crashes_end_the_return():
                   ["success", "collision", "", "stall"], obs.copy())
     assert absorbing_steps(batch, GAILConfig()).tolist() == [False, True, False, True]
     assert absorbing_steps(batch, GAILConfig(bootstrap_success=False)).tolist() == [True, True, False, True]
+
+
+def test_the_learner_acts_with_its_current_parameters_after_in_place_and_replacing_updates():
+    from torch.nn.utils import parameters_to_vector, vector_to_parameters
+
+    learner = Learner(6, HEADS, LearnerConfig(optimizer="trpo"))
+    obs = np.random.default_rng(10).standard_normal((64, 6))
+    before = learner.act(obs, deterministic=True)[1]
+    vector_to_parameters(parameters_to_vector(learner.policy.parameters()) * 30.0, learner.policy.parameters())
+    replaced = learner.act(obs, deterministic=True)[1]   # TRPO's step: new storage for every parameter
+    assert not np.allclose(before, replaced)
+    assert np.array_equal(replaced, learner.snapshot().act(obs, deterministic=True)[1])
+    with torch.no_grad():                                 # an optimiser's step: in place
+        for p in learner.policy.parameters():
+            p.mul_(0.5)
+    assert np.array_equal(learner.act(obs, deterministic=True)[1], learner.snapshot().act(obs, deterministic=True)[1])

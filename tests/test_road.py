@@ -195,3 +195,23 @@ def test_builder_refuses_bad_layouts():
         b.build()
     with pytest.raises(KeyError, match="unknown map"):
         build_map("atlantis")
+
+
+@pytest.mark.parametrize("ends", ["natural", "clamped", "one clamped"])
+def test_the_lane_spline_is_scipys_cubic_spline(ends):
+    from scipy.interpolate import CubicSpline
+
+    from moddec.common.road.spline import CubicSpline2D
+
+    rng = np.random.default_rng(len(ends))
+    x = np.concatenate([[0.0], np.cumsum(rng.uniform(0.5, 4.0, 30))])
+    y = rng.normal(size=(31, 2)) * 5
+    a, b = np.array([0.8, 0.6]), np.array([0.0, -1.0])
+    mine, bc = {"natural": (CubicSpline2D(x, y), "natural"),
+                "clamped": (CubicSpline2D(x, y, a, b), ((1, a), (1, b))),
+                "one clamped": (CubicSpline2D(x, y, None, b), ((2, np.zeros(2)), (1, b)))}[ends]
+    ref = CubicSpline(x, y, bc_type=bc)
+    q = np.linspace(-2.0, x[-1] + 2.0, 1001)   # beyond the ends too: both continue the end pieces
+    for nu in (0, 1, 2):
+        assert np.allclose(mine(q, nu), ref(q, nu), atol=1e-9, rtol=0)
+    assert mine(3.7).shape == (2,) and np.allclose(mine(3.7), ref(3.7), atol=1e-12)

@@ -10,6 +10,7 @@ from jsonschema import Draft202012Validator
 
 from moddec.common.batch import concat_batches
 from moddec.common.collector import Collector
+from moddec.common.models.acting import module_params
 from moddec.common.proto import schema
 from moddec.common.scenarios import get_scenario
 from moddec.common.stack.decision import DecisionSpace
@@ -29,7 +30,7 @@ def _learner(algo="lbm"):
 
 
 def _weights(learner, version=0):
-    return weights_message(RUN, version, learner.cfg.algo, learner.policy, learner.norm, learner.cfg.net,
+    return weights_message(RUN, version, learner.cfg.algo, module_params(learner.policy), learner.norm, learner.cfg.net,
                            learner.obs_size, learner.head_sizes, LAYOUT_VERSION)
 
 

@@ -4,7 +4,8 @@ tensors), written atomically and read with every check, and the acting policy a 
 Reading a policy to drive with needs nothing of learning (no value net, discriminator or
 optimisers), so it lives here where evaluation can use it; the learner's checkpoints
 (``moddec.learner.checkpoint``) write and read the full training state through the same file
-functions. No pickle of arbitrary objects: tensors go through ``torch.save`` with ``weights_only``
+functions. Torch is imported only to read or write the payload (an acting policy is numpy). No
+pickle of arbitrary objects: tensors go through ``torch.save`` with ``weights_only``
 loading, and everything else is plain data (numbers, strings, lists, dicts).
 """
 
@@ -15,11 +16,9 @@ import io
 import os
 from pathlib import Path
 
-import torch
-
 from moddec.common.algorithms import get_algorithm
 from moddec.common.models.acting import ActingPolicy
-from moddec.common.models.networks import NetConfig
+from moddec.common.models.mlp import NetConfig
 from moddec.common.models.normalizer import RunningNorm
 from moddec.common.stack.observation import LAYOUT_VERSION
 
@@ -45,6 +44,7 @@ def write_checkpoint_file(path: Path, state: dict) -> Path:
     """Write ``state`` to ``path`` atomically (temporary file, fsync, rename)."""
     state = {"format": CHECKPOINT_FORMAT, "format_version": CHECKPOINT_VERSION, "layout_version": LAYOUT_VERSION,
              **state}
+    import torch
     buf = io.BytesIO()
     torch.save(state, buf)
     data = buf.getvalue()
@@ -75,6 +75,7 @@ def read_checkpoint_file(path: Path, expected_layout: str = LAYOUT_VERSION) -> d
     digest, _, data = raw[len(HEADER):].partition(b"\n")
     if hashlib.sha256(data).hexdigest().encode() != digest:
         raise CheckpointError(f"{path}: checksum mismatch (corrupt, truncated or modified)")
+    import torch
     try:
         state = torch.load(io.BytesIO(data), weights_only=True)
     except Exception as e:  # torch raises many types for a damaged file
@@ -96,6 +97,10 @@ def load_policy(path: Path, seed: int = 0) -> tuple[ActingPolicy, dict]:
     state = read_checkpoint_file(path)
     cfg = state["config"]
     algorithm = get_algorithm(cfg["algo"])
-    policy = algorithm.make_policy(state["obs_size"], tuple(state["head_sizes"]), net_config_from_dict(cfg["net"]))
-    policy.load_state_dict(state["policy"])
-    return ActingPolicy(algorithm, policy, RunningNorm.from_state(state["normalizer"]), seed=seed), state["extra"]
+    params = {k: v.numpy() for k, v in state["policy"].items()}
+    try:
+        policy = ActingPolicy(algorithm, params, tuple(state["head_sizes"]), net_config_from_dict(cfg["net"]),
+                              RunningNorm.from_state(state["normalizer"]), seed=seed)
+    except ValueError as e:
+        raise CheckpointError(f"{path}: {e}") from None
+    return policy, state["extra"]

@@ -1,5 +1,7 @@
-"""The learned parts: a decision policy with three masked categorical heads, a value network, a
-Gaussian control policy (the end-to-end baseline) and a discriminator on (state, control).
+"""The learned parts, in torch, for learning: a decision policy with three masked categorical
+heads, a value network, a Gaussian control policy (the end-to-end baseline) and a discriminator on
+(state, control). Actors run the policy networks in numpy (``moddec.common.models.acting``) from
+the same layout (``moddec.common.models.mlp``).
 
 Defaults follow the paper's appendix: two hidden layers of 32 ReLU units.
 """
@@ -12,16 +14,9 @@ import torch
 from torch import nn
 from torch.distributions import Categorical, Normal
 
-MASKED_LOGIT = -1e9  # a masked decision gets this logit: probability 0, never sampled
+from moddec.common.models.mlp import LOG_STD_RANGE, MASKED_LOGIT, NetConfig
 
-
-@dataclass(frozen=True)
-class NetConfig:
-    hidden: tuple[int, ...] = (32, 32)
-    activation: str = "relu"
-
-    def make_activation(self) -> nn.Module:
-        return {"relu": nn.ReLU, "tanh": nn.Tanh}[self.activation]()
+TORCH_ACTIVATIONS = {"relu": nn.ReLU, "tanh": nn.Tanh}
 
 
 def mlp(inputs: int, outputs: int, cfg: NetConfig, out_gain: float = 1.0) -> nn.Sequential:
@@ -31,7 +26,7 @@ def mlp(inputs: int, outputs: int, cfg: NetConfig, out_gain: float = 1.0) -> nn.
         lin = nn.Linear(width, h)
         nn.init.orthogonal_(lin.weight, gain=2 ** 0.5)
         nn.init.zeros_(lin.bias)
-        layers += [lin, cfg.make_activation()]
+        layers += [lin, TORCH_ACTIVATIONS[cfg.activation]()]
         width = h
     out = nn.Linear(width, outputs)
     nn.init.orthogonal_(out.weight, gain=out_gain)
@@ -76,30 +71,10 @@ class DecisionPolicy(nn.Module):
         ent = torch.stack([d.entropy() for d in dists], dim=-1)
         return HeadOutput(actions, lp, ent)
 
-    @torch.no_grad()
-    def act(self, obs: torch.Tensor, masks: list[torch.Tensor] | None = None, deterministic: bool = False,
-            generator: torch.Generator | None = None) -> HeadOutput:
-        """One forward pass and no distribution objects (a decision is taken at every tick, and the
-        objects cost more than the network); the values are Categorical's to the last bit:
-        normalised logits, their softmax, the entropy of clamped log-probabilities."""
-        acts, lps, ents = [], [], []
-        for lg in self._logits(obs, masks):
-            logp = lg - lg.logsumexp(dim=-1, keepdim=True)
-            p = torch.softmax(logp, dim=-1)
-            a = p.argmax(dim=-1) if deterministic else torch.multinomial(p, 1, generator=generator).squeeze(-1)
-            acts.append(a)
-            lps.append(logp.gather(-1, a.unsqueeze(-1)).squeeze(-1))
-            ents.append(-(torch.clamp(logp, min=torch.finfo(logp.dtype).min) * p).sum(-1))
-        return HeadOutput(torch.stack(acts, dim=-1), torch.stack(lps, dim=-1), torch.stack(ents, dim=-1))
-
-
-LOG_STD_RANGE = (-3.0, 0.0)
-
 
 class GaussianControlPolicy(nn.Module):
     """The end-to-end baseline: a Gaussian over absolute controls (steer, throttle_brake) with a
-    state-independent log-std kept within ``LOG_STD_RANGE`` (a std above 1 only explores beyond the
-    [-1, 1] the environment clips to: the entropy bonus would otherwise grow it without bound)."""
+    state-independent log-std kept within ``LOG_STD_RANGE``."""
 
     def __init__(self, obs_size: int, action_size: int = 2, cfg: NetConfig = NetConfig(), init_log_std: float = -0.7) -> None:
         super().__init__()
@@ -114,15 +89,6 @@ class GaussianControlPolicy(nn.Module):
     def evaluate(self, obs: torch.Tensor, actions: torch.Tensor) -> HeadOutput:
         d = self.distribution(obs)
         return HeadOutput(actions, d.log_prob(actions), d.entropy())
-
-    @torch.no_grad()
-    def act(self, obs: torch.Tensor, deterministic: bool = False, generator: torch.Generator | None = None) -> HeadOutput:
-        d = self.distribution(obs)   # one forward pass serves the sample and its log-probability
-        if deterministic:
-            a = d.mean
-        else:
-            a = d.mean + d.stddev * torch.randn(d.mean.shape, generator=generator)
-        return HeadOutput(a, d.log_prob(a), d.entropy())
 
 
 class ValueNet(nn.Module):

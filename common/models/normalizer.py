@@ -8,7 +8,6 @@ operator-precedence slip, and never sent the statistics to its actors).
 from __future__ import annotations
 
 import numpy as np
-import torch
 
 
 class RunningNorm:
@@ -41,12 +40,18 @@ class RunningNorm:
         self.count = total
 
     def __call__(self, x):
-        """Normalise a numpy array or a torch tensor (same type out)."""
-        if isinstance(x, torch.Tensor):
+        """Normalise a numpy array or a torch tensor (same type out; torch is not imported for arrays)."""
+        if type(x).__module__.startswith("torch"):
+            import torch
+
             mean = torch.as_tensor(self.mean, dtype=x.dtype)
             std = torch.as_tensor(self.std, dtype=x.dtype)
             return torch.clamp((x - mean) / std, -self.clip, self.clip)
-        return np.clip((np.asarray(x) - self.mean) / self.std, -self.clip, self.clip).astype(np.float32)
+        key = (self.count, id(self.mean), id(self.m2))   # every change replaces the arrays or the count
+        if getattr(self, "_key", None) != key:
+            self._key, self._mean, self._std = key, self.mean.copy(), self.std
+        y = (np.asarray(x, dtype=np.float64) - self._mean) / self._std
+        return np.minimum(np.maximum(y, -self.clip), self.clip).astype(np.float32)
 
     def state_dict(self) -> dict:
         return {"size": self.size, "clip": self.clip, "count": self.count, "mean": self.mean.tolist(), "m2": self.m2.tolist()}

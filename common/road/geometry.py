@@ -15,7 +15,8 @@ from abc import ABC, abstractmethod
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy.interpolate import CubicSpline
+
+from moddec.common.road.spline import CubicSpline2D
 
 TWO_PI = 2.0 * math.pi
 
@@ -184,19 +185,18 @@ class PolylineGeometry(Geometry):
             raise ValueError("a polyline lane has repeated consecutive points")
         u = np.concatenate([[0.0], np.cumsum(chord)])
         if start_heading is None and end_heading is None:
-            bc = "natural" if len(pts) > 2 else ((1, (0.0, 0.0)), (1, (0.0, 0.0)))
+            if len(pts) > 2:
+                ends = (None, None)   # natural
+            else:                     # a straight segment
+                h = math.atan2(pts[1, 1] - pts[0, 1], pts[1, 0] - pts[0, 0])
+                ends = ((math.cos(h), math.sin(h)),) * 2
         else:
             h0 = start_heading if start_heading is not None else math.atan2(*(pts[1] - pts[0])[::-1])
             h1 = end_heading if end_heading is not None else math.atan2(*(pts[-1] - pts[-2])[::-1])
-            bc = ((1, np.array([math.cos(h0), math.sin(h0)])), (1, np.array([math.cos(h1), math.sin(h1)])))
-        if len(pts) == 2 and start_heading is None and end_heading is None:
-            h = math.atan2(pts[1, 1] - pts[0, 1], pts[1, 0] - pts[0, 0])
-            bc = ((1, np.array([math.cos(h), math.sin(h)])), (1, np.array([math.cos(h), math.sin(h)])))
-        self._spline = CubicSpline(u, pts, bc_type=bc)
-        self._d1 = self._spline.derivative(1)
-        self._d2 = self._spline.derivative(2)
+            ends = ((math.cos(h0), math.sin(h0)), (math.cos(h1), math.sin(h1)))
+        self._spline = CubicSpline2D(u, pts, *ends)
         table_u = np.linspace(0.0, u[-1], max(2, int(math.ceil(u[-1] / self._TABLE_STEP)) + 1))
-        speed = np.hypot(*self._d1(table_u).T)
+        speed = np.hypot(*self._spline.d1(table_u).T)
         table_s = np.concatenate([[0.0], np.cumsum(0.5 * (speed[1:] + speed[:-1]) * np.diff(table_u))])
         self._table_u, self._table_s = table_u, table_s
         self.length = float(table_s[-1])
@@ -209,7 +209,7 @@ class PolylineGeometry(Geometry):
         s = np.asarray(s, dtype=float)
         u = self._u(np.clip(s, 0.0, self.length))
         c = self._spline(u)
-        t = self._d1(u)
+        t = self._spline.d1(u)
         t = t / np.linalg.norm(t, axis=-1, keepdims=True)
         beyond = np.minimum(s, 0.0) + np.maximum(s - self.length, 0.0)
         return c + t * beyond[..., None], t
@@ -225,7 +225,7 @@ class PolylineGeometry(Geometry):
 
     def curvature(self, s):
         u = self._u(np.clip(np.asarray(s, dtype=float), 0.0, self.length))
-        d1, d2 = self._d1(u), self._d2(u)
+        d1, d2 = self._spline.d1(u), self._spline.d2(u)
         return (d1[..., 0] * d2[..., 1] - d1[..., 1] * d2[..., 0]) / np.linalg.norm(d1, axis=-1) ** 3
 
     def project(self, x, y):
@@ -237,7 +237,7 @@ class PolylineGeometry(Geometry):
         u_end = float(self._table_u[-1])
         for _ in range(20):
             r = self._spline(u) - p
-            d1, d2 = self._d1(u), self._d2(u)
+            d1, d2 = self._spline.d1(u), self._spline.d2(u)
             g = r @ d1
             dg = d1 @ d1 + r @ d2
             step = g / dg if dg > 1e-9 else g / (d1 @ d1)
@@ -247,7 +247,7 @@ class PolylineGeometry(Geometry):
                 break
             u = u_new
         c = self._spline(u)
-        t = self._d1(u)
+        t = self._spline.d1(u)
         t = t / np.linalg.norm(t)
         r = p - c
         s = float(np.interp(u, self._table_u, self._table_s))

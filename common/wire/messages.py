@@ -16,12 +16,11 @@ from functools import lru_cache
 
 import msgpack
 import numpy as np
-import torch
 
 from moddec.common.algorithms import get_algorithm
 from moddec.common.batch import Batch
 from moddec.common.models.acting import ActingPolicy
-from moddec.common.models.networks import NetConfig
+from moddec.common.models.mlp import NetConfig
 from moddec.common.models.normalizer import RunningNorm
 from moddec.common.proto import schema
 
@@ -255,9 +254,11 @@ def _weights_digest(tensors: dict[str, bytes], mean: bytes, m2: bytes) -> str:
     return h.hexdigest()
 
 
-def weights_message(run: str, version: int, algo: str, policy: torch.nn.Module, norm: RunningNorm, net: NetConfig,
+def weights_message(run: str, version: int, algo: str, params: dict[str, np.ndarray], norm: RunningNorm, net: NetConfig,
                     obs_size: int, head_sizes: tuple[int, ...], layout_version: str, training: str | None = None) -> dict:
-    tensors = {k: pack_array(v.detach().numpy(), "<f4") for k, v in policy.state_dict().items()}
+    """``params``: the policy network's parameters by their ``state_dict`` names
+    (``moddec.common.models.acting.module_params``)."""
+    tensors = {k: pack_array(v, "<f4") for k, v in params.items()}
     mean, m2 = pack_array(norm.mean, "<f8"), pack_array(norm.m2, "<f8")
     digest = _weights_digest({k: t["data"] for k, t in tensors.items()}, mean["data"], m2["data"])
     return message("weights", run, version=version, algo=algo, layout_version=layout_version, obs_size=obs_size,
@@ -294,19 +295,19 @@ def _policy_from_weights(msg: dict, layout_version: str, seed: int) -> ActingPol
     try:
         net = NetConfig(hidden=tuple(msg["net"]["hidden"]), activation=msg["net"]["activation"])
         algorithm = get_algorithm(msg["algo"])
-        policy = algorithm.make_policy(obs_size, sizes, net)
-        shapes = {k: tuple(v.shape) for k, v in policy.state_dict().items()}
+        if not all(isinstance(n, int) and n > 0 for n in sizes):
+            raise WireError("invalid", f"weights head_sizes {list(sizes)} are not positive integers")
+        shapes = algorithm.param_shapes(obs_size, sizes, net)
         if set(shapes) != set(tensors):
             raise WireError("invalid", f"weights tensors {sorted(tensors)} do not match the policy's {sorted(shapes)}")
-        state = {k: torch.from_numpy(unpack_array(tensors[k], k, "<f4", shapes[k]).copy()) for k in shapes}
-        policy.load_state_dict(state)
+        params = {k: unpack_array(tensors[k], k, "<f4", shapes[k]) for k in shapes}
     except (KeyError, TypeError, ValueError) as e:
         raise WireError("invalid", f"weights message: {e}") from None
     norm = RunningNorm(obs_size, float(norm_msg["clip"]))
     norm.count = int(norm_msg["count"])
     norm.mean = unpack_array(norm_msg["mean"], "norm.mean", "<f8", (obs_size,)).copy()
     norm.m2 = unpack_array(norm_msg["m2"], "norm.m2", "<f8", (obs_size,)).copy()
-    return ActingPolicy(algorithm, policy, norm, seed=seed, version=_int(msg, "version"))
+    return ActingPolicy(algorithm, params, sizes, net, norm, seed=seed, version=_int(msg, "version"))
 
 
 # ---- acknowledgements ----------------------------------------------------------------------------

@@ -74,17 +74,19 @@ class Segment:
 
 class Collector:
     def __init__(self, scenario: ScenarioConfig, learner: Policy, seed: int, stride: int = 1_000_003, hold: int = 1,
-                 first_episode: int = 0, safety_masks: bool = True, commit: int = 0) -> None:
+                 first_episode: int = 0, safety_masks: bool = True, commit: int = 0,
+                 junction_safety: bool = False) -> None:
         """``first_episode``: the index of the episode to start with (a resumed run continues
         with the seeds its collectors had not used yet); ``safety_masks`` False leaves the
-        decisions masked by the road's rules only (the paper's decision space); ``hold`` and
+        decisions masked by the road's rules only (the paper's decision space), ``junction_safety``
+        adds the junction check to them (``stack_driver``); ``hold`` and
         ``commit``: when the policy decides (``StackDriver``)."""
         self.scene = Scene(scenario, visuals=False)
         self.learner = learner
         self.observer = LocalMapObserver()
         self.hold, self.commit = hold, commit
         if learner.algorithm.acts_through_stack:
-            self.stack: StackDriver | None = StackDriver(PolicyAgent(learner), stack_driver(safety_masks),
+            self.stack: StackDriver | None = StackDriver(PolicyAgent(learner), stack_driver(safety_masks, junction_safety),
                                                          observer=self.observer, hold=hold, commit=commit)
             driver = self.stack
         else:

@@ -75,6 +75,9 @@ class LearnerServiceConfig:
         if not self.train.safety_masks:
             raise ValueError("--no-safety-masks is for single-process training: the actors mask decisions with the "
                              "stack's safety masks")
+        if self.train.junction_safety:
+            raise ValueError("--junction-safety is for single-process training: the actors mask decisions with the "
+                             "stack's default safety masks")
         if self.train.envs != 0:
             object.__setattr__(self, "train", dataclasses.replace(self.train, envs=0))
 

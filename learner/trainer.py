@@ -54,6 +54,8 @@ class TrainConfig:
     envs: int = 2                  # environment copies in this process (0: experience comes from remote actors)
     safety_masks: bool = True      # LBM: RSS safety masks on the decisions (moddec's; False: the road's rules only,
                                    # as in the paper). Single-process training only
+    junction_safety: bool = False  # LBM with safety masks: also yield at junctions to traffic with priority, and stop
+                                   # at the line (DecisionSpace.junction_safety). Single-process training only
     hold: int = 1                  # LBM: a new decision every `hold` ticks (re-planned every tick); held ticks train
                                    # the value only, the policy learns from the ticks where it decided
     commit: int = 0                # LBM: a decision holds until done or void (its goal driven, another car ahead, a
@@ -101,7 +103,8 @@ class TrainConfig:
                 "anchor": self.anchor if warm else 0.0, "anchor_halflife": self.anchor_halflife,
                 "anchor_floor": self.anchor_floor if warm else 0.0,
                 **({"bc_warm_start": self.bc_warm_start} if self.bc_warm_start else {}),
-                **({} if self.safety_masks else {"safety_masks": False})}
+                **({} if self.safety_masks else {"safety_masks": False}),
+                **({"junction_safety": True} if self.junction_safety else {})}
 
     def anchor_weight(self, iteration: int) -> float:
         """The anchor's weight after ``iteration`` updates: halving, but never below the floor."""
@@ -122,6 +125,8 @@ class TrainConfig:
         if not 0.0 <= self.anchor_floor <= 1.0:
             raise ValueError(f"anchor_floor must be a fraction in [0, 1] of the anchor's weight, got {self.anchor_floor}")
         check_schedule(self.hold, self.commit)
+        if self.junction_safety and not self.safety_masks:
+            raise ValueError("junction_safety is part of the safety masks: it needs safety_masks on")
         if self.steps < self.batch and not (self.steps == 0 and self.uses_inferred_decisions):
             raise ValueError(f"steps ({self.steps}) must be at least one batch ({self.batch}), or 0 for the warm "
                              "start alone (no GAIL; LBM with --warm-start > 0)")
@@ -340,7 +345,7 @@ class Trainer:
         for i in range(self.cfg.envs):
             self.collectors.append(Collector(scenarios[i % len(scenarios)], self.learner, seed=self.cfg.seed * 7919 + i,
                                              hold=self.cfg.hold, commit=self.cfg.commit, safety_masks=self.cfg.safety_masks,
-                                             first_episode=first_episodes[i] if i < len(first_episodes) else 0))
+                                             junction_safety=self.cfg.junction_safety, first_episode=first_episodes[i] if i < len(first_episodes) else 0))
 
     def _require_prepared(self) -> None:
         if not self.prepared:
@@ -355,6 +360,7 @@ class Trainer:
         extra = {"iteration": self.iteration, "env_steps": self.env_steps, "dataset_hash": self.dataset.content_hash,
                  "scenarios": list(self.cfg.scenarios), "algo": self.cfg.algo, "history": self.history,
                  "hold": self.cfg.hold, "commit": self.cfg.commit, "safety_masks": self.cfg.safety_masks,
+                 "junction_safety": self.cfg.junction_safety,
                  "collector_episodes": [c.episode for c in self.collectors], "caller": self.checkpoint_extra}
         return save_checkpoint(self.out / name, self.learner, extra)
 
@@ -408,7 +414,7 @@ class Trainer:
         """The current policy on held-out seeds (sampling, as it trains, with an RNG of its own so
         training's random stream is untouched): success and collision rates, mean |jerk|."""
         runner = policy_runner(self.learner.snapshot(), hold=self.cfg.hold, commit=self.cfg.commit,
-                               safety_masks=self.cfg.safety_masks)
+                               safety_masks=self.cfg.safety_masks, junction_safety=self.cfg.junction_safety)
         metrics = []
         for variant in expand_scenarios(self.cfg.scenarios):
             scene = Scene(variant, visuals=False)

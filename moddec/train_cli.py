@@ -50,6 +50,9 @@ TRAIN_OPTIONS = [
     _train_option("--safety-masks/--no-safety-masks", "safety_masks",
                   "LBM: mask RSS-unsafe speeds and lane changes (moddec's; --no-safety-masks: the road's rules only, as in "
                   "the paper; single process only).", env=False),
+    _train_option("--junction-safety/--no-junction-safety", "junction_safety",
+                  "LBM with safety masks: also yield at junctions to traffic with priority and stop at the line (single "
+                  "process only).", env=False),
     _train_option("--anchor", "anchor",
                   "LBM with warm start: weight of the inferred decisions' likelihood after each update, halved every "
                   "25 updates down to --anchor-floor (behaviour cloning as a regulariser; 0: none)."),

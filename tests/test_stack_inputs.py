@@ -325,3 +325,40 @@ def test_junction_safety_counts_on_no_more_speed_than_the_car_ahead_allows():
         assert junction_stop(space, scene) == pytest.approx(15.0, abs=0.3)   # behind it the ego cannot clear in time
     finally:
         scene.close()
+
+
+class _Hasty:
+    """Takes the longest goal and the fastest fixed speed the masks allow."""
+
+    def reset(self, scene) -> None:
+        pass
+
+    def act(self, obs, masks, scene) -> AgentOutput:
+        speeds = masks.speed[:len(DecisionSpace().target_speeds)]
+        return AgentOutput((1, int(np.flatnonzero(masks.distance)[-1]), int(np.flatnonzero(speeds)[-1])), (0.0, 0.0, 0.0))
+
+
+@pytest.mark.parametrize("name", JUNCTIONS)
+def test_a_yielding_ego_stops_at_a_near_line_though_the_shortest_goal_lies_past_it(name):
+    from moddec.common.stack.decision import JUNCTION_SLACK, junction_stop
+    from moddec.common.stack.rollout import StackDriver
+    space = DecisionSpace(junction_safety=True)
+    scene, c = _at_a_junction(name, 3.0, 3.0, 15.0, 8.0)   # 3 m before the line at 11 km/h; a car 2 s from the point
+    try:
+        assert min(space.goal_distances) > 3.0 + JUNCTION_SLACK    # no decision's goal is before the line
+        line = scene.route.starts[scene.route.lane_ids.index(c.stop_lane)]
+        stack = StackDriver(_Hasty(), ModularDriver(space=space))
+        stack.reset(scene)
+        past, yielded = [], 0
+        for _ in range(100):
+            if junction_stop(space, scene) is None:
+                break                                   # the car has gone by: the ego may go
+            yielded += 1
+            scene.step(stack.act(scene))
+            past.append(scene.route_pos.s - line)
+        assert yielded >= 10 and max(past) <= JUNCTION_SLACK + 0.3, (yielded, max(past))
+        # it yielded until the car had gone by, not until it was too close to stop (committed)
+        _, dists = scene.traffic.approach_distances(scene.traffic.conflicts.index(c))
+        assert np.all(dists < 0.0), dists
+    finally:
+        scene.close()

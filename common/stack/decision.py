@@ -269,7 +269,7 @@ def junction_stop(space: DecisionSpace, scene) -> float | None:
     leader = _leader(scene)
     a = max(space.safety_accel, 0.1)
     stop = None
-    for c in conflicts_ahead(scene, space.junction_range):
+    for c in conflicts_ahead(scene, space.junction_range, behind=JUNCTION_SLACK):
         if _committed(space, v, c.to_stop):
             continue
         d = max(c.to_point, 0.0) + length + 2.0

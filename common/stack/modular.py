@@ -8,11 +8,26 @@ the same state (used to invert g_s for decision inference).
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
-from moddec.common.control.pid import ControllerConfig, ControllerState, ControlOutput, control
+from moddec.common.control.pid import (
+    ControllerConfig,
+    ControllerState,
+    ControlOutput,
+    control,
+)
 from moddec.common.planning.planner import Planner, PlannerConfig, Trajectory
-from moddec.common.stack.decision import KEEP, Decision, DecisionMasks, DecisionSpace, check_decision, follow_target
+from moddec.common.stack.decision import (
+    KEEP,
+    Decision,
+    DecisionMasks,
+    DecisionSpace,
+    check_decision,
+    follow_target,
+    junction_stop,
+)
+
+YIELD_GOAL = 0.25   # m: the shortest goal of a stop at a line the ego is at (a plan needs a goal ahead)
 
 
 @dataclass(frozen=True)
@@ -63,6 +78,20 @@ class ModularDriver:
             speed = self.space.target_speeds[decision.speed] / 3.6
         return Target(offset, self.space.goal_distances[decision.distance], speed)
 
+    def now(self, target: Target, decision: Decision, scene) -> Target:
+        """The target a decision drives at this tick: a follow decision's speed tracks the car
+        ahead as it is now; with junction safety, a goal beyond a stop line the ego must yield at
+        (``junction_stop``) ends at the line, at rest (the shortest goal distance can lie past a
+        near line, and a plan to it would stop inside the junction)."""
+        space = self.space
+        if decision.speed == space.follow_index:
+            target = replace(target, speed=follow_target(space, scene, target.lateral_offset))
+        if space.safety and space.junction_safety:
+            stop = junction_stop(space, scene)
+            if stop is not None and target.goal_distance > max(stop, YIELD_GOAL):
+                target = replace(target, goal_distance=max(stop, YIELD_GOAL), speed=0.0)
+        return target
+
     def plan(self, target: Target, scene) -> Trajectory:
         """Re-plan from the measured pose and speed (receding horizon, as the authors did) and from
         the acceleration the committed plan expects now, while the car keeps to that plan's speed."""
@@ -103,12 +132,15 @@ class ModularDriver:
         """Check, resolve, plan and control; the controller state advances."""
         d = check_decision(self.space, decision, masks)
         target = self.target(d, scene)
-        out = self.preview(target, scene)
+        out = self.preview(self.now(target, d, scene), scene)
         self.commit(out)
         return d, target, out
 
 
-def stack_driver(safety_masks: bool = True) -> ModularDriver:
+def stack_driver(safety_masks: bool = True, junction_safety: bool = False) -> ModularDriver:
     """The stack a learned decision policy drives through, in training and in evaluation alike:
-    with the RSS safety masks (moddec's default) or with the road's rules alone (the paper's)."""
-    return ModularDriver(space=DecisionSpace(safety=safety_masks))
+    with the RSS safety masks (moddec's default) or with the road's rules alone (the paper's);
+    ``junction_safety``: the masks also yield at junctions (``DecisionSpace.junction_safety``)."""
+    if junction_safety and not safety_masks:
+        raise ValueError("junction safety is part of the safety masks: it needs them on")
+    return ModularDriver(space=DecisionSpace(safety=safety_masks, junction_safety=junction_safety))

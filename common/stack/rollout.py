@@ -10,7 +10,7 @@ ends with its termination and metrics.
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -20,7 +20,7 @@ from moddec.common.sim.outcome import EpisodeMetrics
 from moddec.common.sim.perception import lane_neighbours
 from moddec.common.sim.scene import Scene
 from moddec.common.stack.agent import AgentOutput, DecisionAgent
-from moddec.common.stack.decision import Decision, DecisionMasks, check_decision, compute_masks, follow_target
+from moddec.common.stack.decision import Decision, DecisionMasks, check_decision, compute_masks
 from moddec.common.stack.modular import ModularDriver, Target
 from moddec.common.stack.observation import LocalMapObserver, validate_observation
 from moddec.common.stack.rule_based import RuleBasedAgent
@@ -116,9 +116,7 @@ class StackDriver:
             if self.commit:
                 self._taken = situation(scene)
         d, target, out = self._held
-        if not decide and d.speed == space.follow_index:   # a held follow decision follows the leader as it is now
-            target = replace(target, speed=follow_target(space, scene, target.lateral_offset))
-        control = self.driver.preview(target, scene)
+        control = self.driver.preview(self.driver.now(target, d, scene), scene)
         self.fallbacks += int(self.driver.last_plan.used_fallback)
         u = self.driver.commit(control)
         self._tick += 1

@@ -309,3 +309,14 @@ def test_lbm_can_train_without_the_safety_masks_and_is_evaluated_without_them(da
         default.close()
     with pytest.raises(ValueError, match="no-safety-masks is for single-process training"):
         LearnerServiceConfig(train=TrainConfig(safety_masks=False))
+
+
+def test_junction_safety_is_part_of_the_safety_masks_and_of_single_process_training():
+    from moddec.learner.service import LearnerServiceConfig
+
+    with pytest.raises(ValueError, match="needs safety_masks"):
+        TrainConfig(junction_safety=True, safety_masks=False)
+    assert TrainConfig(junction_safety=True).summary()["junction_safety"] is True
+    assert "junction_safety" not in TrainConfig().summary()       # off: not in the summary, so finished runs still match
+    with pytest.raises(ValueError, match="single-process"):
+        LearnerServiceConfig(train=TrainConfig(junction_safety=True))

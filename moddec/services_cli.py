@@ -305,6 +305,29 @@ def bench_startup(scenario, repeats, chunk_steps, port) -> None:
     run_startup_bench(scenario, repeats, chunk_steps, port)
 
 
+@click.command("learner")
+@click.option("--scenario", "-s", default="crossroad_merge@25", show_default=True, help="Where the recorded chunks come from.")
+@click.option("--actors", "levels", default="1,2,4,8,16,32,64,128", show_default=True,
+              help="Numbers of simulated actors to try, in order (comma-separated).")
+@click.option("--seconds", type=float, default=5.0, show_default=True, help="Measured seconds per number of actors.")
+@click.option("--warmup", type=float, default=1.5, show_default=True, help="Seconds before each measurement.")
+@click.option("--procs", type=int, default=2, show_default=True, help="Synthetic-actor processes (each simulates many actors).")
+@config_option("--chunk-steps", source=f"{ACTOR}.chunk_steps")
+@click.option("--batch", type=int, default=512, show_default=True, help="The learner's steps per update.")
+@click.option("--port", type=int, default=17463, show_default=True)
+def bench_learner(scenario, levels, seconds, warmup, procs, chunk_steps, batch, port) -> None:
+    """How many actors one learner serves: synthetic actors replay recorded chunks at a real actor's rate."""
+    from moddec.bench_learner import run_learner_bench
+
+    try:
+        counts = [int(x) for x in levels.split(",") if x.strip()]
+    except ValueError:
+        raise ModdecError(f"--actors takes comma-separated numbers, not {levels!r}") from None
+    if not counts or min(counts) < 1 or procs < 1 or seconds <= 0:
+        raise ModdecError("--actors needs numbers >= 1, --procs >= 1 and --seconds > 0")
+    run_learner_bench(scenario, counts, seconds, warmup, procs, chunk_steps, batch, port)
+
+
 @click.command()
 @click.argument("service", type=click.Choice(["router", "learner", "watchdog", "recorder", "actor"]))
 @client_options
@@ -434,4 +457,4 @@ def send(command, target, run_id, session) -> None:
 
 
 COMMANDS = (router, learner, actor, watchdog, recorder, replay, check_recording, status, access, send)
-BENCH_COMMANDS = (bench_distributed, bench_startup)
+BENCH_COMMANDS = (bench_distributed, bench_startup, bench_learner)

@@ -3,7 +3,7 @@ trainer and remote actors produce it; the learner's update reads it; the wire fo
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import InitVar, dataclass
 
 import numpy as np
 
@@ -23,16 +23,17 @@ class Batch:
     final_obs: np.ndarray      # (T, obs) the observation after the step, used where done & ~terminated
     masks: list[np.ndarray] | None = None  # per head (T, size) bool, LBM only
     decided: np.ndarray | None = None      # (T,) bool, LBM with a hold period: a decision was sampled here
+    finite: InitVar[bool] = False          # the caller has checked obs, log_prob, controls, final_obs finite
 
-    def __post_init__(self) -> None:
+    def __post_init__(self, finite: bool = False) -> None:
         t = len(self.obs)
         for name in ("actions", "log_prob", "controls", "dones", "terminated", "final_obs"):
             if len(getattr(self, name)) != t:
                 raise ValueError(f"batch field {name} has {len(getattr(self, name))} rows, obs has {t}")
         if self.decided is not None and len(self.decided) != t:
             raise ValueError(f"batch field decided has {len(self.decided)} rows, obs has {t}")
-        for name in ("obs", "log_prob", "controls", "final_obs"):
-            if not np.all(np.isfinite(getattr(self, name))):
+        for name in () if finite else ("obs", "log_prob", "controls", "final_obs"):
+            if not np.isfinite(getattr(self, name)).all():
                 raise ValueError(f"batch field {name} contains NaN or infinity")
 
 
@@ -50,7 +51,7 @@ def concat_batches(batches: list[Batch]) -> Batch:
                  np.concatenate(starts), np.concatenate([b.dones for b in batches]),
                  np.concatenate([b.terminated for b in batches]), [r for b in batches for r in b.reasons],
                  np.concatenate([b.final_obs for b in batches]), masks,
-                 _concat_decided(batches))
+                 _concat_decided(batches), finite=True)   # each piece was checked finite when it was made
 
 
 def _concat_decided(batches: list[Batch]) -> np.ndarray | None:

@@ -88,6 +88,9 @@ class ChunkIntake:
 
     def __post_init__(self) -> None:
         self._pending: list[TrajChunk] = []
+        self._pending_n = 0      # steps in self._pending
+        self._swept = (-1, -1)   # (version, floor) at which every pending chunk but the newest _unswept was fresh
+        self._unswept = 0
         self._seen: dict[tuple[str, str], SeqWindow] = {}      # received
         self._settled: dict[tuple[str, str], SeqWindow] = {}   # received and done with
         self._lock = threading.Lock()
@@ -103,7 +106,12 @@ class ChunkIntake:
             return self._pending_steps()
 
     def _pending_steps(self) -> int:
-        return sum(len(c.batch.obs) for c in self._pending)
+        return self._pending_n
+
+    def _set_pending(self, chunks: list[TrajChunk]) -> None:
+        self._pending = chunks
+        self._pending_n = sum(len(c.batch.obs) for c in chunks)
+        self._unswept = min(self._unswept, len(chunks))
 
     def _reject(self, reason: str) -> None:
         self.rejected[reason] += 1
@@ -159,6 +167,8 @@ class ChunkIntake:
                 self._discard(chunk, "stale")
                 return None
             self._pending.append(chunk)
+            self._pending_n += n
+            self._unswept += 1
             return chunk
 
     def _discard(self, chunk: TrajChunk, reason: str) -> None:
@@ -203,7 +213,7 @@ class ChunkIntake:
             steps = self._pending_steps()
             for c in self._pending:
                 self._settle(c)
-            self._pending = []
+            self._set_pending([])
             self.surplus_steps += steps
             return steps
 
@@ -250,10 +260,7 @@ class ChunkIntake:
         """Chunks totalling at least ``steps`` steps in arrival order, once that many are pending;
         chunks that went stale while waiting are dropped (and counted) here."""
         with self._lock:
-            for c in self._pending:
-                if not self._fresh(c, version):
-                    self._discard(c, "stale")
-            self._pending = [c for c in self._pending if self._fresh(c, version, count=False)]
+            self._sweep(version)
             total, cut = 0, None
             for i, c in enumerate(self._pending):
                 total += len(c.batch.obs)
@@ -262,12 +269,27 @@ class ChunkIntake:
                     break
             if cut is None:
                 return None
-            out, self._pending = self._pending[:cut], self._pending[cut:]
+            out = self._pending[:cut]
+            self._pending, self._pending_n = self._pending[cut:], self._pending_n - total
+            self._unswept = min(self._unswept, len(self._pending))
             for c in out:
                 self._settle(c)
             self.used_steps += total
             self.lags = (self.lags + [version - c.policy_version for c in out])[-1000:]
             return out
+
+    def _sweep(self, version: int) -> None:
+        """Drop (and count) the pending chunks that are stale at ``version``: all of them when the
+        version or the floor moved since the last sweep, otherwise only those that arrived since."""
+        start = len(self._pending) - self._unswept if (version, self.floor) == self._swept else 0
+        stale = [c for c in self._pending[start:] if not self._fresh(c, version, count=False)]
+        if stale:
+            for c in stale:
+                self._reject("stale")
+                self._discard(c, "stale")
+            gone = {id(c) for c in stale}
+            self._set_pending([c for c in self._pending if id(c) not in gone])
+        self._swept, self._unswept = (version, self.floor), 0
 
     def forget(self, actor: str) -> int:
         """Drop the pending chunks of a departed actor's unfinished episode (chunks of its finished
@@ -284,7 +306,7 @@ class ChunkIntake:
             for c in self._pending:
                 if id(c) in drop:
                     self._discard(c, "unfinished_episode")
-            self._pending = [c for c in self._pending if id(c) not in drop]
+            self._set_pending([c for c in self._pending if id(c) not in drop])
             if drop:
                 self.rejected["unfinished_episode"] += len(drop)
             return steps

@@ -289,7 +289,7 @@ def level_row(actors: int, rate: float, chunk_steps: int, a: dict, b: dict, upda
     # the weights go out just before the update message is stamped: its time is the push's
     fanout = [max(arrivals[v]) - published[v] for v in published if len(arrivals.get(v, ())) >= actors]
     refused = {k: b["rejected"].get(k, 0) - a["rejected"].get(k, 0) for k in b["rejected"]}
-    return {"actors": actors, "offered": actors * rate, "sent": sent / dt,
+    return {"actors": actors, "offered": actors * rate, "sent": sent / dt, "seconds": dt, "chunk_steps": chunk_steps,
             "received": (received_chunks(b) - received_chunks(a)) * chunk_steps / dt,
             "validated": (b["steps_received"] - a["steps_received"]) / dt,
             "batched": (b["used_steps"] - a["used_steps"]) / dt,
@@ -302,12 +302,18 @@ def level_row(actors: int, rate: float, chunk_steps: int, a: dict, b: dict, upda
             "refused": {k: v for k, v in refused.items() if v}, "cpu": cpu}
 
 
-def saturation(rows: list[dict], keep_up: float = 0.9) -> dict | None:
-    """The largest row (most actors) up to which every row's learner validated at least ``keep_up``
-    of what the actors offered; None if even the first fell behind."""
+def keeps_up(r: dict, keep_up: float = 0.9) -> bool:
+    """The learner validated at least ``keep_up`` of what the actors offered, give or take the two
+    chunks by which a window of whole chunks can miss a rate."""
+    return r["validated"] >= keep_up * r["offered"] - 2 * r["chunk_steps"] / r["seconds"]
+
+
+def saturation(rows: list[dict]) -> dict | None:
+    """The largest row (most actors) up to which the learner kept up in every row; None if even
+    the first fell behind."""
     best = None
     for r in rows:
-        if r["validated"] < keep_up * r["offered"]:
+        if not keeps_up(r):
             break
         best = r
     return best
@@ -382,6 +388,10 @@ def run_learner_bench(scenario: str, levels: list[int], seconds: float, warmup: 
         echo(f"recording {chunks} chunks of {chunk_steps} steps ({scenario}, a real actor's collector) ...")
         payloads, rate = record_chunks(scenario, chunks, chunk_steps)
         echo(f"  reference: one actor collects {rate:.0f} steps/s; a chunk is {len(payloads[0]) / 1024:.0f} KiB")
+        profile = intake_profile(payloads)
+        echo(f"  the intake in one thread, no transport: decode and validate {profile['decode_us']:.0f} us/chunk, "
+             f"offer {profile['offer_us']:.0f} us/chunk, take and assemble {profile['batch_us']:.0f} us/batch: "
+             f"{profile['steps_per_s']:.0f} steps/s = {profile['steps_per_s'] / rate:.0f} actors' worth")
         chunks_file = tmp / "chunks.msgpack"
         chunks_file.write_bytes(msgpack.packb(payloads, use_bin_type=True))
         echo(f"demonstrations for the learner ({scenario}, 2 episodes) ...")
@@ -416,13 +426,12 @@ def run_learner_bench(scenario: str, levels: list[int], seconds: float, warmup: 
             processes.stop(["learner"])
             processes.stop(["router"])
     sat = saturation(rows)
-    train_sat = next((r for r in reversed(rows) if r["trained"] >= 0.9 * r["offered"]), None)
     echo(summary_line(sat, rows, rate))
-    if train_sat is not None or rows:
-        best = max(rows, key=lambda r: r["trained"])
-        echo(f"training: {best['trained']:.0f} steps/s at most ({best['trained'] / rate:.1f} actors' worth) with "
-             f"{batch}-step updates of {best['update_ms']:.0f} ms; beyond it chunks go stale and are discarded")
-    return {"reference_steps_per_s": rate, "rows": rows, "saturation": sat, "chunk_bytes": len(payloads[0])}
+    best = max(rows, key=lambda r: r["trained"])
+    echo(f"training: {best['trained']:.0f} steps/s at most ({best['trained'] / rate:.1f} actors' worth), "
+         f"{batch}-step updates of {best['update_ms']:.0f} ms; what arrives beyond that goes stale and is discarded")
+    return {"reference_steps_per_s": rate, "rows": rows, "saturation": sat, "chunk_bytes": len(payloads[0]),
+            "intake": profile}
 
 
 TABLE_HEAD = (f"{'actors':>6} {'offered':>8} {'sent':>8} {'received':>8} {'valid':>8} {'batched':>8} {'trained':>8} "
@@ -445,7 +454,7 @@ def summary_line(sat: dict | None, rows: list[dict], rate: float) -> str:
         return f"the learner fell behind already at {rows[0]['actors']} actors of {rate:.0f} steps/s"
     beyond = rows[rows.index(sat) + 1] if rows.index(sat) + 1 < len(rows) else None
     tail = (f" (at {beyond['actors']} it validated {beyond['validated']:.0f} of {beyond['offered']:.0f} steps/s)"
-            if beyond is not None else f" (the most tried; it did not saturate)")
+            if beyond is not None else " (the most tried; it did not saturate)")
     return (f"one learner serves {sat['actors']} actors of {rate:.0f} steps/s: "
             f"{sat['validated']:.0f} steps/s validated{tail}")
 

@@ -307,7 +307,7 @@ def bench_startup(scenario, repeats, chunk_steps, port) -> None:
 
 @click.command("learner")
 @click.option("--scenario", "-s", default="crossroad_merge@25", show_default=True, help="Where the recorded chunks come from.")
-@click.option("--actors", "levels", default="1,2,4,8,16,32,64,128", show_default=True,
+@click.option("--actors", "levels", default="1,2,4,8,16,32,64,128,256", show_default=True,
               help="Numbers of simulated actors to try, in order (comma-separated).")
 @click.option("--seconds", type=float, default=5.0, show_default=True, help="Measured seconds per number of actors.")
 @click.option("--warmup", type=float, default=1.5, show_default=True, help="Seconds before each measurement.")

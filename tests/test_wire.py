@@ -347,3 +347,36 @@ def test_done_with_is_used_stale_or_surplus_and_a_restored_intake_takes_back_wha
     # every step received is accounted for: used, discarded (by reason), surplus or pending
     assert again.steps_received == again.used_steps + sum(again.discarded_steps.values()) + again.surplus_steps \
         + again.pending_steps and again.discarded_steps == {"stale": 48}
+
+
+def test_a_step_that_took_a_masked_decision_is_refused_in_every_head(segments):
+    algo, segs = segments
+    if algo != "lbm":
+        pytest.skip("only decisions have masks")
+    good = msgpack.unpackb(encode_chunk(_chunk(algo, segs[0], 0)), raw=False)
+    sizes, n = good["head_sizes"], good["obs"]["shape"][0]
+    actions = np.frombuffer(good["actions"]["data"], "<i4").reshape(n, len(sizes))
+    offsets = np.cumsum([0, *sizes])
+    for k in range(len(sizes)):
+        masks = np.frombuffer(good["masks"]["data"], "|u1").reshape(n, -1).copy()
+        masks[n - 1, offsets[k] + actions[n - 1, k]] = 0   # the last step's decision in head k, now forbidden
+        bad = dict(good, masks=dict(good["masks"], data=masks.tobytes()))
+        with pytest.raises(WireError, match="masked decision"):
+            decode_chunk(msgpack.packb(bad, use_bin_type=True), LAYOUT.size, LAYOUT_VERSION)
+    assert decode_chunk(msgpack.packb(good, use_bin_type=True), LAYOUT.size, LAYOUT_VERSION).batch.masks[0].shape == (n, sizes[0])
+
+
+def test_a_chunk_that_arrives_stale_between_two_takes_of_one_version_is_still_dropped(segments):
+    """The intake re-checks its whole backlog only when the version moves; a chunk offered with an
+    older version than the one batches are taken at is checked at the next take all the same."""
+    algo, segs = segments
+    intake = _intake(algo, max_lag=2)
+    assert intake.offer(encode_chunk(_chunk(algo, segs[0], 0, version=5)), version=5) is not None
+    assert intake.take(10_000, version=5) is None                  # swept at version 5
+    # offered while the reader still saw version 4: fresh then (4 - 2 <= 2), stale at 5
+    assert intake.offer(encode_chunk(_chunk(algo, segs[1], 1, version=2)), version=4) is not None
+    assert intake.pending_steps == 2 * 48
+    assert intake.take(10_000, version=5) is None
+    assert intake.rejected["stale"] == 1 and intake.pending_steps == 48 and intake.discarded_steps == {"stale": 48}
+    used = intake.take(48, version=5)
+    assert [c.id.seq for c in used] == [0] and intake.pending_steps == 0

@@ -8,7 +8,6 @@ wrong_version, invalid, non_finite, checksum). No pickle anywhere.
 from __future__ import annotations
 
 import hashlib
-import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -47,23 +46,36 @@ def pack_array(a: np.ndarray, dtype: str) -> dict:
     return {"dtype": dtype, "shape": list(a.shape), "data": a.tobytes()}
 
 
+_ARRAY_FIELDS = frozenset(("dtype", "shape", "data"))
+
+
+@lru_cache(maxsize=None)
+def _dtype(name: str) -> np.dtype:
+    return np.dtype(name)
+
+
 def unpack_array(d, name: str, dtype: str, shape: tuple[int | None, ...]) -> np.ndarray:
-    """The array in ``d``, which must have this dtype and shape (None: any length on that axis)."""
-    if not isinstance(d, dict) or set(d) != {"dtype", "shape", "data"}:
+    """The array in ``d``, which must have this dtype and shape (None: any length on that axis); a
+    read-only view of the message's bytes, never a copy."""
+    if not isinstance(d, dict) or d.keys() != _ARRAY_FIELDS:
         raise WireError("invalid", f"field {name!r} is not an array map {{dtype, shape, data}}")
     if d["dtype"] != dtype:
         raise WireError("invalid", f"field {name!r} has dtype {d['dtype']!r}, expected {dtype!r}")
     got = d["shape"]
     if not isinstance(got, list) or len(got) != len(shape) or not all(isinstance(n, int) and n >= 0 for n in got):
         raise WireError("invalid", f"field {name!r} has shape {got!r}, expected {len(shape)} dimensions")
-    for axis, (n, want) in enumerate(zip(got, shape)):
+    count = 1
+    for axis, n in enumerate(got):
+        want = shape[axis]
         if want is not None and n != want:
             raise WireError("invalid", f"field {name!r} has {n} entries on axis {axis}, expected {want}")
-    if not isinstance(d["data"], bytes) or len(d["data"]) != math.prod(got) * np.dtype(dtype).itemsize:
-        raise WireError("invalid", f"field {name!r}: {len(d['data']) if isinstance(d['data'], bytes) else 'no'} bytes "
+        count *= n
+    dt, data = _dtype(dtype), d["data"]
+    if not isinstance(data, bytes) or len(data) != count * dt.itemsize:
+        raise WireError("invalid", f"field {name!r}: {len(data) if isinstance(data, bytes) else 'no'} bytes "
                                    f"for shape {got} of {dtype}")
-    a = np.frombuffer(d["data"], dtype=np.dtype(dtype)).reshape(got)
-    if a.dtype.kind == "f" and not np.all(np.isfinite(a)):
+    a = np.frombuffer(data, dtype=dt).reshape(got)
+    if dt.kind == "f" and not np.isfinite(a).all():
         raise WireError("non_finite", f"field {name!r} contains NaN or infinity")
     return a
 
@@ -191,12 +203,14 @@ def _decode_chunk(payload: bytes, obs_size: int, layout_version: str, max_bytes:
         if not isinstance(sizes, list) or not sizes or not all(isinstance(k, int) and k > 0 for k in sizes):
             raise WireError("invalid", f"decision chunk head_sizes {sizes!r} invalid")
         actions = unpack_array(msg["actions"], "actions", "<i4", (n, len(sizes)))
-        if np.any(actions < 0) or np.any(actions >= np.array(sizes)):
+        if (actions < 0).any() or (actions >= np.array(sizes)).any():
             raise WireError("invalid", "decision index outside its head")
         flat = unpack_array(msg["masks"], "masks", "|u1", (n, sum(sizes))).astype(bool)
-        masks = np.split(flat, np.cumsum(sizes)[:-1], axis=1)
-        if not all(m[np.arange(n), actions[:, k]].all() for k, m in enumerate(masks)):
+        offsets = np.cumsum([0, *sizes])
+        # every step's taken decision allowed by its mask, all heads in one lookup into the flat masks
+        if not flat[np.arange(n)[:, None], actions + offsets[:-1]].all():
             raise WireError("invalid", "a chunk step took a masked decision")
+        masks = [flat[:, offsets[k]:offsets[k + 1]] for k in range(len(sizes))]
         lp_cols = len(sizes)
         decided = msg.get("decided")
         if decided is not None:  # (a decision held from the previous chunk may open this one)
@@ -209,14 +223,14 @@ def _decode_chunk(payload: bytes, obs_size: int, layout_version: str, max_bytes:
         masks, lp_cols = None, 2
     log_prob = unpack_array(msg["log_prob"], "log_prob", "<f4", (n, lp_cols))
     controls = unpack_array(msg["controls"], "controls", "<f4", (n, 2))
-    if np.any(np.abs(controls) > 1.0):
+    if (np.abs(controls) > 1.0).any():
         raise WireError("invalid", "control outside [-1, 1]")
     starts = unpack_array(msg["segment_start"], "segment_start", "<i4", (None,))
-    if len(starts) == 0 or starts[0] != 0 or np.any(np.diff(starts) <= 0) or starts[-1] >= n:
+    if len(starts) == 0 or starts[0] != 0 or (np.diff(starts) <= 0).any() or starts[-1] >= n:
         raise WireError("invalid", f"segment_start {starts[:8].tolist()} must rise from 0 within {n} steps")
     dones = unpack_array(msg["dones"], "dones", "|u1", (n,)).astype(bool)
     terminated = unpack_array(msg["terminated"], "terminated", "|u1", (n,)).astype(bool)
-    if not dones[-1] or np.any(terminated & ~dones):
+    if not dones[-1] or (terminated & ~dones).any():
         raise WireError("invalid", "a chunk's last step must end its segment and terminated steps must be done")
     rows = unpack_array(msg["final_obs_rows"], "final_obs_rows", "<i4", (None,))
     if not np.array_equal(rows, np.flatnonzero(dones)):
@@ -235,8 +249,9 @@ def _decode_chunk(payload: bytes, obs_size: int, layout_version: str, max_bytes:
     if not isinstance(msg["episodes"], list) or not all(isinstance(e, dict) for e in msg["episodes"]):
         raise WireError("invalid", "episodes must be a list of metric maps")
     try:
+        # obs, log_prob, controls and final (obs with the final rows) were checked finite above
         batch = Batch(obs, actions.astype(np.int64) if decisions else actions, log_prob, controls,
-                      starts.astype(np.int64), dones, terminated, reasons, final, masks, decided)
+                      starts.astype(np.int64), dones, terminated, reasons, final, masks, decided, finite=True)
     except ValueError as e:
         raise WireError("invalid", str(e)) from None
     return TrajChunk(msg["run"], cid, _int(msg, "episode"), _int(msg, "policy_version"), algo, str(msg["scenario"]),

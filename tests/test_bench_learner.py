@@ -1,0 +1,63 @@
+"""`moddec bench learner`: re-stamped recorded chunks are new, valid chunks to the learner, and the
+benchmark runs end to end (router, learner and synthetic-actor processes on loopback) with
+numbers that agree with each other."""
+
+import msgpack
+import pytest
+
+from moddec.bench_learner import RUN, Replay, Restamper, intake_profile, record_chunks, run_learner_bench
+from moddec.common.stack.observation import LAYOUT, LAYOUT_VERSION
+from moddec.common.wire.messages import decode_chunk
+from moddec.learner.intake import ChunkIntake, IntakeConfig
+from tests.helpers import free_port
+
+
+@pytest.fixture(scope="module")
+def recorded():
+    payloads, rate = record_chunks("crossroad_merge@25", 3, 32)
+    assert rate > 0
+    return payloads
+
+
+def test_restamped_chunks_are_the_recording_with_new_stamps_and_distinct_to_the_intake(recorded):
+    replays = [Replay([Restamper(p) for p in recorded], f"syn-{i}", "1.ab") for i in range(3)]
+    intake = ChunkIntake(IntakeConfig(LAYOUT.size, LAYOUT_VERSION, "lbm", RUN))
+    for _ in range(2 * len(recorded)):   # twice through the recording: sequence numbers and episodes go on
+        for r in replays:
+            payload = r.next(version=4)
+            chunk = decode_chunk(payload, LAYOUT.size, LAYOUT_VERSION)
+            assert (chunk.id.actor, chunk.id.incarnation, chunk.policy_version) == (r.actor, "1.ab", 4)
+            original = msgpack.unpackb(recorded[chunk.id.seq % len(recorded)], raw=False)
+            stamped = msgpack.unpackb(payload, raw=False)
+            assert {k: v for k, v in stamped.items() if k not in ("actor", "incarnation", "seq", "episode",
+                                                                   "policy_version")} == \
+                   {k: v for k, v in original.items() if k not in ("actor", "incarnation", "seq", "episode",
+                                                                    "policy_version")}
+            assert intake.offer(payload, 4, f"moddec/{RUN}/traj/{r.actor}") is not None
+    assert not intake.rejected and intake.steps_received == 3 * 2 * len(recorded) * 32
+    assert intake.offer(replays[0].stampers[0].stamp("syn-0", "1.ab", 0, 0, 4), 4, f"moddec/{RUN}/traj/syn-0") is None
+    assert intake.rejected == {"duplicate": 1}
+
+
+def test_the_intake_profile_takes_every_restamped_chunk(recorded):
+    r = intake_profile(recorded, actors=4, chunks=200, batch=128, backlog=16)
+    assert r["decode_us"] > 0 and r["offer_us"] >= r["decode_us"] * 0.5 and r["steps_per_s"] > 0
+
+
+def test_the_benchmark_runs_end_to_end_and_its_numbers_agree(tmp_path):
+    lines = []
+    result = run_learner_bench("crossroad_merge@25", [1, 2], seconds=2.5, warmup=1.0, procs=2, chunk_steps=64, batch=128,
+                               port=free_port(), chunks=3, echo=lines.append, keep=tmp_path)
+    text = "\n".join(lines)
+    assert "reference: one actor collects" in text and "the intake in one thread" in text
+    assert "one learner serves" in text or "fell behind" in text
+    rate, rows = result["reference_steps_per_s"], result["rows"]
+    assert rate > 0 and [r["actors"] for r in rows] == [1, 2]
+    for r in rows:
+        assert r["offered"] == pytest.approx(r["actors"] * rate)
+        assert r["received"] >= r["validated"] > 0, r
+        assert r["trained"] == r["batched"], r     # every batch taken is trained on, nothing in between
+        assert not r["refused"], r                # re-stamped chunks are neither duplicates nor invalid
+        assert r["sent"] > 0 and r["cpu"]["learner"] > 0
+    # two actors offer twice what one does, and a learner that keeps up receives about that
+    assert rows[1]["received"] > 1.3 * rows[0]["received"]

@@ -20,7 +20,7 @@ x-settings: &settings
   MODDEC_SEED: ${MODDEC_SEED:-0}
   MODDEC_WINDOW: ${MODDEC_WINDOW:-1}
   MODDEC_HOLD: ${MODDEC_HOLD:-1}
-  MODDEC_COMMIT: ${MODDEC_COMMIT:-0}
+  MODDEC_COMMIT: ${MODDEC_COMMIT:-20}
   MODDEC_DEMO_KEEP: ${MODDEC_DEMO_KEEP:-100}
   MODDEC_DATASET: ${MODDEC_DATASET:-}          # empty: collect expert demonstrations on first use
   MODDEC_ACTORS: ${MODDEC_ACTORS:-2}             # the actor replicas (the Docker watchdog finds them itself)

@@ -58,7 +58,7 @@ class ActorConfig:
     seed: int = 0
     chunk_steps: int = field(default=128, metadata={"help": "Steps per published chunk (a segment of the trainer's kind)."})
     hold: int = field(default=1, metadata={"help": "LBM: a new decision every N ticks (the learner's --hold)."})
-    commit: int = field(default=0, metadata={"help": "LBM: committed decisions, N ticks at most (the learner's --commit)."})
+    commit: int = field(default=20, metadata={"help": "LBM: committed decisions, N ticks at most (the learner's --commit)."})
     max_chunks: int | None = field(default=None, metadata={"help": "Stop after this many chunks (tests, benchmarks)."})
     weights_query_s: float = 2.0       # while waiting for the first weights: how long one query waits for the
     weights_retry_s: float = 0.5       # learner's answer (a busy host answers late), and the pause between queries

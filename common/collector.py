@@ -75,11 +75,11 @@ class Segment:
 class Collector:
     def __init__(self, scenario: ScenarioConfig, learner: Policy, seed: int, stride: int = 1_000_003, hold: int = 1,
                  first_episode: int = 0, safety_masks: bool = True, commit: int = 0,
-                 junction_safety: bool = False) -> None:
+                 junction_safety: bool | None = None) -> None:
         """``first_episode``: the index of the episode to start with (a resumed run continues
         with the seeds its collectors had not used yet); ``safety_masks`` False leaves the
         decisions masked by the road's rules only (the paper's decision space), ``junction_safety``
-        adds the junction check to them (``stack_driver``); ``hold`` and
+        says whether they check junctions (None: the stack's default; ``stack_driver``); ``hold`` and
         ``commit``: when the policy decides (``StackDriver``)."""
         self.scene = Scene(scenario, visuals=False)
         self.learner = learner

@@ -67,7 +67,7 @@ def _expert(checkpoint: str | None = None, greedy: bool = False) -> EpisodeRunne
 
 
 def policy_runner(policy, greedy: bool = False, hold: int = 1, safety_masks: bool = True,
-                  commit: int = 0, junction_safety: bool = False) -> EpisodeRunner:
+                  commit: int = 0, junction_safety: bool | None = None) -> EpisodeRunner:
     """Episodes driven by a learned policy (an ``ActingPolicy``): through the modular stack when its algorithm acts through it (LBM), on the
     controls directly otherwise (E2E, BC). It samples its actions as in training, seeded by the
     episode seed so that episodes repeat, or takes the most likely ones with ``greedy``."""
@@ -102,7 +102,7 @@ def _learned(algorithm: type[Algorithm]):
             raise ValueError(f"{checkpoint} holds a {policy.algorithm.name} policy, not {algorithm.name}")
         # decide as often as in training, under the masks it was trained with
         return policy_runner(policy, greedy, hold=extra.get("hold", 1), safety_masks=extra.get("safety_masks", True),
-                             commit=int(extra.get("commit", 0)), junction_safety=bool(extra.get("junction_safety", False)))
+                             commit=int(extra.get("commit", 0)), junction_safety=bool(extra.get("junction_safety", False)))   # absent: trained without
     return factory
 
 

@@ -37,6 +37,7 @@ from moddec.common.algorithms import get_algorithm
 from moddec.common.batch import concat_batches
 from moddec.common.models.acting import module_params
 from moddec.common.progress import Stages, progress as progress_display
+from moddec.common.stack.decision import DecisionSpace
 from moddec.common.stack.observation import LAYOUT, LAYOUT_VERSION
 from moddec.common.wire.keys import DEFAULT_RUN, Keys
 from moddec.common.wire.messages import Ack, ack_message, command_callback, encode, message, now, weights_message
@@ -75,9 +76,9 @@ class LearnerServiceConfig:
         if not self.train.safety_masks:
             raise ValueError("--no-safety-masks is for single-process training: the actors mask decisions with the "
                              "stack's safety masks")
-        if self.train.junction_safety:
-            raise ValueError("--junction-safety is for single-process training: the actors mask decisions with the "
-                             "stack's default safety masks")
+        if self.train.junction_safety != DecisionSpace().junction_safety:
+            raise ValueError(f"--{'' if self.train.junction_safety else 'no-'}junction-safety is for single-process "
+                             "training: the actors mask decisions with the stack's default safety masks")
         if self.train.envs != 0:
             object.__setattr__(self, "train", dataclasses.replace(self.train, envs=0))
 

@@ -54,11 +54,11 @@ class TrainConfig:
     envs: int = 2                  # environment copies in this process (0: experience comes from remote actors)
     safety_masks: bool = True      # LBM: RSS safety masks on the decisions (moddec's; False: the road's rules only,
                                    # as in the paper). Single-process training only
-    junction_safety: bool = False  # LBM with safety masks: also yield at junctions to traffic with priority, and stop
-                                   # at the line (DecisionSpace.junction_safety). Single-process training only
+    junction_safety: bool = True   # LBM: the safety masks also yield at junctions to traffic with priority, stopping at
+                                   # the line (DecisionSpace.junction_safety). Off: single-process training only
     hold: int = 1                  # LBM: a new decision every `hold` ticks (re-planned every tick); held ticks train
                                    # the value only, the policy learns from the ticks where it decided
-    commit: int = 0                # LBM: a decision holds until done or void (its goal driven, another car ahead, a
+    commit: int = 20               # LBM: a decision holds until done or void (its goal driven, another car ahead, a
                                    # junction entered or left, masked), this many ticks at most (0: no commitment)
     seed: int = 0
     dataset: str | None = None     # an existing dataset; None: the one in demos_dir, collected on first use
@@ -104,7 +104,7 @@ class TrainConfig:
                 "anchor_floor": self.anchor_floor if warm else 0.0,
                 **({"bc_warm_start": self.bc_warm_start} if self.bc_warm_start else {}),
                 **({} if self.safety_masks else {"safety_masks": False}),
-                **({"junction_safety": True} if self.junction_safety else {})}
+                **({"junction_safety": True} if self.junction_safety and self.safety_masks else {})}
 
     def anchor_weight(self, iteration: int) -> float:
         """The anchor's weight after ``iteration`` updates: halving, but never below the floor."""
@@ -125,8 +125,6 @@ class TrainConfig:
         if not 0.0 <= self.anchor_floor <= 1.0:
             raise ValueError(f"anchor_floor must be a fraction in [0, 1] of the anchor's weight, got {self.anchor_floor}")
         check_schedule(self.hold, self.commit)
-        if self.junction_safety and not self.safety_masks:
-            raise ValueError("junction_safety is part of the safety masks: it needs safety_masks on")
         if self.steps < self.batch and not (self.steps == 0 and self.uses_inferred_decisions):
             raise ValueError(f"steps ({self.steps}) must be at least one batch ({self.batch}), or 0 for the warm "
                              "start alone (no GAIL; LBM with --warm-start > 0)")

@@ -55,7 +55,7 @@ def train_args(cfg: TrainConfig) -> list[str]:
              "--anchor-floor", str(cfg.anchor_floor), "--infer-episodes", str(cfg.infer.max_episodes), "--hold", str(cfg.hold),
              "--commit", str(cfg.commit)]
     args += ["--bc-warm-start", str(cfg.bc_warm_start)] + ([] if cfg.safety_masks else ["--no-safety-masks"])
-    args += ["--junction-safety"] if cfg.junction_safety else []
+    args += [] if cfg.junction_safety else ["--no-junction-safety"]
     return args + (["--dataset", cfg.dataset] if cfg.dataset else [])
 
 

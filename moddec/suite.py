@@ -17,7 +17,8 @@ count), and its dependencies' keys. A finished unit has ``OUT/units/<key>.json``
 interrupted evaluation from its next episode (episodes are written as they finish, and each is
 seeded, so a resumed evaluation gives exactly the rows an uninterrupted one would). Units run side
 by side in ``--jobs`` worker processes, each on one torch thread. ``moddec paper --status``
-lists every unit with its state and its measured or estimated cost; ``--only`` runs a subset.
+lists every unit with its state and its measured or estimated cost; ``--only`` runs some experiments,
+``--agent`` and ``--seed`` some of their agents and training seeds (a first pass of a table).
 
 The report (``--report``, also after every run) reads whatever evaluations are done and writes
 ``results.json`` (one row per table cell: table, scenario, agent, metric, mean, std over training
@@ -240,6 +241,28 @@ def plan_units(suite: Suite, code: str, only: tuple[str, ...] = ()) -> list[Unit
     # runs, evaluations; the next scenario's units fill free workers meanwhile), then seed 1, ...
     order = {"demos": 0, "train": 1, "eval": 2}
     return sorted(units.values(), key=lambda u: (*priority[u.key], order[u.kind]))
+
+
+def select_units(units: list[Unit], agents: tuple[str, ...] = (), seeds: tuple[int, ...] = ()) -> list[Unit]:
+    """The units of ``agents`` (trained or fixed; all when empty) and of the training ``seeds`` (all
+    when empty; fixed agents have none and are kept), with what they need; the plan's order kept."""
+    by_key = {u.key: u for u in units}
+
+    def wanted(u: Unit) -> bool:
+        if u.kind == "demos":
+            return False                     # kept only where a selected unit needs them
+        seed = u.config["train"]["seed"] if u.kind == "train" else \
+            (by_key[u.config["run"]].config["train"]["seed"] if u.config.get("run") else None)
+        return (not agents or u.config["agent"] in agents) and (not seeds or seed is None or seed in seeds)
+
+    keep: set[str] = set()
+    stack = [u.key for u in units if wanted(u)]
+    while stack:
+        k = stack.pop()
+        if k not in keep:
+            keep.add(k)
+            stack.extend(by_key[k].deps)
+    return [u for u in units if u.key in keep]
 
 
 # ---- state ------------------------------------------------------------------------------------
@@ -953,11 +976,14 @@ def write_report(suite: Suite, units: list[Unit], root: Path, results: Path) -> 
 @click.option("--results", type=click.Path(file_okay=False, path_type=Path), default=Path("docs"), show_default=True,
               help="Where the report writes results.json and its section of results.md.")
 @click.option("--only", multiple=True, help="Only this experiment (repeatable).")
+@click.option("--agent", "agents", multiple=True,
+              help="Only this agent's units (repeatable; trained or fixed, e.g. lbm, rule-based): a first pass of a table.")
+@click.option("--seed", "seeds", type=int, multiple=True, help="Only this training seed's units (repeatable).")
 @click.option("--jobs", "-j", type=int, default=os.cpu_count() or 1, show_default=True,
               help="Units run side by side, one core each.")
 @click.option("--status", is_flag=True, help="List every unit with its state and cost; run nothing.")
 @click.option("--report", "report_only", is_flag=True, help="Write the report from what is done; run nothing.")
-def paper(suite_file, out, results, only, jobs, status, report_only) -> None:
+def paper(suite_file, out, results, only, agents, seeds, jobs, status, report_only) -> None:
     """The paper's evaluation: every training run and evaluation of the suite as a unit keyed by its
     configuration and code; finished units are kept, interrupted ones resume. Stop it at any moment
     (Ctrl-C) and run it again to continue."""
@@ -967,17 +993,22 @@ def paper(suite_file, out, results, only, jobs, status, report_only) -> None:
     try:
         suite = load_suite(suite_file)
         units = plan_units(suite, code_version(), tuple(only))
+        known = {*suite.agents, *(a for e in suite.experiments for a in e.fixed)}
+        if set(agents) - known:
+            raise SuiteError(f"no agent named {', '.join(sorted(set(agents) - known))} (the suite has "
+                             f"{', '.join(sorted(known))})")
     except SuiteError as e:
         raise ModdecError(str(e)) from None
+    chosen = select_units(units, tuple(agents), tuple(seeds))
     if status:
-        for line in status_lines(units, out, jobs):
+        for line in status_lines(chosen, out, jobs):
             click.echo(line)
         return
     if not report_only:
-        todo = [u for u in units if not is_done(out, u)]
-        click.echo(status_lines(units, out, jobs)[-1])
+        todo = [u for u in chosen if not is_done(out, u)]
+        click.echo(status_lines(chosen, out, jobs)[-1])
         with progress(total=len(todo), desc="units", unit="unit") as bar:
-            failed = run_suite(units, out, jobs, progress=bar, echo=click.echo)
+            failed = run_suite(chosen, out, jobs, progress=bar, echo=click.echo)
         if failed:
             click.echo(f"{len(failed)} units failed or were skipped; their logs are in {out}/<kind>/<key>/unit.log")
     js, md = write_report(suite, units, out, results)

@@ -51,8 +51,8 @@ TRAIN_OPTIONS = [
                   "LBM: mask RSS-unsafe speeds and lane changes (moddec's; --no-safety-masks: the road's rules only, as in "
                   "the paper; single process only).", env=False),
     _train_option("--junction-safety/--no-junction-safety", "junction_safety",
-                  "LBM with safety masks: also yield at junctions to traffic with priority and stop at the line (single "
-                  "process only).", env=False),
+                  "LBM: the safety masks also yield at junctions to traffic with priority, stopping at the line "
+                  "(--no-junction-safety: single process only).", env=False),
     _train_option("--anchor", "anchor",
                   "LBM with warm start: weight of the inferred decisions' likelihood after each update, halved every "
                   "25 updates down to --anchor-floor (behaviour cloning as a regulariser; 0: none)."),

@@ -250,7 +250,7 @@ def test_junction_safety_masks_yield_to_a_car_with_priority_near_the_conflict_po
         assert m.speed[:len(speeds)].tolist() == (speeds <= cap_kmh).tolist() and m.speed[0]
         assert not m.speed[:len(speeds)].all()
         assert m.distance.tolist() == (np.asarray(space.goal_distances) <= 16.0).tolist()
-        off = compute_masks(DecisionSpace(), scene)         # the default: no junction check
+        off = compute_masks(DecisionSpace(junction_safety=False), scene)   # without the junction check
         assert off.distance.all() and off.speed[:len(speeds)].sum() > m.speed[:len(speeds)].sum()
     finally:
         scene.close()
@@ -299,7 +299,7 @@ def test_a_committed_ego_may_not_dawdle_in_front_of_a_car_with_priority(name):
         allowed = speeds[m.speed[:len(speeds)]]
         assert not m.speed[0] and len(allowed) >= 1          # no stopping in its way ...
         assert allowed.min() >= min(need * 3.6, allowed.max()) - 1e-6   # ... and nothing too slow to clear it
-        assert compute_masks(DecisionSpace(), scene).speed[0]   # the default: not checked
+        assert compute_masks(DecisionSpace(junction_safety=False), scene).speed[0]   # without the check: not checked
     finally:
         scene.close()
     scene, _ = _at_a_junction(name, -1.0, 3.0, None, 0.0)    # nobody coming: no hurry

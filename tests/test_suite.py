@@ -14,7 +14,7 @@ from pathlib import Path
 import pytest
 
 from moddec.common.provenance import source_hash
-from moddec.suite import (BEGIN, END, SuiteError, load_suite, plan_units, read_state, unit_folder,
+from moddec.suite import (BEGIN, END, SuiteError, load_suite, plan_units, read_state, select_units, unit_folder,
                           write_report)
 
 TINY = """
@@ -79,6 +79,25 @@ def test_the_code_version_ignores_docstrings_and_comments_but_not_code():
 def test_a_suite_file_that_cannot_run_is_refused_naming_the_problem(tmp_path, text, match):
     with pytest.raises(SuiteError, match=match):
         load_suite(_suite_file(tmp_path, text))
+
+
+def test_a_first_pass_selects_agents_and_seeds_with_what_they_need_and_keeps_the_keys():
+    units = plan_units(load_suite(), "code-a", only=("table1",))
+    chosen = select_units(units, ("lbm", "rule-based"), (0,))
+    names = [u.name for u in chosen]
+    assert "train/lbm/crossroad_merge/seed0" in names and "eval/lbm-greedy/crossroad_merge/crossroad_merge@21/seed0" in names
+    assert "eval/rule-based/roundabout_merge@35" in names and "demos/crossroad_merge" in names
+    assert not [n for n in names if "seed1" in n or "seed2" in n or "/e2e" in n or "/expert/" in n or "/bc/" in n]
+    assert [u for u in units if u in chosen] == chosen                 # the plan's order and the same keys
+    assert {d for u in chosen for d in u.deps} <= {u.key for u in chosen}
+    assert select_units(units) == [u for u in units if u.kind != "demos" or
+                                   any(u.key in v.deps for v in units)]   # no filter: everything that is needed
+
+
+def test_an_unknown_agent_is_refused_naming_the_suites_agents(tmp_path):
+    r = subprocess.run([sys.executable, "-m", "moddec", "paper", "--agent", "nope", "--status", "--out", str(tmp_path)],
+                       capture_output=True, text=True)
+    assert r.returncode != 0 and "no agent named nope" in r.stdout + r.stderr and "rule-based" in r.stdout + r.stderr
 
 
 def test_an_unknown_experiment_in_only_is_refused(tmp_path):

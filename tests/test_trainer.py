@@ -207,7 +207,7 @@ def test_held_out_evaluation_is_logged_and_leaves_training_untouched(dataset, tm
 
 
 def test_a_hold_period_trains_the_policy_on_decision_ticks_only(dataset, tmp_path):
-    t = _trainer(dataset, tmp_path, hold=5)
+    t = _trainer(dataset, tmp_path, hold=5, commit=0)
     try:
         seg = t.collectors[0].collect(50)
         decided = seg.batch.decided
@@ -311,12 +311,12 @@ def test_lbm_can_train_without_the_safety_masks_and_is_evaluated_without_them(da
         LearnerServiceConfig(train=TrainConfig(safety_masks=False))
 
 
-def test_junction_safety_is_part_of_the_safety_masks_and_of_single_process_training():
+def test_junction_safety_is_part_of_the_safety_masks_and_off_only_in_single_process_training():
     from moddec.learner.service import LearnerServiceConfig
 
-    with pytest.raises(ValueError, match="needs safety_masks"):
-        TrainConfig(junction_safety=True, safety_masks=False)
-    assert TrainConfig(junction_safety=True).summary()["junction_safety"] is True
-    assert "junction_safety" not in TrainConfig().summary()       # off: not in the summary, so finished runs still match
+    assert TrainConfig().summary()["junction_safety"] is True
+    for off in (TrainConfig(junction_safety=False), TrainConfig(safety_masks=False)):   # a run without it: as before
+        assert "junction_safety" not in off.summary()
+    LearnerServiceConfig(train=TrainConfig())
     with pytest.raises(ValueError, match="single-process"):
-        LearnerServiceConfig(train=TrainConfig(junction_safety=True))
+        LearnerServiceConfig(train=TrainConfig(junction_safety=False))

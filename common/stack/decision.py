@@ -50,7 +50,7 @@ class DecisionSpace(Frozen):
     safety: bool = Field(True, description="mask RSS-unsafe speeds and lane changes (see the module docstring)")
     safety_response: float = Field(0.5, ge=0.0, description="s, RSS response time of the safety masks")
     safety_accel: float = Field(2.0, ge=0.0, description="m/s^2, RSS acceleration during the response time")
-    junction_safety: bool = Field(False, description="safety masks also at junctions: yield to priority traffic at the "
+    junction_safety: bool = Field(True, description="safety masks also at junctions: yield to priority traffic at the "
                                   "conflict points (see the module docstring)")
     junction_range: float = Field(60.0, gt=0.0, description="m: stop lines this close are checked by junction_safety")
     safety_brake: float = Field(3.0, gt=0.0, description="m/s^2, the braking junction_safety counts on to stop before a line")

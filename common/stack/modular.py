@@ -137,10 +137,11 @@ class ModularDriver:
         return d, target, out
 
 
-def stack_driver(safety_masks: bool = True, junction_safety: bool = False) -> ModularDriver:
+def stack_driver(safety_masks: bool = True, junction_safety: bool | None = None) -> ModularDriver:
     """The stack a learned decision policy drives through, in training and in evaluation alike:
     with the RSS safety masks (moddec's default) or with the road's rules alone (the paper's);
-    ``junction_safety``: the masks also yield at junctions (``DecisionSpace.junction_safety``)."""
-    if junction_safety and not safety_masks:
-        raise ValueError("junction safety is part of the safety masks: it needs them on")
+    ``junction_safety``: whether the safety masks also yield at junctions (None: the decision
+    space's default; no effect without the safety masks)."""
+    if junction_safety is None:
+        return ModularDriver(space=DecisionSpace(safety=safety_masks))
     return ModularDriver(space=DecisionSpace(safety=safety_masks, junction_safety=junction_safety))

@@ -132,7 +132,8 @@ def check_schedule(hold: int, commit: int) -> None:
     if commit < 0:
         raise ValueError(f"commit must be >= 0 ticks (0: no commitment), got {commit}")
     if commit and hold != 1:
-        raise ValueError(f"commit ({commit}) and hold ({hold}) are two schedules; give one of them")
+        raise ValueError(f"commit ({commit}) and hold ({hold}) are two schedules; give one of them "
+                         "(--commit 0 to decide every --hold ticks)")
 
 
 @dataclass(frozen=True)

@@ -11,6 +11,7 @@ the drivers' controls instead. The single-process trainer and the distributed le
 from __future__ import annotations
 
 from collections.abc import Callable
+from collections import deque
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -22,7 +23,8 @@ from moddec.common.models.acting import ActingPolicy, module_params
 from moddec.common.models.mlp import NetConfig
 from moddec.common.models.networks import Discriminator, ValueNet
 from moddec.common.models.normalizer import RunningNorm
-from moddec.learner.gail import GAILConfig, control_windows, discriminator_rewards, discriminator_update
+from moddec.learner.gail import (GAILConfig, control_windows, disc_columns, discriminator_rewards,
+                                 discriminator_update, reward_control_share)
 from moddec.learner.ppo import PPOBatch, PPOConfig, compute_gae, ppo_update
 from moddec.learner.trpo import TRPOConfig, trpo_update
 
@@ -59,11 +61,18 @@ class Learner:
             torch.manual_seed(seed)
             self.policy = self.algorithm.make_policy(obs_size, head_sizes, cfg.net)
             self.value = ValueNet(obs_size, cfg.net)
-            self.disc = Discriminator(obs_size, 2, cfg.gail.window, cfg.net)
+            self.d_cols = disc_columns(cfg.gail.disc_inputs, obs_size)   # what D sees of the state (None: all)
+            d_size = obs_size if self.d_cols is None else len(self.d_cols)
+            self.disc = Discriminator(d_size, 2, cfg.gail.window, cfg.net)
+            # the state baseline's state-only discriminator D_s(s) (controls of width 0)
+            self.disc_s = Discriminator(d_size, 0, 1, cfg.net) if cfg.gail.state_baseline else None
         self.norm = RunningNorm(obs_size)
         self.pv_params = list(self.policy.parameters()) + list(self.value.parameters())
         self.pv_opt = torch.optim.Adam(self.pv_params, lr=cfg.ppo.lr)
         self.d_opt = torch.optim.Adam(self.disc.parameters(), lr=cfg.gail.lr)
+        self.ds_opt = torch.optim.Adam(self.disc_s.parameters(), lr=cfg.gail.lr) if self.disc_s is not None else None
+        # the policy steps (raw observations, control windows) of the last `policy_replay` updates' batches
+        self.policy_replay: deque[tuple[np.ndarray, np.ndarray]] = deque(maxlen=cfg.gail.policy_replay)
         self.generator = torch.Generator().manual_seed(seed)
         self.acting = ActingPolicy(self.algorithm, module_params(self.policy), self.head_sizes, cfg.net, self.norm, seed=seed)
         """How the learner's own policy acts (the trainer's collectors): the numpy path every actor
@@ -75,11 +84,15 @@ class Learner:
     def _t(self, x, dtype=torch.float32) -> torch.Tensor:
         return torch.as_tensor(np.asarray(x), dtype=dtype)
 
+    def _d(self, obs: torch.Tensor) -> torch.Tensor:
+        """The part of (normalised) observations the discriminator sees."""
+        return obs if self.d_cols is None else obs[:, self.d_cols]
+
     def rewards(self, batch: Batch) -> np.ndarray:
         """The policy reward of every step from the current discriminator, plus terminal penalties."""
         obs = self._t(self.norm(batch.obs))
         u = self._t(control_windows(batch.controls, batch.segment_start, self.cfg.gail.window))
-        r = discriminator_rewards(self.disc, obs, u, self.cfg.gail.reward_clip).numpy().astype(np.float64)
+        r = discriminator_rewards(self.disc, self._d(obs), u, self.cfg.gail.reward_clip, self.disc_s).numpy().astype(np.float64)
         for t in np.flatnonzero(batch.terminated):
             r[t] += self.cfg.gail.terminal_penalty.get(batch.reasons[t], 0.0)
         return r
@@ -94,13 +107,25 @@ class Learner:
         self.norm.update(batch.obs)
         g = self.cfg.gail
         p_obs = self._t(self.norm(batch.obs))
-        p_u = self._t(control_windows(batch.controls, batch.segment_start, g.window))
+        u_now = control_windows(batch.controls, batch.segment_start, g.window)
+        p_u = self._t(u_now)
         pick = torch.randint(len(expert_obs), (len(batch.obs),), generator=self.generator).numpy()
         windows = expert_windows if expert_windows is not None else control_windows(expert_controls, expert_starts, g.window)
         e_obs = self._t(self.norm(expert_obs[pick]))
         e_u = self._t(windows[pick])
-        stats = discriminator_update(self.disc, self.d_opt, p_obs, p_u, e_obs, e_u, g, self.generator)
+        d_obs, d_u, e_obs = self._d(p_obs), p_u, self._d(e_obs)
+        if g.policy_replay > 1:   # D's policy samples: as many as the batch, drawn from the last batches
+            self.policy_replay.append((np.asarray(batch.obs, dtype=np.float32), u_now))
+            r_obs = np.concatenate([o for o, _ in self.policy_replay])
+            r_u = np.concatenate([w for _, w in self.policy_replay])
+            at = torch.randint(len(r_obs), (len(batch.obs),), generator=self.generator).numpy()
+            d_obs, d_u = self._d(self._t(self.norm(r_obs[at]))), self._t(r_u[at])
+        stats = discriminator_update(self.disc, self.d_opt, d_obs, d_u, e_obs, e_u, g, self.generator)
+        if self.disc_s is not None:
+            s_stats = discriminator_update(self.disc_s, self.ds_opt, d_obs, d_u[:, :0], e_obs, e_u[:, :0], g, self.generator)
+            stats.update({k.replace("disc_", "disc_s_"): v for k, v in s_stats.items()})
 
+        stats["reward_control_share"] = reward_control_share(self.disc, d_obs, d_u, g.reward_clip, self.disc_s)
         rewards = self.rewards(batch)
         with torch.no_grad():
             values = self.value(p_obs).numpy()

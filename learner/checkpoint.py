@@ -34,7 +34,8 @@ def config_from_dict(d: dict) -> LearnerConfig:
 def save_checkpoint(path: Path, learner: Learner, extra: dict) -> Path:
     """Write ``path`` atomically; refuses non-finite weights so a diverged run never leaves a
     poisoned checkpoint behind."""
-    for name, module in (("policy", learner.policy), ("value", learner.value), ("discriminator", learner.disc)):
+    modules = [("policy", learner.policy), ("value", learner.value), ("discriminator", learner.disc)]
+    for name, module in modules + ([("state_discriminator", learner.disc_s)] if learner.disc_s is not None else []):
         for pname, p in module.state_dict().items():
             if not torch.isfinite(p).all():
                 raise CheckpointError(f"refusing to save: {name}.{pname} contains NaN or infinity")
@@ -45,6 +46,10 @@ def save_checkpoint(path: Path, learner: Learner, extra: dict) -> Path:
         "normalizer": learner.norm.state_dict(), "torch_rng": learner.generator.get_state(),
         "acting_rng": json.dumps(learner.acting.rng.bit_generator.state),
         "updates": learner.updates, "extra": json.loads(json.dumps(extra)),
+        **({"state_discriminator": learner.disc_s.state_dict(), "ds_optimizer": learner.ds_opt.state_dict()}
+           if learner.disc_s is not None else {}),
+        **({"policy_replay": [[torch.from_numpy(o), torch.from_numpy(u)] for o, u in learner.policy_replay]}
+           if learner.policy_replay else {}),
     })
 
 
@@ -62,4 +67,8 @@ def load_checkpoint(path: Path, expected_layout: str = LAYOUT_VERSION) -> tuple[
     if "acting_rng" in state:   # a checkpoint written without the acting stream starts a fresh one
         learner.acting.rng.bit_generator.state = json.loads(state["acting_rng"])
     learner.updates = state["updates"]
+    if learner.disc_s is not None:
+        learner.disc_s.load_state_dict(state["state_discriminator"])
+        learner.ds_opt.load_state_dict(state["ds_optimizer"])
+    learner.policy_replay.extend((o.numpy(), u.numpy()) for o, u in state.get("policy_replay", []))
     return learner, state["extra"]

@@ -32,15 +32,47 @@ class GAILConfig:
     entropy_bonus: float = 1e-3      # Bernoulli entropy of D's outputs, keeps D from saturating
     reward_clip: float = 10.0
     window: int = 1                  # controls the discriminator sees (the last `window`)
+    policy_replay: int = 8           # batches of policy steps D draws its policy samples from: this update's and
+                                     # the `policy_replay - 1` before it (1: this update's only). One batch covers
+                                     # a few seconds of one stretch of road: D trained on it alone swung between
+                                     # 0 and 100 % accuracy from update to update, on 8 it stays within 52-83 %
+    state_baseline: bool = False     # reward -log D(s, u) + log D_s(s), D_s a state-only discriminator trained on
+                                     # the same samples: what the control adds to the state's judgement (0 where
+                                     # D ignores the control), clipped to [-reward_clip, reward_clip]
+    disc_inputs: tuple[str, ...] = ()  # what D and D_s see of the state: blocks of the observation layout (lanes,
+                                     # vehicles, ego, route) or elements (ego.speed); empty: all. Without "lanes"
+                                     # D cannot tell where on the road the car is from the lane geometry ahead;
+                                     # without ego.steer and ego.throttle_brake it cannot read the previous control
     bootstrap_success: bool = True   # the goal is not the end of the driving: V(final state), as at a time limit
     terminal_penalty: dict[str, float] = field(default_factory=lambda: {
         "collision": -5.0, "off_road": -5.0, "wrong_way": -5.0, "route_violation": -3.0,
         "legal_violation": -3.0, "stall": -1.0})
 
     def __post_init__(self) -> None:
-        if self.window < 1 or self.grad_penalty < 0 or self.reward_clip <= 0:
-            raise ValueError(f"GAILConfig: window ({self.window}) must be >= 1, grad_penalty ({self.grad_penalty}) >= 0 "
-                             f"and reward_clip ({self.reward_clip}) > 0")
+        object.__setattr__(self, "disc_inputs", tuple(self.disc_inputs))   # a list from JSON: the same config
+        if self.window < 1 or self.grad_penalty < 0 or self.reward_clip <= 0 or self.policy_replay < 1:
+            raise ValueError(f"GAILConfig: window ({self.window}) must be >= 1, grad_penalty ({self.grad_penalty}) >= 0, "
+                             f"reward_clip ({self.reward_clip}) > 0 and policy_replay ({self.policy_replay}) >= 1")
+
+
+def disc_columns(inputs: tuple[str, ...], obs_size: int) -> np.ndarray | None:
+    """The observation columns the discriminator sees: those of ``inputs``, each a block of the
+    observation layout (``ego``) or one element of it (``ego.speed``), in layout order (None: every
+    column)."""
+    if not inputs:
+        return None
+    from moddec.common.stack.observation import LAYOUT
+
+    if obs_size != LAYOUT.size:
+        raise ValueError(f"disc_inputs need the observation layout's {LAYOUT.size} inputs, got {obs_size}")
+    blocks = [b for b, _ in LAYOUT.blocks]
+    if unknown := [x for x in inputs if x not in blocks and x not in LAYOUT.names]:
+        raise ValueError(f"disc_inputs: no block or element {', '.join(unknown)} (blocks: {', '.join(blocks)}; "
+                         f"elements as in {LAYOUT.names[-1]})")
+    seen = np.zeros(LAYOUT.size, dtype=bool)
+    for x in inputs:
+        seen[LAYOUT.slice(x) if x in blocks else LAYOUT.index(x)] = True
+    return np.flatnonzero(seen)
 
 
 def control_windows(controls: np.ndarray, episode_start: np.ndarray, window: int) -> np.ndarray:
@@ -62,10 +94,15 @@ def control_windows(controls: np.ndarray, episode_start: np.ndarray, window: int
     return out.reshape(t, -1)
 
 
-def discriminator_rewards(disc: Discriminator, obs: torch.Tensor, controls: torch.Tensor, clip: float) -> torch.Tensor:
-    """r = −log D(s, u) = softplus(−logit), clipped to [0, clip]."""
+def discriminator_rewards(disc: Discriminator, obs: torch.Tensor, controls: torch.Tensor, clip: float,
+                          baseline: Discriminator | None = None) -> torch.Tensor:
+    """r = −log D(s, u) = softplus(−logit), clipped to [0, clip]; with a state-only ``baseline``
+    D_s, r = −log D(s, u) + log D_s(s), clipped to [−clip, clip]."""
     with torch.no_grad():
-        return torch.clamp(F.softplus(-disc(obs, controls)), 0.0, clip)
+        r = F.softplus(-disc(obs, controls))
+        if baseline is None:
+            return torch.clamp(r, 0.0, clip)
+        return torch.clamp(r - F.softplus(-baseline(obs, controls[:, :0])), -clip, clip)
 
 
 def discriminator_update(disc: Discriminator, optimizer: torch.optim.Optimizer, policy_obs: torch.Tensor,
@@ -73,7 +110,8 @@ def discriminator_update(disc: Discriminator, optimizer: torch.optim.Optimizer, 
                          cfg: GAILConfig, generator: torch.Generator) -> dict:
     """Minibatch BCE (policy 1, expert 0) with a zero-centred gradient penalty (keeps D smooth
     between the two data sets, so its reward does not saturate) and an entropy bonus; returns the
-    loss and the accuracy on each side (how well D still tells them apart)."""
+    loss and the accuracy on each side (how well D still tells them apart). With controls of width
+    0 it trains a state-only discriminator (the state baseline's D_s)."""
     n = min(len(policy_obs), len(expert_obs))
     losses, acc_p, acc_e = [], [], []
     for _ in range(cfg.epochs):
@@ -104,8 +142,11 @@ def discriminator_update(disc: Discriminator, optimizer: torch.optim.Optimizer, 
             losses.append(bce.item())
             acc_p.append((lp > 0).float().mean().item())
             acc_e.append((le < 0).float().mean().item())
-    return {"disc_loss": float(np.mean(losses)), "disc_acc_policy": float(np.mean(acc_p)),
-            "disc_acc_expert": float(np.mean(acc_e)), "disc_control_share": control_share(disc, po, pu)}
+    out = {"disc_loss": float(np.mean(losses)), "disc_acc_policy": float(np.mean(acc_p)),
+           "disc_acc_expert": float(np.mean(acc_e))}
+    if pu.shape[1]:   # a state-only discriminator (controls of width 0) has no control share
+        out["disc_control_share"] = control_share(disc, po, pu)
+    return out
 
 
 def control_share(disc: Discriminator, obs: torch.Tensor, controls: torch.Tensor) -> float:
@@ -117,3 +158,22 @@ def control_share(disc: Discriminator, obs: torch.Tensor, controls: torch.Tensor
     g_o, g_u = torch.autograd.grad(disc(o, u).sum(), [o, u])
     per_u, per_o = g_u.abs().mean().item(), g_o.abs().mean().item()
     return per_u / max(per_u + per_o, 1e-12)
+
+
+def reward_control_share(disc: Discriminator, obs: torch.Tensor, controls: torch.Tensor, clip: float,
+                         baseline: Discriminator | None = None, k: int = 16, n: int = 256) -> float:
+    """How much the reward depends on the control rather than on the state: the share of the
+    reward's variance that is left at a fixed state when only the control changes. At each of the
+    first ``n`` states the reward of ``k`` controls of other rows (the same rows' controls, shifted;
+    no random draw) is computed; the result is the mean variance over the controls at a state,
+    over the variance of all those rewards (0: the reward is the state's alone; 1: the control's)."""
+    n = min(n, len(obs))
+    if n < 2:
+        return float("nan")
+    rows = torch.arange(n)
+    shifts = torch.arange(k) * max(1, n // k)
+    idx = (rows[:, None] + shifts[None, :]) % n                 # (n, k): control j at state i
+    r = discriminator_rewards(disc, obs[:n].repeat_interleave(k, 0), controls[:n][idx.reshape(-1)], clip,
+                              baseline).reshape(n, k)
+    total = r.var().item()
+    return float(r.var(dim=1).mean().item() / total) if total > 1e-12 else 0.0

@@ -104,6 +104,9 @@ class TrainConfig:
                 "anchor_floor": self.anchor_floor if warm else 0.0,
                 **({"bc_warm_start": self.bc_warm_start} if self.bc_warm_start else {}),
                 **({} if self.safety_masks else {"safety_masks": False}),
+                "disc_replay": self.learner.gail.policy_replay,
+                **({"state_baseline": True} if self.learner.gail.state_baseline else {}),
+                **({"disc_inputs": list(self.learner.gail.disc_inputs)} if self.learner.gail.disc_inputs else {}),
                 **({"junction_safety": True} if self.junction_safety and self.safety_masks else {})}
 
     def anchor_weight(self, iteration: int) -> float:

@@ -49,7 +49,10 @@ def train_args(cfg: TrainConfig) -> list[str]:
     args = [a for s in cfg.scenarios for a in ("-s", s)]
     args += ["--algo", cfg.algo, "--steps", str(cfg.steps), "--batch", str(cfg.batch), "--seed", str(cfg.seed),
              "--out", cfg.out, "--window", str(cfg.learner.gail.window),
-             "--grad-penalty", str(cfg.learner.gail.grad_penalty), "--optimizer", cfg.learner.optimizer]
+             "--grad-penalty", str(cfg.learner.gail.grad_penalty), "--optimizer", cfg.learner.optimizer,
+             "--disc-replay", str(cfg.learner.gail.policy_replay)]
+    args += ["--state-baseline"] if cfg.learner.gail.state_baseline else []
+    args += ["--disc-inputs", ",".join(cfg.learner.gail.disc_inputs)] if cfg.learner.gail.disc_inputs else []
     args += ["--demos-dir", cfg.demos_dir, "--demo-keep", str(cfg.demo_keep), "--eval-every", str(cfg.eval_every),
              "--eval-episodes", str(cfg.eval_episodes), "--warm-start", str(cfg.warm_start), "--anchor", str(cfg.anchor),
              "--anchor-floor", str(cfg.anchor_floor), "--infer-episodes", str(cfg.infer.max_episodes), "--hold", str(cfg.hold),

@@ -38,6 +38,16 @@ TRAIN_OPTIONS = [
                   "Controls the discriminator sees (the last N); > 1 helps it tell goal distances apart."),
     _train_option("--grad-penalty", "learner.gail.grad_penalty",
                   "Weight of the discriminator's zero-centred gradient penalty (larger: a smoother, weaker D)."),
+    _train_option("--disc-replay", "learner.gail.policy_replay",
+                  "Batches of policy steps the discriminator draws from (this update's and the N-1 before): one batch "
+                  "covers one stretch of road; more spread D over many road positions (1: this update's only)."),
+    _train_option("--state-baseline/--no-state-baseline", "learner.gail.state_baseline",
+                  "Reward -log D(s, u) + log D_s(s), D_s a state-only discriminator: what the control adds to the "
+                  "state's judgement."),
+    _train_option("--disc-inputs", "learner.gail.disc_inputs",
+                  "What the discriminator sees of the state, comma-separated: blocks (lanes, vehicles, ego, route) or "
+                  "elements (ego.speed; default all), repeatable. Without lanes it cannot tell where on the road the car is.",
+                  multiple=True),
     _train_option("--optimizer", "learner.optimizer", "Policy step: PPO (clipped) or TRPO (the paper's; KL limit 0.01).",
                   type=click.Choice(["ppo", "trpo"])),
     _train_option("--eval-every", "eval_every",
@@ -76,7 +86,8 @@ def train_options(f):
 
 
 def train_config(scenarios, algo, steps, batch, seed, dataset, demos_dir, demo_keep, out, window, grad_penalty, optimizer,
-                 eval_every, eval_episodes, warm_start, anchor, anchor_floor, infer_episodes, **rest):
+                 eval_every, eval_episodes, warm_start, anchor, anchor_floor, infer_episodes, disc_replay,
+                 state_baseline, disc_inputs, **rest):
     """One TrainConfig from the shared options; ValueError names what is wrong."""
     from moddec.common.demos.inference import InferenceConfig
     from moddec.learner.algo import LearnerConfig
@@ -86,7 +97,9 @@ def train_config(scenarios, algo, steps, batch, seed, dataset, demos_dir, demo_k
     if window < 1:
         raise ValueError(f"--window must be at least 1, got {window}")
     out = out or Path("outputs/train") / f"{algo}_{'+'.join(s.replace('@', '_') for s in scenarios)}"
-    gail = GAILConfig(window=window, grad_penalty=grad_penalty)  # the configs validate the values
+    disc_inputs = tuple(x.strip() for item in disc_inputs for x in item.split(",") if x.strip())
+    gail = GAILConfig(window=window, grad_penalty=grad_penalty, policy_replay=disc_replay,
+                      state_baseline=state_baseline, disc_inputs=tuple(disc_inputs))  # the configs validate the values
     return TrainConfig(scenarios=tuple(scenarios), algo=algo, steps=steps, batch=batch, seed=seed, dataset=dataset or None,
                        demos_dir=demos_dir, demo_keep=demo_keep, eval_every=eval_every, eval_episodes=eval_episodes,
                        infer=InferenceConfig(max_episodes=infer_episodes), anchor=anchor, anchor_floor=anchor_floor,

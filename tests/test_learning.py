@@ -123,6 +123,7 @@ def test_masked_decisions_are_never_sampled_and_carry_no_probability():
 
 
 def test_a_decision_policy_acts_in_numpy_with_the_log_probabilities_torch_evaluates():
+    torch.manual_seed(0)
     policy = DecisionPolicy(6, HEADS)
     with torch.no_grad():   # logits far from uniform, so that a wrong sign or head would show
         for p in policy.parameters():
@@ -135,7 +136,9 @@ def test_a_decision_policy_acts_in_numpy_with_the_log_probabilities_torch_evalua
         actions, log_prob = acting(policy, seed=2).act(obs, masks, deterministic)
         with torch.no_grad():
             ref = policy.evaluate(torch.as_tensor(obs), torch.as_tensor(actions), [torch.as_tensor(m) for m in masks])
-        assert np.allclose(log_prob, ref.log_prob.numpy(), atol=1e-4, rtol=1e-5)
+        # torch's float32 log-softmax of logits in the hundreds is good to about 1e-5 of them (the
+        # numpy path works in float64); a wrong sign or head would be off by tens
+        assert np.allclose(log_prob, ref.log_prob.numpy(), atol=2e-3, rtol=1e-5)
         if deterministic:   # the most likely class of every head
             for k in range(len(HEADS)):
                 lg = np.where(masks[k], policy.net(torch.as_tensor(obs)).detach().numpy()[:, sum(HEADS[:k]):sum(HEADS[:k + 1])], -np.inf)
@@ -209,7 +212,9 @@ def _train_tiny_gail(seed, iterations):
     rng = np.random.default_rng(seed)
     expert_obs = rng.standard_normal((4000, 6)).astype(np.float32)
     expert_u = stand_in_planner(planted(expert_obs))
-    cfg = LearnerConfig(ppo=PPOConfig(entropy_coef=0.003, lr=3e-3, epochs=4), gail=GAILConfig(lr=3e-3))
+    # i.i.d. states: there is no stretch of road for a replay of past batches to spread D over, and
+    # stale batches of a policy that changes this fast only slow D down (at 8: 0.80 / 0.65 accuracy)
+    cfg = LearnerConfig(ppo=PPOConfig(entropy_coef=0.003, lr=3e-3, epochs=4), gail=GAILConfig(lr=3e-3, policy_replay=1))
     learner = Learner(6, HEADS, cfg, seed=seed)
     learner.norm.update(expert_obs)
     curve = []
@@ -294,3 +299,101 @@ def test_the_learner_acts_with_its_current_parameters_after_in_place_and_replaci
         for p in learner.policy.parameters():
             p.mul_(0.5)
     assert np.array_equal(learner.act(obs, deterministic=True)[1], learner.snapshot().act(obs, deterministic=True)[1])
+
+
+def _tiny_learner(gail: GAILConfig, seed: int = 0):
+    rng = np.random.default_rng(seed)
+    expert_obs = rng.standard_normal((2000, 6)).astype(np.float32)
+    expert_u = stand_in_planner(planted(expert_obs))
+    learner = Learner(6, HEADS, LearnerConfig(ppo=PPOConfig(epochs=1), gail=gail), seed=seed)
+
+    def update(shift: float = 0.0) -> dict:
+        obs = (rng.standard_normal((256, 6)) + shift).astype(np.float32)
+        actions, log_prob = learner.act(obs, [np.ones((256, k), bool) for k in HEADS])
+        return learner.update(one_step_batch(obs, actions, log_prob, stand_in_planner(actions)),
+                              expert_obs, expert_u, np.arange(len(expert_obs)))
+    return learner, update
+
+
+def test_the_discriminator_draws_its_policy_samples_from_the_last_batches_and_a_checkpoint_keeps_them(tmp_path):
+    from moddec.learner.checkpoint import load_checkpoint, save_checkpoint
+
+    learner, update = _tiny_learner(GAILConfig(policy_replay=3))
+    for shift in (10.0, 20.0, 30.0, 40.0):   # each batch on its own stretch of "road"
+        update(shift)
+    assert len(learner.policy_replay) == 3
+    assert [round(float(o.mean())) for o, _ in learner.policy_replay] == [20, 30, 40]   # the oldest dropped
+    saved = save_checkpoint(tmp_path / "c.pt", learner, {})
+    again, _ = load_checkpoint(saved)
+    assert [np.array_equal(a[0], b[0]) and np.array_equal(a[1], b[1])
+            for a, b in zip(again.policy_replay, learner.policy_replay)] == [True] * 3
+    fresh, update_fresh = _tiny_learner(GAILConfig(policy_replay=1))
+    update_fresh()
+    assert len(fresh.policy_replay) == 0                        # this update's batch only: nothing kept
+    with pytest.raises(ValueError, match="policy_replay"):
+        GAILConfig(policy_replay=0)
+
+
+def test_the_state_baseline_rewards_only_what_the_control_adds_to_the_state(tmp_path):
+    from moddec.learner.checkpoint import load_checkpoint, save_checkpoint
+    from moddec.learner.gail import discriminator_rewards
+
+    learner, update = _tiny_learner(GAILConfig(state_baseline=True))
+    stats = update()
+    assert {"disc_s_loss", "disc_s_acc_policy", "disc_s_acc_expert"} <= set(stats) and "disc_s_control_share" not in stats
+    obs, u = torch.randn(64, 6), torch.rand(64, 2) * 2 - 1
+    with torch.no_grad():   # a D that ignores the control and judges the state as D_s does: no reward at all
+        first_d, first_s = learner.disc.net[0], learner.disc_s.net[0]
+        first_d.weight[:, :6] = first_s.weight
+        first_d.weight[:, 6:] = 0.0
+        first_d.bias[:] = first_s.bias
+        for a, b in zip(list(learner.disc.net.parameters())[2:], list(learner.disc_s.net.parameters())[2:]):
+            a.copy_(b)
+    assert torch.allclose(discriminator_rewards(learner.disc, obs, u, 10.0, learner.disc_s), torch.zeros(64), atol=1e-6)
+    without = discriminator_rewards(learner.disc, obs, u, 10.0)
+    assert (without > 0).all()                                  # the plain reward still pays for the state
+    again, _ = load_checkpoint(save_checkpoint(tmp_path / "c.pt", learner, {}))
+    assert torch.equal(again.disc_s.net[0].weight, learner.disc_s.net[0].weight)
+
+
+def test_the_reward_control_share_tells_a_reward_of_the_state_from_one_of_the_control():
+    from moddec.learner.gail import reward_control_share
+
+    obs, u = torch.randn(256, 6), torch.rand(256, 2) * 2 - 1
+    disc = Discriminator(6, 2)
+    with torch.no_grad():
+        first = disc.net[0]
+        first.weight[:, 6:] = 0.0                       # a D of the state alone
+        assert reward_control_share(disc, obs, u, 10.0) < 1e-9
+        first.weight[:, 6:] = torch.randn_like(first.weight[:, 6:])
+        first.weight[:, :6] = 0.0                       # a D of the control alone
+        assert reward_control_share(disc, obs, u, 10.0) > 0.8
+
+
+def test_the_discriminator_sees_only_the_parts_of_the_state_it_is_given(tmp_path):
+    from moddec.common.stack.observation import LAYOUT
+    from moddec.learner.checkpoint import load_checkpoint, save_checkpoint
+    from moddec.learner.gail import disc_columns
+
+    cols = disc_columns(("ego", "vehicles"), LAYOUT.size)
+    size = {b: LAYOUT.slice(b).stop - LAYOUT.slice(b).start for b in ("vehicles", "ego")}
+    assert [LAYOUT.names[c].split(".")[0] for c in cols] == ["vehicles"] * size["vehicles"] + ["ego"] * size["ego"]
+    assert disc_columns((), LAYOUT.size) is None
+    assert LAYOUT.names[disc_columns(("route", "ego.speed"), LAYOUT.size)[0]] == "ego.speed"
+    with pytest.raises(ValueError, match="no block or element lane"):
+        disc_columns(("lane",), LAYOUT.size)
+    with pytest.raises(ValueError, match="observation layout"):
+        Learner(6, HEADS, LearnerConfig(gail=GAILConfig(disc_inputs=("ego",))))
+    learner = Learner(LAYOUT.size, HEADS, LearnerConfig(gail=GAILConfig(disc_inputs=("vehicles", "ego", "route"))))
+    assert learner.disc.obs_size == LAYOUT.size - (LAYOUT.slice("lanes").stop - LAYOUT.slice("lanes").start)
+    rng = np.random.default_rng(0)
+    obs = rng.standard_normal((64, LAYOUT.size)).astype(np.float32)
+    actions, log_prob = learner.act(obs, [np.ones((64, k), bool) for k in HEADS])
+    batch = one_step_batch(obs, actions, log_prob, stand_in_planner(actions))
+    before = learner.rewards(batch)
+    changed = obs.copy()
+    changed[:, LAYOUT.slice("lanes")] += 5.0              # the lanes it does not see change nothing
+    assert np.array_equal(learner.rewards(one_step_batch(changed, actions, log_prob, batch.controls)), before)
+    again, _ = load_checkpoint(save_checkpoint(tmp_path / "c.pt", learner, {}))
+    assert again.cfg.gail.disc_inputs == ("vehicles", "ego", "route")
+    assert np.array_equal(again.rewards(batch), before)

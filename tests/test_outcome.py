@@ -380,3 +380,17 @@ def test_bad_control_messages_say_what_is_wrong():
             scene.step("ab")
     finally:
         scene.close()
+
+
+def test_boxes_that_overlap_always_lie_within_the_scenes_prefilter_distance():
+    from moddec.common.sim.outcome import COLLISION_INFLATE
+
+    rng = np.random.default_rng(0)
+    n = 20000
+    length, width = rng.uniform(3.0, 12.0, n), rng.uniform(1.5, 2.6, n)
+    x, y, yaw = rng.uniform(-9, 9, n), rng.uniform(-9, 9, n), rng.uniform(-np.pi, np.pi, n)
+    ego = (0.0, 0.0, 0.3, 4.6, 1.9)
+    hit = boxes_overlap(ego, x, y, yaw, length, width)
+    reach = 0.5 * COLLISION_INFLATE * (np.hypot(4.6, 1.9) + np.hypot(length, width))   # Scene._check's
+    assert hit.sum() > 1000 and (np.hypot(x, y)[hit] <= reach[hit]).all()
+    assert (np.hypot(x, y)[hit] > 0.8 * reach[hit]).any()    # the bound is tight enough to matter

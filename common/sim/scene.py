@@ -20,6 +20,7 @@ from moddec.common.road.route import Route, RoutePosition
 from moddec.common.scenarios import ScenarioConfig, ZombieGroup
 from moddec.common.sim import bullet
 from moddec.common.sim.outcome import (
+    COLLISION_INFLATE,
     WRONG_WAY_RAD,
     EpisodeMetrics,
     MetricsAccumulator,
@@ -273,7 +274,11 @@ class Scene:
         act = self.traffic.active
         if act.any():
             xy, yaw = self.traffic_xy, self.traffic_yaw
-            near = act & (np.hypot(xy[:, 0] - st.x, xy[:, 1] - st.y) < 15.0)
+            # boxes whose circumscribed circles do not meet cannot overlap: the separating-axis test
+            # runs only for the cars within the sum of the two (inflated) half-diagonals
+            reach = 0.5 * COLLISION_INFLATE * (math.hypot(m.length, m.width)
+                                               + np.hypot(self.traffic.length, self.traffic.width))
+            near = act & (np.hypot(xy[:, 0] - st.x, xy[:, 1] - st.y) <= reach)
             if near.any() and boxes_overlap((st.x, st.y, st.yaw, m.length, m.width), xy[near, 0], xy[near, 1],
                                             yaw[near], self.traffic.length[near], self.traffic.width[near]).any():
                 return Termination.COLLISION

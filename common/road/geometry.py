@@ -64,6 +64,14 @@ class Geometry(ABC):
         return np.linspace(0.0, self.length, n)
 
 
+def _xy(x, y) -> np.ndarray:
+    """(..., 2) points from broadcastable x and y (np.stack of the broadcast pair, without its overhead)."""
+    x, y = np.asarray(x), np.asarray(y)
+    out = np.empty(np.broadcast_shapes(x.shape, y.shape) + (2,))
+    out[..., 0], out[..., 1] = x, y
+    return out
+
+
 @dataclass(frozen=True)
 class StraightGeometry(Geometry):
     start: tuple[float, float]
@@ -85,7 +93,7 @@ class StraightGeometry(Geometry):
         ux, uy = self._dir
         x = self.start[0] + s * ux - d * uy
         y = self.start[1] + s * uy + d * ux
-        return np.stack(np.broadcast_arrays(x, y), axis=-1)
+        return _xy(x, y)
 
     def heading(self, s):
         return np.full(np.shape(s), math.atan2(self._dir[1], self._dir[0]))
@@ -137,7 +145,7 @@ class ArcGeometry(Geometry):
         r = self.radius - self.sign * np.asarray(d, dtype=float)
         x = self.center[0] + r * np.cos(phi)
         y = self.center[1] + r * np.sin(phi)
-        out = np.stack(np.broadcast_arrays(x, y), axis=-1)
+        out = _xy(x, y)
         beyond = np.minimum(s, 0.0) + np.maximum(s - self.length, 0.0)
         if np.any(beyond != 0.0):  # extend tangentially past the ends
             h = self.heading(s)

@@ -12,7 +12,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from collections import deque
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 import torch
@@ -98,14 +98,17 @@ class Learner:
         return r
 
     def update(self, batch: Batch, expert_obs: np.ndarray, expert_controls: np.ndarray, expert_starts: np.ndarray,
-               expert_windows: np.ndarray | None = None) -> dict:
+               expert_windows: np.ndarray | None = None, scale: int = 1) -> dict:
         """Discriminator step, then PPO on rewards from the updated discriminator.
 
         The discriminator sees as many expert steps as policy steps, drawn afresh each update;
         ``expert_windows`` (the control windows of every expert step, computed once by the caller)
-        saves recomputing them for a large dataset."""
+        saves recomputing them for a large dataset. ``scale``: a batch ``scale`` times the usual size
+        (a learner catching up with many actors) is trained with minibatches ``scale`` times as
+        large, the same number of gradient steps."""
         self.norm.update(batch.obs)
-        g = self.cfg.gail
+        g = self.cfg.gail if scale == 1 else replace(self.cfg.gail, minibatch=self.cfg.gail.minibatch * scale)
+        ppo_cfg = self.cfg.ppo if scale == 1 else replace(self.cfg.ppo, minibatch=self.cfg.ppo.minibatch * scale)
         p_obs = self._t(self.norm(batch.obs))
         u_now = control_windows(batch.controls, batch.segment_start, g.window)
         p_u = self._t(u_now)
@@ -143,9 +146,9 @@ class Learner:
                                                        [m[idx] for m in masks] if masks else None)
         if self.cfg.optimizer == "trpo":  # the value net's parameters are the only ones the loss reaches in pv_opt
             stats.update(trpo_update(evaluate, list(self.policy.parameters()), self.value, self.pv_opt, ppo_batch,
-                                     self.cfg.ppo, self.cfg.trpo, self.generator))
+                                     ppo_cfg, self.cfg.trpo, self.generator))
         else:
-            stats.update(ppo_update(evaluate, self.value, self.pv_opt, self.pv_params, ppo_batch, self.cfg.ppo,
+            stats.update(ppo_update(evaluate, self.value, self.pv_opt, self.pv_params, ppo_batch, ppo_cfg,
                                     self.generator))
         stats["reward_mean"] = float(rewards.mean())
         stats["reward_std"] = float(rewards.std())

@@ -256,17 +256,20 @@ class ChunkIntake:
             return False
         return True
 
-    def take(self, steps: int, version: int) -> list[TrajChunk] | None:
-        """Chunks totalling at least ``steps`` steps in arrival order, once that many are pending;
+    def take(self, steps: int, version: int, max_steps: int | None = None) -> list[TrajChunk] | None:
+        """Chunks totalling at least ``steps`` steps in arrival order, once that many are pending,
+        and, given ``max_steps``, as many more of the pending ones as fit within that many steps;
         chunks that went stale while waiting are dropped (and counted) here."""
         with self._lock:
             self._sweep(version)
             total, cut = 0, None
             for i, c in enumerate(self._pending):
-                total += len(c.batch.obs)
+                n = len(c.batch.obs)
+                if cut is not None and (max_steps is None or total + n > max_steps):
+                    break
+                total += n
                 if total >= steps:
                     cut = i + 1
-                    break
             if cut is None:
                 return None
             out = self._pending[:cut]

@@ -61,6 +61,9 @@ class LearnerServiceConfig:
     run: str = DEFAULT_RUN
     max_lag: int = field(default=IntakeConfig.max_lag, metadata={
         "help": "Policy versions a chunk may lag behind and still be used."})
+    max_batch: int = field(default=1, metadata={
+        "help": "An update takes up to N times --batch steps when that many are waiting, with minibatches as many "
+                "times larger (the same gradient steps): the learner keeps up with more actors (1: --batch steps)."})
     queue: int = 1024              # chunks buffered between Zenoh and the intake thread
     resume: bool = field(default=True, metadata={
         "help": "Continue from the run folder's checkpoint when it exists (--no-resume: start afresh)."})
@@ -71,6 +74,8 @@ class LearnerServiceConfig:
     session: SessionConfig = field(default_factory=SessionConfig)
 
     def __post_init__(self) -> None:
+        if self.max_batch < 1:
+            raise ValueError(f"--max-batch must be at least 1 (times --batch), got {self.max_batch}")
         if not get_algorithm(self.train.algo).has_rollouts:
             raise ValueError(f"the distributed learner trains from actors' rollouts; {self.train.algo!r} has none")
         if not self.train.safety_masks:
@@ -304,11 +309,14 @@ class LearnerService:
                         f"version {self.version}, {tr.env_steps} steps, target {cfg.train.steps}")
             self._publish_weights(weights_pub)
             last_status = self._last_acks = 0.0
-            while tr.iteration < tr.iterations and not self.stop.is_set() and not self._finish_now.is_set():
+            # with --max-batch an update may take several batches' steps: the run ends with the steps too
+            while tr.iteration < tr.iterations and (cfg.max_batch == 1 or tr.env_steps < cfg.train.steps) \
+                    and not self.stop.is_set() and not self._finish_now.is_set():
                 if self._checkpoint_now.is_set():
                     self._checkpoint_now.clear()
                     self._checkpoint()
-                chunks = self.intake.take(cfg.train.batch, self.version)
+                chunks = self.intake.take(cfg.train.batch, self.version,
+                                          cfg.train.batch * cfg.max_batch if cfg.max_batch > 1 else None)
                 if chunks is None:
                     if time.monotonic() - last_status > 0.5:
                         last_status = self._publish_status(status_pub)

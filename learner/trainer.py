@@ -385,7 +385,9 @@ class Trainer:
         else:
             self.env_steps += len(batch.obs)
             t1 = time.perf_counter()
-            stats = self.learner.update(batch, self.expert_obs, self.expert_u, self.expert_starts, self.expert_windows)
+            # a batch several times --batch (a distributed learner catching up) trains larger minibatches
+            stats = self.learner.update(batch, self.expert_obs, self.expert_u, self.expert_starts, self.expert_windows,
+                                        scale=max(1, len(batch.obs) // self.cfg.batch))
             if self.anchor_labels is not None and self.cfg.anchor > 0:
                 w = self.cfg.anchor_weight(self.iteration)
                 lab = self.anchor_labels

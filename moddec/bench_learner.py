@@ -375,7 +375,8 @@ def run_level(actors: int, procs: int, endpoint: str, chunks_file: Path, rate: f
 
 
 def run_learner_bench(scenario: str, levels: list[int], seconds: float, warmup: float, procs: int, chunk_steps: int,
-                      batch: int, port: int, chunks: int = 8, echo=click.echo, keep: Path | None = None) -> dict:
+                      batch: int, port: int, chunks: int = 8, echo=click.echo, keep: Path | None = None,
+                      max_batch: int = 1) -> dict:
     """The benchmark; prints as it goes and returns the reference rate, the rows and the saturation point."""
     from moddec.common.demos.collect import CollectConfig, collect
     from moddec.common.scenarios import get_scenario
@@ -407,13 +408,14 @@ def run_learner_bench(scenario: str, levels: list[int], seconds: float, warmup: 
             learner = processes.start("learner", [
                 "learner", "--run", RUN, "--router", endpoint, "-s", scenario, "--dataset", str(tmp / "demos"),
                 "--warm-start", "0", "--steps", str(10 ** 9), "--batch", str(batch), "--out", str(tmp / "learner"),
-                "--no-resume", "--drain", "0"])
+                "--no-resume", "--drain", "0", "--max-batch", str(max_batch)])
             end = time.monotonic() + 300
             while watch.snapshot().get("state") not in ("waiting", "training"):
                 if learner.poll() is not None or time.monotonic() > end:
                     raise RuntimeError(f"the learner did not start (log: {tmp / 'logs' / 'learner.log'})")
                 time.sleep(0.1)
-            echo(f"router, learner (batch {batch}) and synthetic actors in up to {procs} processes, {seconds:g} s per step:")
+            echo(f"router, learner (batch {batch}" + (f", up to {max_batch}x when that much waits" if max_batch > 1 else "")
+                 + f") and synthetic actors in up to {procs} processes, {seconds:g} s per step:")
             echo(TABLE_HEAD)
             pids = {"learner": learner.pid, "router": router.pid}
             for level, n in enumerate(levels):
@@ -429,7 +431,8 @@ def run_learner_bench(scenario: str, levels: list[int], seconds: float, warmup: 
     echo(summary_line(sat, rows, rate))
     best = max(rows, key=lambda r: r["trained"])
     echo(f"training: {best['trained']:.0f} steps/s at most ({best['trained'] / rate:.1f} actors' worth), "
-         f"{batch}-step updates of {best['update_ms']:.0f} ms; what arrives beyond that goes stale and is discarded")
+         f"updates of {best['update_ms']:.0f} ms ({batch} steps" + (f", up to {batch * max_batch}" if max_batch > 1 else "")
+         + "); what arrives beyond that goes stale and is discarded")
     return {"reference_steps_per_s": rate, "rows": rows, "saturation": sat, "chunk_bytes": len(payloads[0]),
             "intake": profile}
 

@@ -111,7 +111,8 @@ def router(listen, zenoh_config) -> None:
                help="Updates between checkpoints (each before the weights it holds are published).")
 @config_option("--resume/--no-resume", source=f"{LEARNER}.resume")
 @config_option("--drain", "drain_s", type=float, source=f"{LEARNER}.drain_s")
-def learner(run_id, session, max_lag, checkpoint_every, resume, drain_s, **opts) -> None:
+@config_option("--max-batch", envvar="MODDEC_MAX_BATCH", source=f"{LEARNER}.max_batch")
+def learner(run_id, session, max_lag, checkpoint_every, resume, drain_s, max_batch, **opts) -> None:
     """The distributed learner: updates from actors' chunks, publishes weights (resumes by default)."""
     import torch
 
@@ -123,7 +124,8 @@ def learner(run_id, session, max_lag, checkpoint_every, resume, drain_s, **opts)
     torch.set_num_threads(1)
     try:
         cfg = LearnerServiceConfig(train=train_config(envs=0, checkpoint_every=checkpoint_every, **opts), run=run_id,
-                                   max_lag=max_lag, resume=resume, drain_s=drain_s, session=session)
+                                   max_lag=max_lag, resume=resume, drain_s=drain_s, max_batch=max_batch,
+                                   session=session)
         code = run_learner(cfg)
     except (KeyError, ValueError, RecordingError, CheckpointError, FileNotFoundError) as e:
         raise ModdecError(str(e).strip('"')) from None
@@ -314,8 +316,9 @@ def bench_startup(scenario, repeats, chunk_steps, port) -> None:
 @click.option("--procs", type=int, default=2, show_default=True, help="Synthetic-actor processes (each simulates many actors).")
 @config_option("--chunk-steps", source=f"{ACTOR}.chunk_steps")
 @click.option("--batch", type=int, default=512, show_default=True, help="The learner's steps per update.")
+@config_option("--max-batch", source=f"{LEARNER}.max_batch")
 @click.option("--port", type=int, default=17463, show_default=True)
-def bench_learner(scenario, levels, seconds, warmup, procs, chunk_steps, batch, port) -> None:
+def bench_learner(scenario, levels, seconds, warmup, procs, chunk_steps, batch, max_batch, port) -> None:
     """How many actors one learner serves: synthetic actors replay recorded chunks at a real actor's rate."""
     from moddec.bench_learner import run_learner_bench
 
@@ -325,7 +328,7 @@ def bench_learner(scenario, levels, seconds, warmup, procs, chunk_steps, batch, 
         raise ModdecError(f"--actors takes comma-separated numbers, not {levels!r}") from None
     if not counts or min(counts) < 1 or procs < 1 or seconds <= 0:
         raise ModdecError("--actors needs numbers >= 1, --procs >= 1 and --seconds > 0")
-    run_learner_bench(scenario, counts, seconds, warmup, procs, chunk_steps, batch, port)
+    run_learner_bench(scenario, counts, seconds, warmup, procs, chunk_steps, batch, port, max_batch=max_batch)
 
 
 @click.command()

@@ -397,3 +397,18 @@ def test_the_discriminator_sees_only_the_parts_of_the_state_it_is_given(tmp_path
     again, _ = load_checkpoint(save_checkpoint(tmp_path / "c.pt", learner, {}))
     assert again.cfg.gail.disc_inputs == ("vehicles", "ego", "route")
     assert np.array_equal(again.rewards(batch), before)
+
+
+def test_a_batch_several_times_the_usual_size_trains_as_many_gradient_steps_on_larger_minibatches():
+    learner, _ = _tiny_learner(GAILConfig())
+    rng = np.random.default_rng(5)
+    expert_obs = rng.standard_normal((2000, 6)).astype(np.float32)
+    expert_u = stand_in_planner(planted(expert_obs))
+
+    def update(n: int, scale: int) -> dict:
+        obs = rng.standard_normal((n, 6)).astype(np.float32)
+        actions, log_prob = learner.act(obs, [np.ones((n, k), bool) for k in HEADS])
+        return learner.update(one_step_batch(obs, actions, log_prob, stand_in_planner(actions)),
+                              expert_obs, expert_u, np.arange(len(expert_obs)), scale=scale)
+    usual, larger, unscaled = update(256, 1), update(1024, 4), update(1024, 1)
+    assert usual["minibatch_steps"] == larger["minibatch_steps"] == unscaled["minibatch_steps"] / 4

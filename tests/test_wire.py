@@ -380,3 +380,15 @@ def test_a_chunk_that_arrives_stale_between_two_takes_of_one_version_is_still_dr
     assert intake.rejected["stale"] == 1 and intake.pending_steps == 48 and intake.discarded_steps == {"stale": 48}
     used = intake.take(48, version=5)
     assert [c.id.seq for c in used] == [0] and intake.pending_steps == 0
+
+
+def test_a_take_with_room_for_more_takes_what_is_waiting_up_to_its_limit(segments):
+    algo, segs = segments
+    intake = _intake(algo)
+    for seq in range(8):   # 8 chunks of 48 steps waiting
+        assert intake.offer(encode_chunk(_chunk(algo, segs[seq % 4], seq)), version=0) is not None
+    assert [c.id.seq for c in intake.take(96, version=0)] == [0, 1]                  # at least 96: the usual take
+    assert [c.id.seq for c in intake.take(96, version=0, max_steps=200)] == [2, 3, 4, 5]   # 192 <= 200 < 240
+    assert intake.take(300, version=0, max_steps=400) is None                       # 96 waiting: not enough
+    assert [c.id.seq for c in intake.take(96, version=0, max_steps=1000)] == [6, 7]
+    assert intake.pending_steps == 0 and intake.used_steps == 8 * 48

@@ -909,9 +909,11 @@ def plot_trajectories(suite: Suite, units: list[Unit], root: Path, folder: Path)
 
     tick = SimConfig().tick
     by_name = {u.name: u for u in units}
-    written = []
+    written, drawn = [], set()
     for e in suite.experiments:
         for label in e.all_labels():
+            if label in drawn:    # one figure per sub-environment: the first experiment's (Table 1's)
+                continue
             curves = []
             for agent in [*e.agents, *e.fixed]:
                 name = (eval_name(agent, label) if agent in e.fixed
@@ -924,6 +926,7 @@ def plot_trajectories(suite: Suite, units: list[Unit], root: Path, folder: Path)
                     curves.append((agent, first))
             if not curves:
                 continue
+            drawn.add(label)
             fig, (ax_xy, ax_v) = plt.subplots(1, 2, figsize=(11, 4.5))
             for agent, row in curves:
                 xy = np.asarray(row["path"], dtype=float)

@@ -294,3 +294,29 @@ def test_estimates_use_the_most_specific_rate_measured(tmp_path):
     assert estimate_s(train1, rates) == pytest.approx(train1.config["train"]["steps"] * 0.01 + 120.0)
     lbm_eval = units["eval/lbm/crossroad_merge@25/crossroad_merge@25/seed1"]
     assert estimate_s(lbm_eval, rates) == pytest.approx(lbm_eval.config["episodes"] * 30.0)   # only the kind's rate
+
+
+def test_each_sub_environment_gets_one_trajectory_figure_from_the_first_experiment_that_has_it(tmp_path):
+    from moddec.suite import plot_trajectories
+
+    text = TINY + '''
+[[experiments]]
+name = "again"
+title = "The expert alone on the same sub-environment"
+scenarios = ["crossroad_merge@25"]
+fixed = ["expert"]
+'''
+    suite = load_suite(_suite_file(tmp_path, text))
+    out = tmp_path / "out"
+    units = plan_units(suite, "c")
+    episode = {"scenario": "crossroad_merge@25", "reason": "success", "success": True, "collision": False,
+               "path": [[0.0, 0.0], [1.0, 0.0], [2.0, 0.5]], "path_stride": 10}
+    (out / "units").mkdir(parents=True)
+    for u in units:   # both fixed agents' evaluations done
+        folder = unit_folder(out, u)
+        folder.mkdir(parents=True)
+        (folder / "episodes.jsonl").write_text(json.dumps(episode) + "\n")
+        (out / "units" / f"{u.key}.json").write_text(json.dumps({"state": "done"}))
+    written = plot_trajectories(suite, units, out, tmp_path / "figures")
+    # the second experiment (the expert alone) does not overwrite the first one's figure of both agents
+    assert [p.name for p in written] == ["trajectories_crossroad_merge_25.png"]

@@ -119,10 +119,16 @@ class Learner:
         d_obs, d_u, e_obs = self._d(p_obs), p_u, self._d(e_obs)
         if g.policy_replay > 1:   # D's policy samples: as many as the batch, drawn from the last batches
             self.policy_replay.append((np.asarray(batch.obs, dtype=np.float32), u_now))
-            r_obs = np.concatenate([o for o, _ in self.policy_replay])
-            r_u = np.concatenate([w for _, w in self.policy_replay])
-            at = torch.randint(len(r_obs), (len(batch.obs),), generator=self.generator).numpy()
-            d_obs, d_u = self._d(self._t(self.norm(r_obs[at]))), self._t(r_u[at])
+            sizes = np.array([len(o) for o, _ in self.policy_replay])
+            starts = np.cumsum(sizes) - sizes
+            at = torch.randint(int(sizes.sum()), (len(batch.obs),), generator=self.generator).numpy()
+            which = np.searchsorted(starts, at, side="right") - 1      # the rows drawn, gathered batch by
+            r_obs = np.empty((len(at), batch.obs.shape[1]), dtype=np.float32)  # batch (no copy of the replay)
+            r_u = np.empty((len(at), u_now.shape[1]), dtype=np.float32)
+            for k, (o, w) in enumerate(self.policy_replay):
+                m = which == k
+                r_obs[m], r_u[m] = o[at[m] - starts[k]], w[at[m] - starts[k]]
+            d_obs, d_u = self._d(self._t(self.norm(r_obs))), self._t(r_u)
         stats = discriminator_update(self.disc, self.d_opt, d_obs, d_u, e_obs, e_u, g, self.generator)
         if self.disc_s is not None:
             s_stats = discriminator_update(self.disc_s, self.ds_opt, d_obs, d_u[:, :0], e_obs, e_u[:, :0], g, self.generator)

@@ -27,7 +27,7 @@ from moddec.common.scenarios import get_scenario
 from moddec.common.sim.outcome import EpisodeMetrics
 from moddec.common.sim.scene import Scene
 from moddec.common.stack.decision import DecisionSpace
-from moddec.common.stack.observation import LAYOUT
+from moddec.common.stack.observation import LAYOUT, LAYOUT_VERSION
 from moddec.cli import main
 
 
@@ -106,7 +106,7 @@ def test_messages_conform_to_the_schemas_registered_with_them(episode):
 def test_step_decoder_names_what_is_wrong():
     good = encode_step(0, 0.0, np.zeros(LAYOUT.size, np.float32), (0.1, 0.2), (1, 2, 3), 4.0)
     assert decode_step(good, LAYOUT.size)["tick"] == 0
-    with pytest.raises(ValueError, match="expected 270"):
+    with pytest.raises(ValueError, match=f"expected {LAYOUT.size}"):
         decode_step(encode_step(0, 0.0, np.zeros(5, np.float32), (0, 0), (0, 0, 0), 0.0), LAYOUT.size)
     with pytest.raises(ValueError, match="NaN"):
         decode_step(encode_step(0, 0.0, np.zeros(LAYOUT.size), (np.nan, 0), (0, 0, 0), 0.0), LAYOUT.size)
@@ -138,8 +138,8 @@ def test_corrupt_foreign_and_other_layout_files_are_refused(tmp_path, episode):
         w.finish()
     with pytest.raises(RecordingError, match="not a moddec demonstration"):
         read_episode(foreign)
-    with pytest.raises(RecordingError, match=r"layout version '1', but this moddec uses version '2'"):
-        read_episode(path, expected_layout="2")
+    with pytest.raises(RecordingError, match=rf"layout version '{LAYOUT_VERSION}', but this moddec uses version 'x'"):
+        read_episode(path, expected_layout="x")
     with pytest.raises(RecordingError, match="not an oracle episode"):
         read_episode(path, oracle=True)
 
@@ -219,7 +219,7 @@ def test_dataset_is_refused_when_modified_or_recorded_with_another_layout(tmp_pa
     index = json.loads((tmp_path / INDEX).read_text())
     assert index["variants"]["overtake"]["episodes"] == 0
     assert index["variants"]["overtake"]["rejected_by_reason"] == {"no success (timeout)": 1}
-    with pytest.raises(RecordingError, match="layout version '1', but this moddec uses version '0'"):
+    with pytest.raises(RecordingError, match=f"layout version '{LAYOUT_VERSION}', but this moddec uses version '0'"):
         Dataset(tmp_path, expected_layout="0")
     with pytest.raises(RecordingError, match="no episodes"):
         Dataset(tmp_path).arrays()

@@ -304,7 +304,8 @@ def test_made_from_a_bare_gymnasium_import():
             "assert not any(m.startswith('moddec') for m in sys.modules)\n"
             "env = gymnasium.make('moddec.common.gym_envs:moddec/CrossroadMerge-v0', speed=25)\n"
             "obs, info = env.reset(seed=0)\n"
-            "assert env.unwrapped.config.speed == 25.0 and obs.shape == (270,)\n"
+            "from moddec.common.stack.observation import LAYOUT\n"
+            "assert env.unwrapped.config.speed == 25.0 and obs.shape == (LAYOUT.size,)\n"
             "env.close()\n")
     done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert done.returncode == 0, done.stderr

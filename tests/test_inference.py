@@ -13,10 +13,11 @@ from moddec.common.demos.drivers import make_driver
 from moddec.common.demos.format import read_episode
 from moddec.common.demos.inference import InferenceConfig, agreement_with_planted, infer_dataset, infer_episode
 from moddec.common.recording.mcap_file import RecordingError
-from moddec.common.scenarios import get_scenario
+from moddec.common.scenarios import expand_scenarios, get_scenario
 from moddec.common.sim.perception import lane_neighbours
 from moddec.common.sim.scene import Scene
 from moddec.common.stack.decision import DecisionSpace, compute_masks
+from moddec.common.stack.observation import LAYOUT
 from moddec.common.stack.modular import ModularDriver
 from moddec.common.stack.agent import AgentOutput
 from moddec.common.stack.rollout import generate_traj
@@ -161,3 +162,34 @@ def test_safety_masks_keep_even_a_reckless_policy_off_the_car_ahead():
     assert reckless.metrics.as_dict()["collision"]  # without the masks this policy crashes ...
     assert not safe.metrics.as_dict()["collision"], safe.metrics  # ... with them it does not
     assert capped and all(leader is not None for leader in capped)  # capped only behind a car
+
+
+@pytest.mark.slow
+def test_a_driver_setting_off_from_a_stop_line_is_labelled_going_once_their_reaction_is_allowed_for(tmp_path):
+    """The scripted expert waits at the roundabout's entry and sets off after its reaction delay: the
+    ticks just before the car moves are labelled "speed 0" when the pedal is compared at the same tick,
+    and a moving speed when it is compared ``DRIVER_REACTION`` later (the default)."""
+    variant = {v.label: v for v in expand_scenarios(["roundabout_merge"])}["roundabout_merge@21"]
+    scene = Scene(variant, visuals=False)
+    try:
+        paths = [record_episode(scene, make_driver("expert"), seed, tmp_path / f"ep_{seed}.mcap",
+                                keep_only_success=False)[1] for seed in range(4)]
+    finally:
+        scene.close()
+    speed = LAYOUT.index("ego.speed")
+    setting_off = {}
+    for reaction in (0.0, None):
+        classes = []
+        for path in paths:
+            ep = read_episode(path)
+            labels = infer_episode(ep, InferenceConfig(reaction=reaction))
+            tick = {row.tobytes(): t for t, row in enumerate(ep.obs)}
+            for row, decision in zip(labels.obs, labels.decision):
+                t = tick[row.tobytes()]
+                moves = np.flatnonzero(ep.obs[t:, speed] > 0.4)
+                if ep.obs[t, speed] < 0.1 and len(moves) and moves[0] * 0.05 <= 0.4:   # it sets off within 0.4 s
+                    classes.append(int(decision[2]))
+        setting_off[reaction] = classes
+    assert len(setting_off[None]) >= 3, setting_off
+    assert all(c != 0 for c in setting_off[None]), setting_off
+    assert any(c == 0 for c in setting_off[0.0]), setting_off

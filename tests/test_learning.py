@@ -385,7 +385,8 @@ def test_the_discriminator_sees_only_the_parts_of_the_state_it_is_given(tmp_path
     with pytest.raises(ValueError, match="observation layout"):
         Learner(6, HEADS, LearnerConfig(gail=GAILConfig(disc_inputs=("ego",))))
     learner = Learner(LAYOUT.size, HEADS, LearnerConfig(gail=GAILConfig(disc_inputs=("vehicles", "ego", "route"))))
-    assert learner.disc.obs_size == LAYOUT.size - (LAYOUT.slice("lanes").stop - LAYOUT.slice("lanes").start)
+    kept = ("vehicles", "ego", "route")
+    assert learner.disc.obs_size == sum(LAYOUT.slice(b).stop - LAYOUT.slice(b).start for b in kept)
     rng = np.random.default_rng(0)
     obs = rng.standard_normal((64, LAYOUT.size)).astype(np.float32)
     actions, log_prob = learner.act(obs, [np.ones((64, k), bool) for k in HEADS])

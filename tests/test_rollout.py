@@ -183,7 +183,7 @@ class BadObserver(LocalMapObserver):
 
 
 def test_bad_observations_stop_the_episode_with_a_clear_error(scenes):
-    with pytest.raises(ValueError, match=r"shape \(270,\)"):
+    with pytest.raises(ValueError, match=rf"shape \({LAYOUT.size},\)"):
         generate_traj(scenes("overtake"), RandomAgent(), 0, observer=BadObserver("short"))
     with pytest.raises(ValueError, match="ego.yaw_rate"):
         generate_traj(scenes("overtake"), RandomAgent(), 0, observer=BadObserver("nan"))

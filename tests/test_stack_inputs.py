@@ -24,11 +24,11 @@ def overtake():
 
 
 def test_layout_names_every_index():
-    assert LAYOUT.size == 4 * 16 * 3 + 6 * 11 + 6 + 6 == len(set(LAYOUT.names))
+    assert LAYOUT.size == 4 * 16 * 3 + 6 * 11 + 6 + 6 + 7 == len(set(LAYOUT.names))
     assert LAYOUT.index("lanes.ego_left.0.x") == 0
     assert LAYOUT.index("vehicles.0.present") == 192
     assert LAYOUT.names[LAYOUT.slice("ego")][0] == "ego.speed"
-    assert LAYOUT.names[-1] == "route.goal_distance"
+    assert LAYOUT.names[LAYOUT.slice("route")][-1] == "route.goal_distance" and LAYOUT.names[-1] == "junction.waited"
     assert SLOT_DISTANCES[0] == pytest.approx(1.3) and SLOT_DISTANCES[-1] == pytest.approx(66.54, abs=0.01)
     assert LAYOUT_VERSION
     with pytest.raises(KeyError, match="no observation element"):
@@ -360,5 +360,36 @@ def test_a_yielding_ego_stops_at_a_near_line_though_the_shortest_goal_lies_past_
         # it yielded until the car had gone by, not until it was too close to stop (committed)
         _, dists = scene.traffic.approach_distances(scene.traffic.conflicts.index(c))
         assert np.all(dists < 0.0), dists
+    finally:
+        scene.close()
+
+
+@pytest.mark.parametrize("name", JUNCTIONS)
+def test_the_observation_reads_the_traffic_with_priority_at_the_next_stop_line(name):
+    from moddec.common.stack.junction import conflicts_ahead
+    from moddec.common.stack.observation import (ARRIVAL_HORIZON, JUNCTION_FIELDS, JUNCTION_RANGE, LAYOUT,
+                                                 PASSED_HORIZON, LocalMapObserver)
+    scene, c = _at_a_junction(name, 10.0, 3.0, 15.0, 8.0)   # 10 m before the line; a car 15 m before the point at 8 m/s
+    try:
+        block = dict(zip(JUNCTION_FIELDS, LocalMapObserver().observe(scene)[LAYOUT.slice("junction")]))
+        (ahead,) = [a for a in conflicts_ahead(scene, 60.0, signalled=True) if scene.traffic.conflicts[a.k] is c]
+        car_length = float(scene.traffic.length[ahead.slots[0]])
+        assert block["present"] == 1.0
+        assert block["stop_distance"] == pytest.approx(10.0, abs=0.05)
+        assert block["point_distance"] == pytest.approx(ahead.to_point, abs=0.05) and ahead.to_point > 10.0
+        assert block["arrival_time"] == pytest.approx((15.0 - car_length / 2) / 8.0, abs=0.05)
+        assert block["merge"] == float(ahead.merge) and block["passed_gap"] == PASSED_HORIZON
+        assert block["waited"] == 0.0   # it is moving
+        scene.place_ego(scene.state.x, scene.state.y, scene.state.yaw, 0.0)
+        for _ in range(20):             # standing on the brake for 1 s
+            scene.step((0.0, -1.0))
+        block = dict(zip(JUNCTION_FIELDS, LocalMapObserver().observe(scene)[LAYOUT.slice("junction")]))
+        assert scene.stopped_time == pytest.approx(1.0) and block["waited"] == pytest.approx(1.0)
+    finally:
+        scene.close()
+    scene, _ = _at_a_junction(name, 10.0, 3.0, None, 0.0)    # nobody coming: the block reads "nothing"
+    try:
+        block = LocalMapObserver().observe(scene)[LAYOUT.slice("junction")]
+        assert block.tolist() == [0.0, JUNCTION_RANGE, JUNCTION_RANGE, ARRIVAL_HORIZON, PASSED_HORIZON, 0.0, 0.0]
     finally:
         scene.close()

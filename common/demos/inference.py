@@ -7,6 +7,15 @@ from its scenario and seed and replayed with the recorded controls (the simulato
 and the replay checks that it reproduces the recorded observations), so every candidate is planned
 from exactly the state the driver was in. The labels warm-start the decision policy before GAIL.
 
+A driver's pedal answers a decision after a reaction time, while the stack's controller answers at
+once. So the candidates' throttle/brake at tick t is compared with the driver's ``reaction`` seconds
+later (``DRIVER_REACTION``, 0.25 s, the middle of the scripted drivers' 0.1-0.4 s; the oracle,
+which is the stack, needs 0). Without it, a driver who waited at a stop line and saw the way clear was labelled "speed 0" for
+as long as their foot took to move, and the labels for "stopped, the way clear" split between going
+and staying. Steering is compared unshifted: the scripted drivers steer without a delay. (Estimating
+the delay per episode, as the shift that fits an episode best, does not recover the scripted
+drivers' delays: the stack's pedal differs from a driver's by more than the shift explains.)
+
 The stack's controller keeps state (integrators, previous errors); along the replay it evolves as
 if the stack had driven the inferred decisions, which is the state the policy will later act from.
 The replay runs through the shared episode loop (``moddec.common.sim.episode``) with a driver that
@@ -49,6 +58,9 @@ from moddec.common.stack.modular import ModularDriver
 from moddec.common.stack.observation import LocalMapObserver
 
 
+DRIVER_REACTION = 0.25  # s, the pedal delay assumed for a driver: the middle of the scripted drivers' 0.1-0.4 s
+
+
 @dataclass(frozen=True)
 class InferenceConfig:
     stride: int = 4                 # label every stride-th tick; the held label is re-planned in between
@@ -57,13 +69,15 @@ class InferenceConfig:
     throttle_weight: float = 1.0
     replay_tolerance: float = 0.05  # largest observation difference a faithful replay may show; the recorded
                                     # float32 controls drift the replay slowly (about 1e-3 after 1800 ticks)
+    reaction: float | None = None   # s, the driver's pedal delay: a tick's candidates are compared with the pedal this
+                                    # much later (rounded to ticks); None: DRIVER_REACTION, 0 for the oracle (the stack)
     plan_together: bool = True      # the candidates of a tick are planned together (shared paths, one exact
                                     # vectorised speed solve); False: each alone with OSQP, the reference that
                                     # `moddec bench infer` compares against (labels the same; fit errors within 1e-9)
 
     def __post_init__(self) -> None:
-        if self.stride < 1 or self.max_episodes < 0:
-            raise ValueError("stride must be >= 1 and max_episodes >= 0")
+        if self.stride < 1 or self.max_episodes < 0 or (self.reaction is not None and self.reaction < 0):
+            raise ValueError("stride must be >= 1, max_episodes >= 0 and reaction >= 0")
 
 
 @dataclass
@@ -89,20 +103,19 @@ def _allowed(d: Decision, masks) -> bool:
     return all(m[i] for m, i in zip(masks.heads(), d.as_tuple()))
 
 
-def best_decision(driver: ModularDriver, scene: Scene, masks, control: np.ndarray, weights: np.ndarray,
-                  together: bool = True):
-    """The legal decision whose control from this state comes closest to ``control``: (decision,
-    weighted squared error, the controller's output for it). The controller does not advance.
-    ``together``: plan all candidates in one call (``ModularDriver.preview_many``), else one by one."""
-    best = (None, np.inf, None)
+def candidate_controls(driver: ModularDriver, scene: Scene, masks, together: bool = True):
+    """Every legal decision from this state with the stack's output for it: (decisions, their
+    outputs, their controls as a (C, 2) array). The controller does not advance. ``together``: plan
+    all candidates in one call (``ModularDriver.preview_many``), else one by one."""
     candidates = candidate_decisions(masks)
     targets = [driver.target(d, scene) for d in candidates]
     outs = driver.preview_many(targets, scene) if together else [driver.preview(t, scene) for t in targets]
-    for d, out in zip(candidates, outs):
-        err = float(np.sum(weights * (np.array(out.u) - control) ** 2))
-        if err < best[1]:
-            best = (d, err, out)
-    return best
+    return candidates, outs, np.array([out.u for out in outs], dtype=np.float64).reshape(-1, 2)
+
+
+def fit_errors(u: np.ndarray, control: np.ndarray, weights: np.ndarray) -> np.ndarray:
+    """Weighted squared errors (C,) of candidate controls ``u`` (C, 2) against a recorded control."""
+    return np.sum(weights * (u - control) ** 2, axis=1)
 
 
 class ReplayDrift(Exception):
@@ -117,7 +130,8 @@ class ReplayLabeller:
     """The driver of a demonstration's replay: at every tick it labels the state with the legal
     decision that fits the recorded control best (every ``stride``-th tick, and whenever the held
     label becomes illegal; the held label is re-planned in between), lets the stack's controller
-    follow that decision, and returns the control the driver recorded.
+    follow that decision, and returns the control the driver recorded. The recorded control a tick
+    is compared with is its steer and the pedal ``cfg.reaction`` later.
 
     Before it labels a tick (and at each of the first ``checked_start`` ticks) it checks that the
     replay still reproduces the recorded observation and raises ``ReplayDrift`` when it does not;
@@ -139,6 +153,10 @@ class ReplayLabeller:
     def reset(self, scene: Scene, seed: int | None) -> None:
         self.held: Decision | None = None
         self.t = 0
+        reaction = self.cfg.reaction
+        if reaction is None:
+            reaction = 0.0 if self.ep.meta.get("driver") == "oracle" else DRIVER_REACTION
+        self.lead = int(round(reaction / scene.sim.tick))
 
     def _check_replay(self, scene: Scene) -> None:
         drift = float(np.abs(self.observer.observe(scene) - self.ep.obs[self.t]).max())
@@ -152,12 +170,15 @@ class ReplayLabeller:
         if label or t < self.checked_start:
             self._check_replay(scene)
         if label:
-            self.held, err, out = best_decision(driver, scene, masks, ep.control[t], self.weights,
-                                                together=self.cfg.plan_together)
+            candidates, outs, u = candidate_controls(driver, scene, masks, together=self.cfg.plan_together)
+            target = np.array([ep.control[t, 0], ep.control[min(t + self.lead, len(ep) - 1), 1]])
+            err = fit_errors(u, target, self.weights)
+            best = int(err.argmin())
+            self.held, out = candidates[best], outs[best]
             rows["obs"].append(ep.obs[t])
             rows["decision"].append(self.held.as_tuple())
             rows["masks"].append(masks.heads())
-            rows["error"].append(err)
+            rows["error"].append(float(err[best]))
             if ep.oracle is not None:
                 rows["planted"].append(ep.oracle[t])
         else:
@@ -165,6 +186,15 @@ class ReplayLabeller:
         driver.commit(out)  # the stack's controller follows the inferred decisions
         self.t += 1
         return tuple(float(x) for x in ep.control[t])
+
+    def labels(self) -> InferredLabels:
+        """What the replay labelled so far."""
+        rows, sizes = self.rows, self.driver.space.sizes
+        return InferredLabels(np.array(rows["obs"], dtype=np.float32).reshape(-1, self.ep.obs.shape[1]),
+                              np.array(rows["decision"], dtype=np.int64).reshape(-1, 3),
+                              [np.array([m[k] for m in rows["masks"]], dtype=bool).reshape(-1, n) for k, n in enumerate(sizes)],
+                              np.array(rows["error"], dtype=np.float64),
+                              np.array(rows["planted"], dtype=np.int64).reshape(-1, 3) if self.ep.oracle is not None else None)
 
 
 def infer_episode(ep: Episode, cfg: InferenceConfig) -> InferredLabels:
@@ -187,12 +217,7 @@ def infer_episode(ep: Episode, cfg: InferenceConfig) -> InferredLabels:
         # late drift: label the faithful part only
     finally:
         scene.close()
-    rows, sizes = labeller.rows, labeller.driver.space.sizes
-    return InferredLabels(np.array(rows["obs"], dtype=np.float32).reshape(-1, ep.obs.shape[1]),
-                          np.array(rows["decision"], dtype=np.int64).reshape(-1, 3),
-                          [np.array([m[k] for m in rows["masks"]], dtype=bool).reshape(-1, n) for k, n in enumerate(sizes)],
-                          np.array(rows["error"], dtype=np.float64),
-                          np.array(rows["planted"], dtype=np.int64).reshape(-1, 3) if ep.oracle is not None else None)
+    return labeller.labels()
 
 
 def _infer_file(path: str, cfg: InferenceConfig, oracle: bool) -> InferredLabels:

@@ -37,6 +37,7 @@ ZOMBIE_SIZE = (4.5, 1.8, 1.5)
 ZOMBIE_COLOUR = (0.85, 0.25, 0.2, 1.0)
 EGO_COLOUR = (0.2, 0.45, 0.9, 1.0)
 PARKED = (0.0, 0.0, -50.0)  # where inactive zombie visuals wait
+STOPPED_SPEED = 0.5          # m/s: slower than this the ego counts as standing (Scene.stopped_time)
 GAP_CORRIDOR = 0.3           # m of lateral slack when deciding that a car is "ahead in my lane"
 
 
@@ -146,6 +147,7 @@ class Scene:
         self._start_s = self.route_pos.s
         self._slow_time = 0.0
         self._distance = 0.0
+        self.stopped_time = 0.0  # s the ego has been standing (below STOPPED_SPEED) without a break
         self.state = self.ego.state()
         self.last_control = (0.0, 0.0)
         self.ego_accel = 0.0  # longitudinal, from the speed change over the last tick
@@ -166,6 +168,7 @@ class Scene:
         self._start_s = best.s
         self._slow_time = 0.0
         self._distance = 0.0
+        self.stopped_time = 0.0
 
     def zombie_group(self, slot: int) -> int:
         """Which of the scenario's zombie groups a traffic slot belongs to (-1: none)."""
@@ -241,6 +244,7 @@ class Scene:
         self.last_control = (steer, throttle)
         self.ego_accel = (self.state.speed - prev.speed) / self.sim.tick
         self.time += self.sim.tick
+        self.stopped_time = self.stopped_time + self.sim.tick if self.state.speed < STOPPED_SPEED else 0.0
         self._distance += math.hypot(self.state.x - prev.x, self.state.y - prev.y)
         self.route_pos = self.route.locate(self.state.x, self.state.y, self.route_pos.index)
         gap, ttc = self.gap_ahead()

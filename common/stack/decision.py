@@ -36,7 +36,7 @@ from moddec.common.config import Frozen
 from moddec.common.road.network import LineType
 from moddec.common.sim.perception import lane_neighbours
 from moddec.common.stack import rss
-from moddec.common.stack.junction import conflicts_ahead
+from moddec.common.stack.junction import JUNCTION_SLACK, conflicts_ahead
 
 LATERAL = ("left", "keep", "right")
 KEEP = 1
@@ -199,9 +199,6 @@ def _safe_speed_cap(space: DecisionSpace, scene, leader, stop: float | None) -> 
     if leader.gap >= d_min:
         return cap
     return min(cap, 0.0 if leader.gap < 0.5 * d_min else max(leader.speed, 0.0))
-
-
-JUNCTION_SLACK = 1.0   # m past the stop line (the ego's centre) that a yielding stop may end; the conflict point is further
 
 
 def stopping_distance(space: DecisionSpace, v: float) -> float:

@@ -976,8 +976,9 @@ def write_report(suite: Suite, units: list[Unit], root: Path, results: Path) -> 
               show_default=True, help="The suite file (TOML): agents and experiments.")
 @click.option("--out", type=click.Path(file_okay=False, path_type=Path), default=Path("outputs/paper"), show_default=True,
               help="Where units keep their state, runs, evaluations and demonstrations.")
-@click.option("--results", type=click.Path(file_okay=False, path_type=Path), default=Path("docs"), show_default=True,
-              help="Where the report writes results.json and its section of results.md.")
+@click.option("--results", type=click.Path(file_okay=False, path_type=Path), default=None,
+              help="Where the report writes results.json and its section of results.md (default: docs for the "
+                   "packaged suite, OUT/report for another suite file, so that a trial suite leaves docs alone).")
 @click.option("--only", multiple=True, help="Only this experiment (repeatable).")
 @click.option("--agent", "agents", multiple=True,
               help="Only this agent's units (repeatable; trained or fixed, e.g. lbm, rule-based): a first pass of a table.")
@@ -1014,5 +1015,7 @@ def paper(suite_file, out, results, only, agents, seeds, jobs, status, report_on
             failed = run_suite(chosen, out, jobs, progress=bar, echo=click.echo)
         if failed:
             click.echo(f"{len(failed)} units failed or were skipped; their logs are in {out}/<kind>/<key>/unit.log")
+    if results is None:
+        results = Path("docs") if Path(suite_file).resolve() == Path(SUITE_FILE).resolve() else out / "report"
     js, md = write_report(suite, units, out, results)
     click.echo(f"wrote {js} and the suite's section of {md}")

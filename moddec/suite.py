@@ -444,6 +444,19 @@ def _run_train(u: Unit, root: Path, folder: Path) -> None:
         trainer.train(tensorboard=False)
     finally:
         trainer.close()
+    _drop_replay(checkpoint)
+
+
+def _drop_replay(path: Path) -> None:
+    """A finished run's checkpoint without the discriminator's replay of recent policy batches (about
+    4.5 MB of a 5 MB checkpoint): only a resumed run needs it, and a finished unit is never resumed,
+    so the checkpoints a campaign commits stay at about 0.4 MB."""
+    from moddec.common.models.checkpoint import read_checkpoint_file, write_checkpoint_file
+
+    if path.exists():
+        state = read_checkpoint_file(path)
+        if state.pop("policy_replay", None) is not None:
+            write_checkpoint_file(path, state)
 
 
 def _truncate_metrics(path: Path, iterations: int) -> None:

@@ -320,3 +320,22 @@ fixed = ["expert"]
     written = plot_trajectories(suite, units, out, tmp_path / "figures")
     # the second experiment (the expert alone) does not overwrite the first one's figure of both agents
     assert [p.name for p in written] == ["trajectories_crossroad_merge_25.png"]
+
+
+def test_a_finished_runs_checkpoint_drops_the_discriminator_replay_and_keeps_the_rest(tmp_path):
+    import torch
+
+    from moddec.common.models.checkpoint import read_checkpoint_file, write_checkpoint_file
+    from moddec.suite import _drop_replay
+
+    path = tmp_path / "checkpoint.pt"
+    policy = {"w": torch.arange(6, dtype=torch.float32)}
+    write_checkpoint_file(path, {"obs_size": 3, "policy": policy,
+                                 "policy_replay": [[torch.zeros(1000, 3), torch.zeros(1000, 2)]]})
+    before = path.stat().st_size
+    _drop_replay(path)
+    state = read_checkpoint_file(path)
+    assert "policy_replay" not in state and torch.equal(state["policy"]["w"], policy["w"]) and state["obs_size"] == 3
+    assert path.stat().st_size < before - 1000 * 5 * 4
+    _drop_replay(path)      # nothing to drop: left as it is
+    assert read_checkpoint_file(path)["obs_size"] == 3

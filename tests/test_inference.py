@@ -12,6 +12,7 @@ from moddec.common.demos.dataset import Dataset, write_index
 from moddec.common.demos.drivers import make_driver
 from moddec.common.demos.format import read_episode
 from moddec.common.demos.inference import InferenceConfig, agreement_with_planted, infer_dataset, infer_episode
+from moddec.common.config import SimConfig
 from moddec.common.recording.mcap_file import RecordingError
 from moddec.common.scenarios import expand_scenarios, get_scenario
 from moddec.common.sim.perception import lane_neighbours
@@ -187,7 +188,7 @@ def test_a_driver_setting_off_from_a_stop_line_is_labelled_going_once_their_reac
             for row, decision in zip(labels.obs, labels.decision):
                 t = tick[row.tobytes()]
                 moves = np.flatnonzero(ep.obs[t:, speed] > 0.4)
-                if ep.obs[t, speed] < 0.1 and len(moves) and moves[0] * 0.05 <= 0.4:   # it sets off within 0.4 s
+                if ep.obs[t, speed] < 0.1 and len(moves) and moves[0] * SimConfig().tick <= 0.4:  # sets off within 0.4 s
                     classes.append(int(decision[2]))
         setting_off[reaction] = classes
     assert len(setting_off[None]) >= 3, setting_off

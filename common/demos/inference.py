@@ -10,9 +10,9 @@ from exactly the state the driver was in. The labels warm-start the decision pol
 A driver's pedal answers a decision after a reaction time, while the stack's controller answers at
 once. So the candidates' throttle/brake at tick t is compared with the driver's ``reaction`` seconds
 later (``DRIVER_REACTION``, 0.25 s, the middle of the scripted drivers' 0.1-0.4 s; the oracle,
-which is the stack, needs 0). Without it, a driver who waited at a stop line and saw the way clear was labelled "speed 0" for
-as long as their foot took to move, and the labels for "stopped, the way clear" split between going
-and staying. Steering is compared unshifted: the scripted drivers steer without a delay. (Estimating
+which is the stack, needs 0). Without it, a driver who waited at a stop line and saw the way clear
+was labelled "speed 0" for as long as their foot took to move, and the labels for "stopped, the
+way clear" split between going and staying. Steering is compared unshifted: the scripted drivers steer without a delay. (Estimating
 the delay per episode, as the shift that fits an episode best, does not recover the scripted
 drivers' delays: the stack's pedal differs from a driver's by more than the shift explains.)
 
@@ -103,19 +103,20 @@ def _allowed(d: Decision, masks) -> bool:
     return all(m[i] for m, i in zip(masks.heads(), d.as_tuple()))
 
 
-def candidate_controls(driver: ModularDriver, scene: Scene, masks, together: bool = True):
-    """Every legal decision from this state with the stack's output for it: (decisions, their
-    outputs, their controls as a (C, 2) array). The controller does not advance. ``together``: plan
-    all candidates in one call (``ModularDriver.preview_many``), else one by one."""
+def best_decision(driver: ModularDriver, scene: Scene, masks, control: np.ndarray, weights: np.ndarray,
+                  together: bool = True):
+    """The legal decision whose control from this state comes closest to ``control``: (decision,
+    weighted squared error, the controller's output for it). The controller does not advance.
+    ``together``: plan all candidates in one call (``ModularDriver.preview_many``), else one by one."""
+    best = (None, np.inf, None)
     candidates = candidate_decisions(masks)
     targets = [driver.target(d, scene) for d in candidates]
     outs = driver.preview_many(targets, scene) if together else [driver.preview(t, scene) for t in targets]
-    return candidates, outs, np.array([out.u for out in outs], dtype=np.float64).reshape(-1, 2)
-
-
-def fit_errors(u: np.ndarray, control: np.ndarray, weights: np.ndarray) -> np.ndarray:
-    """Weighted squared errors (C,) of candidate controls ``u`` (C, 2) against a recorded control."""
-    return np.sum(weights * (u - control) ** 2, axis=1)
+    for d, out in zip(candidates, outs):
+        err = float(np.sum(weights * (np.array(out.u) - control) ** 2))
+        if err < best[1]:
+            best = (d, err, out)
+    return best
 
 
 class ReplayDrift(Exception):
@@ -170,15 +171,13 @@ class ReplayLabeller:
         if label or t < self.checked_start:
             self._check_replay(scene)
         if label:
-            candidates, outs, u = candidate_controls(driver, scene, masks, together=self.cfg.plan_together)
             target = np.array([ep.control[t, 0], ep.control[min(t + self.lead, len(ep) - 1), 1]])
-            err = fit_errors(u, target, self.weights)
-            best = int(err.argmin())
-            self.held, out = candidates[best], outs[best]
+            self.held, err, out = best_decision(driver, scene, masks, target, self.weights,
+                                                together=self.cfg.plan_together)
             rows["obs"].append(ep.obs[t])
             rows["decision"].append(self.held.as_tuple())
             rows["masks"].append(masks.heads())
-            rows["error"].append(float(err[best]))
+            rows["error"].append(err)
             if ep.oracle is not None:
                 rows["planted"].append(ep.oracle[t])
         else:
@@ -186,15 +185,6 @@ class ReplayLabeller:
         driver.commit(out)  # the stack's controller follows the inferred decisions
         self.t += 1
         return tuple(float(x) for x in ep.control[t])
-
-    def labels(self) -> InferredLabels:
-        """What the replay labelled so far."""
-        rows, sizes = self.rows, self.driver.space.sizes
-        return InferredLabels(np.array(rows["obs"], dtype=np.float32).reshape(-1, self.ep.obs.shape[1]),
-                              np.array(rows["decision"], dtype=np.int64).reshape(-1, 3),
-                              [np.array([m[k] for m in rows["masks"]], dtype=bool).reshape(-1, n) for k, n in enumerate(sizes)],
-                              np.array(rows["error"], dtype=np.float64),
-                              np.array(rows["planted"], dtype=np.int64).reshape(-1, 3) if self.ep.oracle is not None else None)
 
 
 def infer_episode(ep: Episode, cfg: InferenceConfig) -> InferredLabels:
@@ -217,7 +207,12 @@ def infer_episode(ep: Episode, cfg: InferenceConfig) -> InferredLabels:
         # late drift: label the faithful part only
     finally:
         scene.close()
-    return labeller.labels()
+    rows, sizes = labeller.rows, labeller.driver.space.sizes
+    return InferredLabels(np.array(rows["obs"], dtype=np.float32).reshape(-1, ep.obs.shape[1]),
+                          np.array(rows["decision"], dtype=np.int64).reshape(-1, 3),
+                          [np.array([m[k] for m in rows["masks"]], dtype=bool).reshape(-1, n) for k, n in enumerate(sizes)],
+                          np.array(rows["error"], dtype=np.float64),
+                          np.array(rows["planted"], dtype=np.int64).reshape(-1, 3) if ep.oracle is not None else None)
 
 
 def _infer_file(path: str, cfg: InferenceConfig, oracle: bool) -> InferredLabels:

@@ -37,7 +37,6 @@ ZOMBIE_SIZE = (4.5, 1.8, 1.5)
 ZOMBIE_COLOUR = (0.85, 0.25, 0.2, 1.0)
 EGO_COLOUR = (0.2, 0.45, 0.9, 1.0)
 PARKED = (0.0, 0.0, -50.0)  # where inactive zombie visuals wait
-STOPPED_SPEED = 0.5          # m/s: slower than this the ego counts as standing (Scene.stopped_time)
 GAP_CORRIDOR = 0.3           # m of lateral slack when deciding that a car is "ahead in my lane"
 
 
@@ -145,9 +144,8 @@ class Scene:
         self.time = 0.0
         self.route_pos = self.route.locate(x, y, 0)
         self._start_s = self.route_pos.s
-        self._slow_time = 0.0
+        self.stopped_time = 0.0  # s the ego has been below the scenario's stall_speed without a break
         self._distance = 0.0
-        self.stopped_time = 0.0  # s the ego has been standing (below STOPPED_SPEED) without a break
         self.state = self.ego.state()
         self.last_control = (0.0, 0.0)
         self.ego_accel = 0.0  # longitudinal, from the speed change over the last tick
@@ -166,9 +164,8 @@ class Scene:
                    key=lambda rp: abs(rp.d) + max(0.0, -rp.s_lane) + max(0.0, rp.s_lane - self.route.lanes[rp.index].length))
         self.route_pos = best
         self._start_s = best.s
-        self._slow_time = 0.0
-        self._distance = 0.0
         self.stopped_time = 0.0
+        self._distance = 0.0
 
     def zombie_group(self, slot: int) -> int:
         """Which of the scenario's zombie groups a traffic slot belongs to (-1: none)."""
@@ -244,7 +241,6 @@ class Scene:
         self.last_control = (steer, throttle)
         self.ego_accel = (self.state.speed - prev.speed) / self.sim.tick
         self.time += self.sim.tick
-        self.stopped_time = self.stopped_time + self.sim.tick if self.state.speed < STOPPED_SPEED else 0.0
         self._distance += math.hypot(self.state.x - prev.x, self.state.y - prev.y)
         self.route_pos = self.route.locate(self.state.x, self.state.y, self.route_pos.index)
         gap, ttc = self.gap_ahead()
@@ -300,8 +296,8 @@ class Scene:
             return Termination.LEGAL_VIOLATION
         if rp.s >= self.route.length - cfg.goal_length:
             return Termination.SUCCESS
-        self._slow_time = self._slow_time + self.sim.tick if st.speed < cfg.stall_speed else 0.0
-        if self._slow_time >= cfg.stall_time:
+        self.stopped_time = self.stopped_time + self.sim.tick if st.speed < cfg.stall_speed else 0.0
+        if self.stopped_time >= cfg.stall_time:
             return Termination.STALL
         if self.time >= cfg.time_limit - 1e-9:
             return Termination.TIMEOUT

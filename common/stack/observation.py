@@ -192,7 +192,7 @@ def junction_block(scene) -> np.ndarray:
     nearest of its conflict points; ``arrival_time`` the s until the first of those cars reaches its
     point (its front, at its speed, at least 0.5 m/s); ``passed_gap`` at a merge the m the nearest car
     already past the point is ahead of it; ``merge`` 1 at a merge; ``waited`` the s the ego has stood
-    (``Scene.stopped_time``, up to ``WAIT_HORIZON``). Without such a line: present 0, the distances
+    (``Scene.stopped_time``: below the stall speed, up to ``WAIT_HORIZON``). Without such a line: present 0, the distances
     ``JUNCTION_RANGE``, the arrival and gap at their horizons, waited 0."""
     block = np.array([0.0, JUNCTION_RANGE, JUNCTION_RANGE, ARRIVAL_HORIZON, PASSED_HORIZON, 0.0, 0.0])
     conflicts = list(conflicts_ahead(scene, JUNCTION_RANGE, behind=JUNCTION_SLACK, signalled=True))

@@ -16,12 +16,12 @@ x-settings: &settings
   MODDEC_RUN: ${MODDEC_RUN:-default}
   MODDEC_SCENARIO: ${MODDEC_SCENARIO:-single_lane_following}
   MODDEC_ALGO: ${MODDEC_ALGO:-lbm}
-  MODDEC_STEPS: ${MODDEC_STEPS:-50000}
+  MODDEC_STEPS: ${MODDEC_STEPS:-20480}
   MODDEC_SEED: ${MODDEC_SEED:-0}
   MODDEC_WINDOW: ${MODDEC_WINDOW:-1}
   MODDEC_HOLD: ${MODDEC_HOLD:-1}
   MODDEC_COMMIT: ${MODDEC_COMMIT:-20}
-  MODDEC_DEMO_KEEP: ${MODDEC_DEMO_KEEP:-100}
+  MODDEC_DEMO_KEEP: ${MODDEC_DEMO_KEEP:-30}
   MODDEC_DATASET: ${MODDEC_DATASET:-}          # empty: collect expert demonstrations on first use
   MODDEC_ACTORS: ${MODDEC_ACTORS:-2}             # the actor replicas (the Docker watchdog finds them itself)
   MODDEC_CHUNK_STEPS: ${MODDEC_CHUNK_STEPS:-128}

@@ -49,7 +49,9 @@ EVAL_KEYS = ("eval_success_rate", "eval_collision_rate", "eval_jerk")
 class TrainConfig:
     scenarios: tuple[str, ...] = ("single_lane_following",)
     algo: str = "lbm"              # a name in moddec.common.algorithms.ALGORITHMS (checkpoints keep it)
-    steps: int = 50_000            # environment steps in total (0 with a warm start: the warm start alone, no GAIL)
+    steps: int = 20_480            # environment steps in total, 40 updates (0 with a warm start: the warm start alone,
+                                   # no GAIL); LBM's held-out success on car following and the merge reaches the
+                                   # expert's within the first 5,120 (docs/results.md, Sample efficiency)
     batch: int = 512               # steps per update (the paper's batch)
     envs: int = 2                  # environment copies in this process (0: experience comes from remote actors)
     safety_masks: bool = True      # LBM: RSS safety masks on the decisions (moddec's; False: the road's rules only,
@@ -63,7 +65,8 @@ class TrainConfig:
     seed: int = 0
     dataset: str | None = None     # an existing dataset; None: the one in demos_dir, collected on first use
     demos_dir: str = "outputs/demos/expert"
-    demo_keep: int = 100           # demonstrations per sub-environment when building the dataset
+    demo_keep: int = 30            # demonstrations per sub-environment when building the dataset (the paper and the
+                                   # results suite: 100); the warm start infers decisions from the first infer.max_episodes
     demo_attempts: int = 1000
     bc_epochs: int = 50
     warm_start: int = 20           # LBM: epochs of pre-training on decisions inferred from the demonstrations (0: none)

@@ -115,6 +115,8 @@ class Suite:
     eval_seed: int                      # evaluation episode i has seed eval_seed + i
     demo_keep: int
     demo_attempts: int
+    infer_episodes: int | None = None   # demonstrations per sub-environment whose decisions are inferred for the
+                                        # warm start (None: TrainConfig's default)
 
 
 def load_suite(path: Path = SUITE_FILE) -> Suite:
@@ -164,8 +166,13 @@ def load_suite(path: Path = SUITE_FILE) -> Suite:
     names = [e.name for e in experiments]
     if len(set(names)) != len(names):
         raise SuiteError(f"{path}: experiment names repeat: {names}")
+    infer_episodes = d.get("infer_episodes")
+    if infer_episodes is not None and (not isinstance(infer_episodes, int) or infer_episodes < 0):
+        raise SuiteError(f"{path}: defaults.infer_episodes must be an integer >= 0 (0: every demonstration), "
+                         f"got {infer_episodes!r}")
     return Suite(agents, tuple(experiments), int(d.get("steps", 256_000)), int(d.get("episodes", 100)),
-                 int(d.get("eval_seed", 500_000)), int(d.get("demo_keep", 100)), int(d.get("demo_attempts", 1000)))
+                 int(d.get("eval_seed", 500_000)), int(d.get("demo_keep", 100)), int(d.get("demo_attempts", 1000)),
+                 infer_episodes)
 
 
 # ---- units ------------------------------------------------------------------------------------
@@ -222,6 +229,8 @@ def plan_units(suite: Suite, code: str, only: tuple[str, ...] = ()) -> list[Unit
                 for seed in seeds:
                     cfg = {**suite.agents[agent], "scenarios": list(trained_on), "seed": seed}
                     cfg.setdefault("steps", suite.steps)
+                    if suite.infer_episodes is not None:   # an agent's own infer settings add to it
+                        cfg["infer"] = {"max_episodes": suite.infer_episodes, **cfg.get("infer", {})}
                     if e.curves:
                         cfg["eval_every"], cfg["eval_episodes"] = e.curves
                     train = add(Unit("train", f"train/{agent}/{policy}/seed{seed}" + ("/curve" if e.curves else ""),

@@ -81,6 +81,18 @@ def test_a_suite_file_that_cannot_run_is_refused_naming_the_problem(tmp_path, te
         load_suite(_suite_file(tmp_path, text))
 
 
+def test_the_suites_inferred_demonstrations_reach_every_training_run_and_an_agents_infer_settings_add_to_them(tmp_path):
+    text = ("[defaults]\ninfer_episodes = 7\n[agents.lbm]\nalgo = 'lbm'\n[agents.late]\nalgo = 'lbm'\n"
+            "infer = { reaction = 0.0 }\n[[experiments]]\nname = 'e'\nscenarios = ['overtake']\nfixed = []\n"
+            "[experiments.train]\nlbm = [0]\nlate = [0]\n")
+    units = {u.name: u for u in plan_units(load_suite(_suite_file(tmp_path, text)), "code")}
+    assert units["train/lbm/overtake/seed0"].config["train"]["infer"] == {"max_episodes": 7}
+    assert units["train/late/overtake/seed0"].config["train"]["infer"] == {"max_episodes": 7, "reaction": 0.0}
+    assert load_suite().infer_episodes == 30       # the paper's protocol, more than moddec train's quick default
+    with pytest.raises(SuiteError, match="infer_episodes"):
+        load_suite(_suite_file(tmp_path, "[defaults]\ninfer_episodes = -1\n"))
+
+
 def test_a_first_pass_selects_agents_and_seeds_with_what_they_need_and_keeps_the_keys():
     units = plan_units(load_suite(), "code-a", only=("table1",))
     chosen = select_units(units, ("lbm", "rule-based"), (0,))

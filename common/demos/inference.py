@@ -64,7 +64,8 @@ DRIVER_REACTION = 0.25  # s, the pedal delay assumed for a driver: the middle of
 @dataclass(frozen=True)
 class InferenceConfig:
     stride: int = 4                 # label every stride-th tick; the held label is re-planned in between
-    max_episodes: int = 30          # per sub-environment (the first ones of the dataset); 0: all
+    max_episodes: int = 10          # per sub-environment (the first ones of the dataset); 0: all. Ten car-following
+                                    # demonstrations give about 6,000 labels; the results suite uses 30
     steer_weight: float = 1.0       # squared-error weights of the two controls
     throttle_weight: float = 1.0
     replay_tolerance: float = 0.05  # largest observation difference a faithful replay may show; the recorded

@@ -204,6 +204,38 @@ def test_collection_keeps_the_first_successes_in_seed_order_whatever_the_worker_
     assert arrays.obs.shape[0] == sum(f["ticks"] for f in v2["files"]) == arrays.control.shape[0]
 
 
+def _schedule(keep: int, workers: int, accept, episodes: int = 1000) -> tuple[int, int, list[int]]:
+    """Blocks handed out by collection's scheduler to ``workers`` workers, each taking a tick per
+    episode, when seed i is accepted iff accept(i): (seeds run, accepted, the block sizes)."""
+    from moddec.common.demos.collect import _Variant
+
+    cfg = CollectConfig(episodes=episodes, keep=keep, workers=workers)
+    v = _Variant(config=None, rows=[])
+    running, sizes, clock = [], [], 0
+    while True:
+        while len(running) < workers and (block := v.next_block(cfg)) is not None:
+            running.append((clock + len(block), block))
+            sizes.append(len(block))
+        if not running:
+            return v.issued, v.accepted, sizes
+        running.sort()
+        clock, block = running.pop(0)
+        v.rows.extend({"seed": s} for s in block)
+        v.pending -= len(block)
+        v.accepted += sum(bool(accept(s)) for s in block)
+
+
+def test_collection_runs_no_surplus_block_and_its_workers_finish_together():
+    run, accepted, sizes = _schedule(30, 2, lambda s: True)
+    assert (run, accepted) == (30, 30) and max(sizes) <= 10    # every episode run is kept
+    run, accepted, _ = _schedule(30, 2, lambda s: s % 4 != 3)   # a quarter rejected
+    assert accepted >= 30 and run <= 40 + 2
+    run, accepted, _ = _schedule(100, 2, lambda s: s % 2 == 0, episodes=150)
+    assert accepted == 75 and run == 150                        # attempts run out first: every seed tried
+    run, accepted, _ = _schedule(5, 1, lambda s: s >= 12)        # nothing accepted at first
+    assert accepted >= 5 and run <= 17 + 10
+
+
 def test_rejection_reasons():
     m = EpisodeMetrics("x", 0, "sedan", None)
     for reason, success, collision, expected in (("success", True, False, None), ("collision", False, True, "collision"),

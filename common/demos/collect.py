@@ -1,18 +1,20 @@
 """The paper's collection protocol: drive many seeded episodes, reject those with a collision, a
 rule violation or no success, keep the requested number, and say why each rejected one was rejected.
 
-Episode i of a sub-environment uses seed ``seed + i``. Work is split into blocks of seeds that run
-in worker processes; a sub-environment stops getting new blocks once it has enough accepted
-episodes, and the kept ones are always the first ``keep`` successes in seed order, so the dataset
-does not depend on the number of workers.
+Episode i of a sub-environment uses seed ``seed + i``. Work is split into blocks of consecutive
+seeds that run in worker processes. A sub-environment gets a new block only while its accepted
+episodes, with those still running counted at the acceptance rate seen so far, fall short of
+``keep``, and blocks shrink towards the end so that the workers finish together instead of one
+running a surplus block alone. The kept ones are always the first ``keep`` successes in seed order,
+so the dataset does not depend on the number of workers.
 """
 
 from __future__ import annotations
 
 import json
+import math
 import time
 from collections import Counter
-from collections.abc import Iterator
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from dataclasses import dataclass
 from multiprocessing import get_context
@@ -28,7 +30,7 @@ from moddec.common.sim.outcome import EpisodeMetrics
 from moddec.common.sim.scene import Scene
 from moddec.common.stack.observation import LocalMapObserver
 
-BLOCK = 10  # seeds per worker task
+BLOCK = 10  # seeds per worker task at most
 
 
 @dataclass(frozen=True)
@@ -120,15 +122,24 @@ def collect_block(scenario: ScenarioConfig, driver_kind: str, seeds: tuple[int, 
 @dataclass
 class _Variant:
     config: ScenarioConfig
-    seeds: Iterator[tuple[int, ...]]
     rows: list[dict]
+    issued: int = 0        # seeds handed to workers so far (seed + 0 ... seed + issued - 1)
+    pending: int = 0       # of them, still running
     accepted: int = 0
-    exhausted: bool = False
 
-
-def _blocks(cfg: CollectConfig) -> Iterator[tuple[int, ...]]:
-    for k in range(0, cfg.episodes, BLOCK):
-        yield tuple(range(cfg.seed + k, cfg.seed + min(k + BLOCK, cfg.episodes)))
+    def next_block(self, cfg: CollectConfig) -> tuple[int, ...] | None:
+        """The next seeds to run, or None while what is accepted and running should already be enough."""
+        rate = self.accepted / len(self.rows) if self.rows else 1.0
+        short = cfg.keep - self.accepted - self.pending * rate   # accepted episodes still to find
+        left = cfg.episodes - self.issued
+        if short <= 1e-9 or left <= 0:
+            return None
+        wanted = math.ceil(short / max(rate, 1.0 / BLOCK))          # attempts that should find them
+        size = min(BLOCK, left, max(1, math.ceil(wanted / cfg.workers)))
+        block = tuple(range(cfg.seed + self.issued, cfg.seed + self.issued + size))
+        self.issued += size
+        self.pending += size
+        return block
 
 
 def _settle(v: _Variant, keep: int, out_dir: Path) -> dict:
@@ -153,22 +164,18 @@ def collect(variants: list[ScenarioConfig], out_dir: Path, cfg: CollectConfig, p
     """Collect every sub-environment into ``out_dir/<label>/`` and write ``out_dir/index.json``."""
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    state = [_Variant(v, _blocks(cfg), []) for v in variants]
+    state = [_Variant(v, []) for v in variants]
     t0 = time.perf_counter()
 
     def next_task() -> tuple[_Variant, tuple[int, ...]] | None:
         for v in state:
-            if v.accepted >= cfg.keep or v.exhausted:
-                continue
-            block = next(v.seeds, None)
-            if block is None:
-                v.exhausted = True
-                continue
-            return v, block
+            if (block := v.next_block(cfg)) is not None:
+                return v, block
         return None
 
     def absorb(v: _Variant, rows: list[dict]) -> None:
         v.rows.extend(rows)
+        v.pending -= len(rows)
         new = sum(r["rejected"] is None for r in rows)
         v.accepted += new
         if progress is not None:
@@ -183,7 +190,7 @@ def collect(variants: list[ScenarioConfig], out_dir: Path, cfg: CollectConfig, p
         with ProcessPoolExecutor(max_workers=cfg.workers, mp_context=get_context("spawn")) as pool:
             running: dict[Future, _Variant] = {}
             while True:
-                # keep every worker busy; a variant in flight counts its blocks as pending
+                # keep every worker busy with the blocks the sub-environments still need
                 while len(running) < cfg.workers and (task := next_task()) is not None:
                     v, block = task
                     running[pool.submit(collect_block, v.config, cfg.driver, block, str(out_dir))] = v

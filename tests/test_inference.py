@@ -73,6 +73,19 @@ def test_a_replay_that_diverges_from_the_recording_is_refused(oracle_dataset):
         infer_episode(ep, InferenceConfig(stride=1))
 
 
+def test_a_replay_that_leaves_the_recording_late_labels_the_part_before_and_warns(oracle_dataset):
+    """A recording made by other code (an observation changed meaning part-way) replays faithfully up
+    to where the difference shows: the part before it is labelled, and the user is told."""
+    from moddec.common.demos.inference import ReplayDriftWarning
+    ep = read_episode(next((oracle_dataset / LABEL).glob("*.mcap")), oracle=True)
+    whole = infer_episode(ep, InferenceConfig(stride=4))
+    ep.obs[100:, LAYOUT.index("ego.speed")] += 1.0   # from tick 100 on the recording says otherwise
+    with pytest.warns(ReplayDriftWarning, match=r"left the recording at tick 100 of \d+"):
+        part = infer_episode(ep, InferenceConfig(stride=4))
+    assert len(part) == 25 < len(whole)               # ticks 0, 4, ..., 96
+    assert np.array_equal(part.decision, whole.decision[:25])
+
+
 @pytest.mark.slow
 def test_inferred_labels_are_cached_with_the_dataset(oracle_dataset, tmp_path):
     root = tmp_path / "copy"

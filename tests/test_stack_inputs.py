@@ -24,7 +24,7 @@ def overtake():
 
 
 def test_layout_names_every_index():
-    assert LAYOUT.size == 4 * 16 * 3 + 6 * 11 + 6 + 6 + 7 == len(set(LAYOUT.names))
+    assert LAYOUT.size == 4 * 16 * 3 + 6 * 11 + 6 + 6 + 8 == len(set(LAYOUT.names))
     assert LAYOUT.index("lanes.ego_left.0.x") == 0
     assert LAYOUT.index("vehicles.0.present") == 192
     assert LAYOUT.names[LAYOUT.slice("ego")][0] == "ego.speed"
@@ -211,15 +211,21 @@ def test_one_held_follow_decision_follows_a_leader_between_the_fixed_speeds(spee
     assert r.metrics.mean_abs_jerk < 0.3, r.metrics   # the expert drives at 1.0-1.9
 
 
-def _at_a_junction(name: str, to_stop: float, ego_speed: float, car_before_point: float | None, car_speed: float):
+def _at_a_junction(name: str, to_stop: float, ego_speed: float, car_before_point: float | None, car_speed: float,
+                   crossing: bool | None = None):
     """A scene of ``name`` without its traffic: the ego ``to_stop`` m before the stop line of the
-    first conflict its route yields at, and (unless None) one car on the priority lane that many
-    m before the conflict point. Returns the scene and the conflict."""
+    first conflict its route yields at (with ``crossing``, the first crossing or, False, merge), and
+    (unless None) one car on the priority lane that many m before the conflict point. Returns the
+    scene and the conflict."""
     cfg = get_scenario(name).model_copy(update={"zombies": ()})
     scene = Scene(cfg, visuals=False)
     scene.reset(0)
     route, tr, net = scene.route, scene.traffic, scene.network
-    k, c = next((k, c) for k, c in enumerate(tr.conflicts) if c.yield_lane in route.lane_ids and c.stop_lane in route.lane_ids)
+
+    def kind_ok(c) -> bool:
+        return crossing is None or crossing == (c.priority_s < net.lane(c.priority_lane).length - 1e-6)
+    k, c = next((k, c) for k, c in enumerate(tr.conflicts)
+                if c.yield_lane in route.lane_ids and c.stop_lane in route.lane_ids and kind_ok(c))
     if car_before_point is not None:
         path, behind = [c.priority_lane], 0.0   # back along the priority lane's predecessors far enough
         while behind + c.priority_s < car_before_point + 1.0:
@@ -374,11 +380,13 @@ def test_the_observation_reads_the_traffic_with_priority_at_the_next_stop_line(n
         block = dict(zip(JUNCTION_FIELDS, LocalMapObserver().observe(scene)[LAYOUT.slice("junction")]))
         (ahead,) = [a for a in conflicts_ahead(scene, 60.0, signalled=True) if scene.traffic.conflicts[a.k] is c]
         car_length = float(scene.traffic.length[ahead.slots[0]])
+        kind, other = ("merge", "cross") if ahead.merge else ("cross", "merge")
         assert block["present"] == 1.0
         assert block["stop_distance"] == pytest.approx(10.0, abs=0.05)
-        assert block["point_distance"] == pytest.approx(ahead.to_point, abs=0.05) and ahead.to_point > 10.0
-        assert block["arrival_time"] == pytest.approx((15.0 - car_length / 2) / 8.0, abs=0.05)
-        assert block["merge"] == float(ahead.merge) and block["passed_gap"] == PASSED_HORIZON
+        assert block[f"{kind}_distance"] == pytest.approx(ahead.to_point, abs=0.05) and ahead.to_point > 10.0
+        assert block[f"{kind}_arrival"] == pytest.approx((15.0 - car_length / 2) / 8.0, abs=0.05)
+        assert block[f"{other}_distance"] == JUNCTION_RANGE and block[f"{other}_arrival"] == ARRIVAL_HORIZON
+        assert block["merge_passed_gap"] == PASSED_HORIZON
         assert block["waited"] == 0.0   # it is moving
         scene.place_ego(scene.state.x, scene.state.y, scene.state.yaw, 0.0)
         for _ in range(20):             # standing on the brake for 1 s
@@ -390,6 +398,29 @@ def test_the_observation_reads_the_traffic_with_priority_at_the_next_stop_line(n
     scene, _ = _at_a_junction(name, 10.0, 3.0, None, 0.0)    # nobody coming: the block reads "nothing"
     try:
         block = LocalMapObserver().observe(scene)[LAYOUT.slice("junction")]
-        assert block.tolist() == [0.0, JUNCTION_RANGE, JUNCTION_RANGE, ARRIVAL_HORIZON, PASSED_HORIZON, 0.0, 0.0]
+        assert block.tolist() == [0.0, JUNCTION_RANGE, JUNCTION_RANGE, ARRIVAL_HORIZON, JUNCTION_RANGE, ARRIVAL_HORIZON,
+                                  PASSED_HORIZON, 0.0]
     finally:
         scene.close()
+
+
+def test_a_car_still_in_a_crossing_reads_as_arriving_now_and_an_approaching_one_by_its_time():
+    """The left turn crosses the oncoming lanes: while the car that reached the crossing point is
+    still in it (past the point by less than its length) the crossing is not free, as the drivers
+    see it; a car before the point reads as its time to get there, and the merge stays empty."""
+    from moddec.common.stack.junction import conflicts_ahead
+    from moddec.common.stack.observation import ARRIVAL_HORIZON, JUNCTION_FIELDS, JUNCTION_RANGE, LAYOUT, LocalMapObserver
+    observe = LocalMapObserver().observe
+    for before, arrival in ((-2.0, 0.0), (16.0, None)):
+        scene, c = _at_a_junction("crossroad_turn_left@26", 10.0, 0.0, before, 8.0, crossing=True)
+        try:
+            block = dict(zip(JUNCTION_FIELDS, observe(scene)[LAYOUT.slice("junction")]))
+            (ahead,) = [a for a in conflicts_ahead(scene, 60.0, signalled=True) if scene.traffic.conflicts[a.k] is c]
+            assert not ahead.merge and ahead.dists.tolist() == pytest.approx([before], abs=0.05)
+            length = float(scene.traffic.length[ahead.slots[0]])
+            want = (before - length / 2) / 8.0 if arrival is None else arrival
+            assert block["cross_arrival"] == pytest.approx(want, abs=0.05)
+            assert block["cross_distance"] == pytest.approx(ahead.to_point, abs=0.05)
+            assert block["merge_distance"] == JUNCTION_RANGE and block["merge_arrival"] == ARRIVAL_HORIZON
+        finally:
+            scene.close()

@@ -35,6 +35,7 @@ import functools
 import hashlib
 import itertools
 import json
+import warnings
 import zipfile
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass
@@ -118,6 +119,10 @@ def best_decision(driver: ModularDriver, scene: Scene, masks, control: np.ndarra
         if err < best[1]:
             best = (d, err, out)
     return best
+
+
+class ReplayDriftWarning(UserWarning):
+    """A demonstration's replay left its recording part-way: only the part before is labelled."""
 
 
 class ReplayDrift(Exception):
@@ -205,7 +210,10 @@ def infer_episode(ep: Episode, cfg: InferenceConfig) -> InferredLabels:
         if e.tick < labeller.checked_start:
             raise RecordingError(f"{ep.path}: the replay diverged from the recording at tick {e.tick} (observation "
                                  f"differs by {e.drift:.3g}); the simulator or scenario changed since it was recorded")
-        # late drift: label the faithful part only
+        # late drift: label the faithful part only, and say so (a dataset recorded by other code
+        # than this replays faithfully up to where the difference first shows)
+        warnings.warn(f"{ep.path}: the replay left the recording at tick {e.tick} of {len(ep)} (observation differs "
+                      f"by {e.drift:.3g}); only the ticks before it are labelled", ReplayDriftWarning, stacklevel=2)
     finally:
         scene.close()
     rows, sizes = labeller.rows, labeller.driver.space.sizes

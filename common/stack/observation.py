@@ -4,11 +4,13 @@ The layout follows the paper: lane points at exponentially spaced slots ahead (s
 1.3 … 66.5 m) for the ego lane's two lines and the legal region's two edges, in the ego frame and
 in 3D; the 6 nearest vehicles within 70 m with a presence flag (no magic padding values); the ego's
 own motion and last control; what the route does at the next junction; and the traffic with
-priority at the nearest stop line ahead: how far the line and its conflict point are, how soon the
-first car with priority (by its indicators) reaches the point, and how far ahead of the point the
-last one past it is at a merge, and how long the ego has stood there — what a driver reads to take
-a gap (and a driver who has waited long takes a shorter one). ``LAYOUT`` names every
-index, and ``LAYOUT_VERSION`` changes whenever the layout does (datasets record it).
+priority at the nearest stop line ahead, its crossings and its merges apart: how far the line and
+the conflict points are, how soon the first car with priority (by its indicators) reaches a
+crossing point (0 while one is still in it) and a merge point, how far ahead of the merge point the
+last car past it is, and how long the ego has stood there — what a driver reads to take a gap (a
+merge needs a longer one: the ego must reach the point further on and get up to speed there; a
+driver who has waited long takes a shorter one). ``LAYOUT`` names every index, and
+``LAYOUT_VERSION`` changes whenever the layout does (datasets record it).
 """
 
 from __future__ import annotations
@@ -22,7 +24,7 @@ import numpy as np
 from moddec.common.road.network import Turn
 from moddec.common.stack.junction import JUNCTION_SLACK, conflicts_ahead
 
-LAYOUT_VERSION = "2"
+LAYOUT_VERSION = "3"
 SLOT_BASE = 1.3
 N_SLOTS = 16
 LANE_LINES = ("ego_left", "ego_right", "legal_left", "legal_right")
@@ -33,9 +35,11 @@ EGO_FIELDS = ("speed", "accel", "lateral_speed", "yaw_rate", "steer", "throttle_
 JUNCTION_HORIZON = 100.0
 GOAL_HORIZON = 200.0
 ROUTE_FIELDS = ("junction_distance", "turn_straight", "turn_left", "turn_right", "turn_u", "goal_distance")
-JUNCTION_FIELDS = ("present", "stop_distance", "point_distance", "arrival_time", "passed_gap", "merge", "waited")
+JUNCTION_FIELDS = ("present", "stop_distance", "cross_distance", "cross_arrival", "merge_distance", "merge_arrival",
+                   "merge_passed_gap", "waited")
 JUNCTION_RANGE = 60.0    # m: stop lines this close are described
-ARRIVAL_HORIZON = 10.0   # s: an arrival later than this (or none) reads as this
+ARRIVAL_HORIZON = 12.0   # s: an arrival later than this (or none) reads as this; the scripted drivers take merge gaps
+                         # of up to about 11 s at the left turn (the time to clear, a margin and a headway)
 PASSED_HORIZON = 50.0    # m: no car past the point (or one further ahead) reads as this
 WAIT_HORIZON = 60.0      # s: a longer wait at the line reads as this
 SLOT_DISTANCES = SLOT_BASE ** np.arange(1, N_SLOTS + 1)
@@ -188,29 +192,37 @@ class LocalMapObserver:
 def junction_block(scene) -> np.ndarray:
     """The ``junction`` block: the nearest stop line within ``JUNCTION_RANGE`` (or up to
     ``JUNCTION_SLACK`` m behind) whose conflict points have cars with priority approaching, by their
-    indicators. ``stop_distance`` and ``point_distance`` are m from the ego to the line and to the
-    nearest of its conflict points; ``arrival_time`` the s until the first of those cars reaches its
-    point (its front, at its speed, at least 0.5 m/s); ``passed_gap`` at a merge the m the nearest car
-    already past the point is ahead of it; ``merge`` 1 at a merge; ``waited`` the s the ego has stood
-    (``Scene.stopped_time``: below the stall speed, up to ``WAIT_HORIZON``). Without such a line: present 0, the distances
-    ``JUNCTION_RANGE``, the arrival and gap at their horizons, waited 0."""
-    block = np.array([0.0, JUNCTION_RANGE, JUNCTION_RANGE, ARRIVAL_HORIZON, PASSED_HORIZON, 0.0, 0.0])
+    indicators, its crossings and merges described apart. ``stop_distance`` is the m from the ego to
+    the line; ``cross_distance`` and ``merge_distance`` to the nearest crossing and merge point;
+    ``cross_arrival`` and ``merge_arrival`` the s until the first of the cars reaches its point (its
+    front, at its speed, at least 0.5 m/s), ``cross_arrival`` 0 while a car is still in a crossing
+    (past its point by less than its length and the clearing margin); ``merge_passed_gap`` the m the
+    nearest car already past a merge point is ahead of it; ``waited`` the s the ego has stood
+    (``Scene.stopped_time``: below the stall speed, up to ``WAIT_HORIZON``). What is absent reads
+    as nothing there: present 0, distances ``JUNCTION_RANGE``, arrivals and the gap at their
+    horizons, waited 0."""
+    block = np.array([0.0, JUNCTION_RANGE, JUNCTION_RANGE, ARRIVAL_HORIZON, JUNCTION_RANGE, ARRIVAL_HORIZON,
+                      PASSED_HORIZON, 0.0])
     conflicts = list(conflicts_ahead(scene, JUNCTION_RANGE, behind=JUNCTION_SLACK, signalled=True))
     if not conflicts:
         return block
     nearest = min(c.to_stop for c in conflicts)
     tr = scene.traffic
-    block[:3] = 1.0, nearest, min(c.to_point for c in conflicts if c.to_stop == nearest)
-    block[6] = min(scene.stopped_time, WAIT_HORIZON)
+    block[0], block[1] = 1.0, nearest
+    block[7] = min(scene.stopped_time, WAIT_HORIZON)
     for c in conflicts:
         if c.to_stop != nearest:
             continue
+        dist, arrival = (4, 5) if c.merge else (2, 3)
+        block[dist] = min(block[dist], c.to_point)
         ahead = c.dists >= 0.0
         if ahead.any():
             front = c.dists[ahead] - 0.5 * tr.length[c.slots[ahead]]
-            block[3] = min(block[3], float(np.min(np.maximum(front, 0.0) / np.maximum(tr.v[c.slots[ahead]], 0.5))))
-        if c.merge:
-            block[5] = 1.0
-            if (~ahead).any():
-                block[4] = min(block[4], float(np.min(-c.dists[~ahead])))
+            block[arrival] = min(block[arrival],
+                                 float(np.min(np.maximum(front, 0.0) / np.maximum(tr.v[c.slots[ahead]], 0.5))))
+        if (~ahead).any():
+            if c.merge:
+                block[6] = min(block[6], float(np.min(-c.dists[~ahead])))
+            else:
+                block[3] = 0.0      # a car is still in the crossing
     return block

@@ -220,9 +220,7 @@ def _schedule(keep: int, workers: int, accept, episodes: int = 1000) -> tuple[in
             return v.issued, v.accepted, sizes
         running.sort()
         clock, block = running.pop(0)
-        v.rows.extend({"seed": s} for s in block)
-        v.pending -= len(block)
-        v.accepted += sum(bool(accept(s)) for s in block)
+        v.absorb([{"seed": s, "rejected": None if accept(s) else "no success (stall)"} for s in block])
 
 
 def test_collection_runs_no_surplus_block_and_its_workers_finish_together():

@@ -222,8 +222,8 @@ def _at_a_junction(name: str, to_stop: float, ego_speed: float, car_before_point
     scene.reset(0)
     route, tr, net = scene.route, scene.traffic, scene.network
 
-    def kind_ok(c) -> bool:
-        return crossing is None or crossing == (c.priority_s < net.lane(c.priority_lane).length - 1e-6)
+    def kind_ok(c) -> bool:   # a merge's point is the yielding lane's end, as conflicts_ahead reads it
+        return crossing is None or crossing != math.isclose(c.yield_s, net.lane(c.yield_lane).length)
     k, c = next((k, c) for k, c in enumerate(tr.conflicts)
                 if c.yield_lane in route.lane_ids and c.stop_lane in route.lane_ids and kind_ok(c))
     if car_before_point is not None:

@@ -141,6 +141,14 @@ class _Variant:
         self.pending += size
         return block
 
+    def absorb(self, rows: list[dict]) -> int:
+        """A finished block's rows; how many of them were accepted."""
+        self.rows.extend(rows)
+        self.pending -= len(rows)
+        new = sum(r["rejected"] is None for r in rows)
+        self.accepted += new
+        return new
+
 
 def _settle(v: _Variant, keep: int, out_dir: Path) -> dict:
     """Keep the first ``keep`` accepted episodes in seed order; delete surplus files; the
@@ -174,10 +182,7 @@ def collect(variants: list[ScenarioConfig], out_dir: Path, cfg: CollectConfig, p
         return None
 
     def absorb(v: _Variant, rows: list[dict]) -> None:
-        v.rows.extend(rows)
-        v.pending -= len(rows)
-        new = sum(r["rejected"] is None for r in rows)
-        v.accepted += new
+        new = v.absorb(rows)
         if progress is not None:
             progress.update(min(new, max(0, cfg.keep - (v.accepted - new))))
             progress.set_postfix_str(f"{v.config.label} {v.accepted}/{len(v.rows)} accepted")

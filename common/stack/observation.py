@@ -42,6 +42,7 @@ ARRIVAL_HORIZON = 12.0   # s: an arrival later than this (or none) reads as this
                          # of up to about 11 s at the left turn (the time to clear, a margin and a headway)
 PASSED_HORIZON = 50.0    # m: no car past the point (or one further ahead) reads as this
 WAIT_HORIZON = 60.0      # s: a longer wait at the line reads as this
+_J = {name: i for i, name in enumerate(JUNCTION_FIELDS)}   # the junction block's index of each field
 SLOT_DISTANCES = SLOT_BASE ** np.arange(1, N_SLOTS + 1)
 
 
@@ -201,19 +202,22 @@ def junction_block(scene) -> np.ndarray:
     (``Scene.stopped_time``: below the stall speed, up to ``WAIT_HORIZON``). What is absent reads
     as nothing there: present 0, distances ``JUNCTION_RANGE``, arrivals and the gap at their
     horizons, waited 0."""
-    block = np.array([0.0, JUNCTION_RANGE, JUNCTION_RANGE, ARRIVAL_HORIZON, JUNCTION_RANGE, ARRIVAL_HORIZON,
-                      PASSED_HORIZON, 0.0])
+    nothing = {"present": 0.0, "stop_distance": JUNCTION_RANGE, "cross_distance": JUNCTION_RANGE,
+               "cross_arrival": ARRIVAL_HORIZON, "merge_distance": JUNCTION_RANGE, "merge_arrival": ARRIVAL_HORIZON,
+               "merge_passed_gap": PASSED_HORIZON, "waited": 0.0}
+    block = np.array([nothing[name] for name in JUNCTION_FIELDS])
     conflicts = list(conflicts_ahead(scene, JUNCTION_RANGE, behind=JUNCTION_SLACK, signalled=True))
     if not conflicts:
         return block
     nearest = min(c.to_stop for c in conflicts)
     tr = scene.traffic
-    block[0], block[1] = 1.0, nearest
-    block[7] = min(scene.stopped_time, WAIT_HORIZON)
+    block[_J["present"]], block[_J["stop_distance"]] = 1.0, nearest
+    block[_J["waited"]] = min(scene.stopped_time, WAIT_HORIZON)
     for c in conflicts:
         if c.to_stop != nearest:
             continue
-        dist, arrival = (4, 5) if c.merge else (2, 3)
+        kind = "merge" if c.merge else "cross"
+        dist, arrival = _J[f"{kind}_distance"], _J[f"{kind}_arrival"]
         block[dist] = min(block[dist], c.to_point)
         ahead = c.dists >= 0.0
         if ahead.any():
@@ -221,8 +225,8 @@ def junction_block(scene) -> np.ndarray:
             block[arrival] = min(block[arrival],
                                  float(np.min(np.maximum(front, 0.0) / np.maximum(tr.v[c.slots[ahead]], 0.5))))
         if (~ahead).any():
-            if c.merge:
-                block[6] = min(block[6], float(np.min(-c.dists[~ahead])))
-            else:
-                block[3] = 0.0      # a car is still in the crossing
+            if c.merge:   # the car to merge behind
+                block[_J["merge_passed_gap"]] = min(block[_J["merge_passed_gap"]], float(np.min(-c.dists[~ahead])))
+            else:         # a car is still in the crossing
+                block[arrival] = 0.0
     return block

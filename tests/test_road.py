@@ -215,3 +215,22 @@ def test_the_lane_spline_is_scipys_cubic_spline(ends):
     for nu in (0, 1, 2):
         assert np.allclose(mine(q, nu), ref(q, nu), atol=1e-9, rtol=0)
     assert mine(3.7).shape == (2,) and np.allclose(mine(3.7), ref(3.7), atol=1e-12)
+
+
+@pytest.mark.parametrize("map_name", ["crossroad", "roundabout", "town_a"])
+def test_one_station_heading_and_the_cached_sections_equal_the_vectorised_route(map_name):
+    """``Route.heading`` of one float (the drivers' per-car question) takes a short path; it must
+    give the same bits as the vectorised one at every station, lane joints and both ends included,
+    and the once-computed sections must equal a fresh computation."""
+    net = build_map(map_name)
+    lanes = [ln for ln in net.lanes if ln.junction is None]
+    lane_ids = [lanes[0].id]
+    while len(lane_ids) < 8 and (nxt := sorted(net.successors(lane_ids[-1]))):
+        lane_ids.append(nxt[0])
+    route = Route(net, lane_ids)
+    stations = np.concatenate([np.linspace(-5.0, route.length + 5.0, 2001), route.starts])
+    for s in stations:
+        assert route.heading(float(s)).tobytes() == route.heading(np.array([s])).tobytes(), s
+    for i in range(len(route)):
+        assert route.section_offsets(i) == tuple(route._section_offsets(i))
+        assert route.section_offsets(i) is route.section_offsets(i)

@@ -424,3 +424,41 @@ def test_a_car_still_in_a_crossing_reads_as_arriving_now_and_an_approaching_one_
             assert block["merge_distance"] == JUNCTION_RANGE and block["merge_arrival"] == ARRIVAL_HORIZON
         finally:
             scene.close()
+
+
+@pytest.mark.parametrize("name", JUNCTIONS)
+def test_the_junction_answers_of_a_tick_follow_the_scene_as_it_steps(name):
+    """``conflicts_ahead`` is worked out once per state of the scene: along a driven episode (and
+    after moving the ego) it must equal a fresh computation at every tick, never a stale one."""
+    from moddec.common.stack import junction
+    from moddec.common.stack.rule_based import RuleBasedAgent
+
+    def fresh(scene, *args):
+        return [(c.k, c.to_stop, c.to_point, c.merge, c.slots.tolist(), c.dists.tolist())
+                for c in junction._conflicts_ahead(scene, *args)]
+
+    cached = []
+
+    def check(scene):
+        for args in ((60.0, 1.0, False), (60.0, 1.0, True), (60.0, 60.0, False)):
+            got = [(c.k, c.to_stop, c.to_point, c.merge, c.slots.tolist(), c.dists.tolist())
+                   for c in junction.conflicts_ahead(scene, *args)]
+            assert got == fresh(scene, *args)
+            cached.append(bool(got))
+
+    scene = Scene(get_scenario(name), visuals=False)
+    try:
+        generate_traj(scene, RuleBasedAgent(), 3, driver=ModularDriver(), on_tick=check)
+        assert any(cached)   # the episode met priority traffic
+    finally:
+        scene.close()
+    scene, _ = _at_a_junction(name, 10.0, 3.0, 15.0, 8.0)
+    try:
+        before = fresh(scene, 60.0, 1.0, True)
+        assert [c.k for c in junction.conflicts_ahead(scene, 60.0, 1.0, True)] == [c[0] for c in before]
+        scene.place_ego(scene.state.x, scene.state.y, scene.state.yaw, 0.0)   # a moved ego is a new state
+        scene.traffic.s[:] += 5.0                                               # and so are new poses
+        scene.traffic_xy, scene.traffic_yaw = scene.traffic.poses()
+        check(scene)
+    finally:
+        scene.close()

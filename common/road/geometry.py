@@ -215,7 +215,7 @@ class PolylineGeometry(Geometry):
 
     def _frame(self, s):
         s = np.asarray(s, dtype=float)
-        u = self._u(np.clip(s, 0.0, self.length))
+        u = self._u(np.minimum(np.maximum(s, 0.0), self.length))
         c = self._spline(u)
         t = self._spline.d1(u)
         t = t / np.linalg.norm(t, axis=-1, keepdims=True)
@@ -232,7 +232,7 @@ class PolylineGeometry(Geometry):
         return np.arctan2(t[..., 1], t[..., 0])
 
     def curvature(self, s):
-        u = self._u(np.clip(np.asarray(s, dtype=float), 0.0, self.length))
+        u = self._u(np.minimum(np.maximum(np.asarray(s, dtype=float), 0.0), self.length))
         d1, d2 = self._spline.d1(u), self._spline.d2(u)
         return (d1[..., 0] * d2[..., 1] - d1[..., 1] * d2[..., 0]) / np.linalg.norm(d1, axis=-1) ** 3
 

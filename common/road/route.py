@@ -7,6 +7,7 @@ read the same corridor.
 
 from __future__ import annotations
 
+import bisect
 import math
 from dataclasses import dataclass
 
@@ -35,6 +36,8 @@ class Route:
         self.lane_ids = list(lane_ids)
         self.starts = np.concatenate([[0.0], np.cumsum([lane.length for lane in self.lanes])])
         self.length = float(self.starts[-1])
+        self._starts = self.starts.tolist()
+        self._sections: dict[int, tuple[tuple[Lane, float], ...]] = {}
         self._legal = [self._legal_offsets(i) for i in range(len(self.lanes))]
         self._legal_array = np.array(self._legal)
         self._turns: dict[int, Turn] = {}     # route lane -> the turn of the junction it is in (fixed)
@@ -61,6 +64,9 @@ class Route:
         return out
 
     def heading(self, s) -> np.ndarray:
+        if isinstance(s, float):   # one station (drivers ask per car): no searchsorted and masking
+            i = min(max(bisect.bisect_right(self._starts, s) - 1, 0), len(self.lanes) - 1)
+            return np.atleast_1d(self.lanes[i].geometry.heading(s - self._starts[i]))
         s = np.atleast_1d(np.asarray(s, dtype=float))
         idx = self.index_at(s)
         if idx.size and idx.min() == idx.max():
@@ -108,9 +114,15 @@ class Route:
         section = self.section_offsets(index)
         return (max(off + ln.width / 2 for ln, off in section), min(off - ln.width / 2 for ln, off in section))
 
-    def section_offsets(self, index: int) -> list[tuple[Lane, float]]:
+    def section_offsets(self, index: int) -> tuple[tuple[Lane, float], ...]:
         """The same-direction lanes beside route lane ``index`` (itself included; none inside a
-        junction) with their centre-line offsets from it, left to right."""
+        junction) with their centre-line offsets from it, left to right (fixed: worked out once)."""
+        cached = self._sections.get(index)
+        if cached is None:
+            cached = self._sections[index] = tuple(self._section_offsets(index))
+        return cached
+
+    def _section_offsets(self, index: int) -> list[tuple[Lane, float]]:
         lane = self.lanes[index]
         out = [(lane, 0.0)]
         if lane.junction is not None:

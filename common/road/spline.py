@@ -49,7 +49,7 @@ class CubicSpline2D:
     def __call__(self, u, nu: int = 0) -> np.ndarray:
         """The ``nu``-th derivative (0, 1 or 2) at ``u`` (any shape; the result has a last axis of 2)."""
         u = np.asarray(u, dtype=float)
-        i = np.clip(np.searchsorted(self.x, u, side="right") - 1, 0, len(self.x) - 2)
+        i = np.minimum(np.maximum(np.searchsorted(self.x, u, side="right") - 1, 0), len(self.x) - 2)
         t = (u - self.x[i])[..., None]
         c0, c1, c2, c3 = self.c[0][i], self.c[1][i], self.c[2][i], self.c[3][i]
         if nu == 0:

@@ -87,6 +87,7 @@ class Scene:
         self.rng = np.random.default_rng()
         self.route: Route | None = None
         self.state: VehicleState | None = None
+        self._route_conflicts: tuple[Route, list] | None = None
 
     # ---- setup ----------------------------------------------------------------------------------
     def _resolve(self, waypoints) -> list[str]:
@@ -120,6 +121,18 @@ class Scene:
         if entry is None or entry[0] is not self.traffic_xy or entry[1] is not self.state:
             entry = self._memo[key] = (self.traffic_xy, self.state, compute())
         return entry[2]
+
+    def route_conflicts(self) -> list[tuple[int, tuple[int, ...], int, int]]:
+        """The traffic's conflicts the ego's route yields at, fixed for an episode: (conflict index,
+        every route lane index of its yielding lane, the first of them, the route lane index of its
+        stop lane). Worked out once per route."""
+        if self._route_conflicts is None or self._route_conflicts[0] is not self.route:
+            ids = self.route.lane_ids
+            table = [(k, tuple(i for i, lid in enumerate(ids) if lid == c.yield_lane), ids.index(c.yield_lane),
+                      ids.index(c.stop_lane))
+                     for k, c in enumerate(self.traffic.conflicts) if c.yield_lane in ids and c.stop_lane in ids]
+            self._route_conflicts = (self.route, table)
+        return self._route_conflicts[1]
 
     def reset(self, seed: int | None = None) -> StepReport:
         self._memo: dict = {}   # (what the memo was computed from is checked on every use)

@@ -72,6 +72,7 @@ class Traffic:
         self.params = params or IDMParams()
         n_lanes = len(network.lanes)
         self.active = np.zeros(capacity, dtype=bool)
+        self._rows = np.arange(capacity)
         self.s = np.zeros(capacity)
         self.v = np.zeros(capacity)
         self.a = np.zeros(capacity)
@@ -216,10 +217,11 @@ class Traffic:
 
     # ---- state --------------------------------------------------------------------------------
     def _sample(self, table: np.ndarray, s: np.ndarray) -> np.ndarray:
+        # np.minimum/np.maximum rather than np.clip: the same values without np.clip's per-call overhead
         f = s / PATH_STEP
-        k = np.clip(f.astype(np.int64), 0, self._max_samples - 2)
-        t = np.clip(f - k, 0.0, 1.0)
-        rows = np.arange(self.capacity)
+        k = np.minimum(np.maximum(f.astype(np.int64), 0), self._max_samples - 2)
+        t = np.minimum(np.maximum(f - k, 0.0), 1.0)
+        rows = self._rows
         lo, hi = table[rows, k], table[rows, k + 1]
         if table.ndim == 3:
             t = t[:, None]
@@ -231,17 +233,19 @@ class Traffic:
 
     def lane_positions(self) -> tuple[np.ndarray, np.ndarray]:
         """(lane index, s on that lane) of every slot."""
-        k = np.clip((self.s / PATH_STEP).astype(np.int64), 0, self._max_samples - 1)
-        rows = np.arange(self.capacity)
+        k = np.minimum(np.maximum((self.s / PATH_STEP).astype(np.int64), 0), self._max_samples - 1)
+        rows = self._rows
         lane = self._lane_at[rows, k]
         return lane, self.s - self._lane_start_at[rows, k]
 
-    def approach_distances(self, k: int, signalled: bool = False) -> tuple[np.ndarray, np.ndarray]:
+    def approach_distances(self, k: int, signalled: bool = False,
+                           positions: tuple[np.ndarray, np.ndarray] | None = None) -> tuple[np.ndarray, np.ndarray]:
         """Active cars approaching conflict k along its priority lane (or past it by up to a car
         length): their slots and their distances to the conflict point (negative once past).
         ``signalled`` keeps only cars whose path takes the priority lane, as their indicators
-        would tell a driver (a car going straight does not threaten a turning lane's conflict)."""
-        lane, s_lane = self.lane_positions()
+        would tell a driver (a car going straight does not threaten a turning lane's conflict).
+        ``positions``: ``lane_positions()`` where the caller already has them for this state."""
+        lane, s_lane = positions if positions is not None else self.lane_positions()
         act = np.flatnonzero(self.active)
         if signalled:
             act = act[~np.isnan(self._lane_offset[act, self.network.lane(self.conflicts[k].priority_lane).index])]
@@ -281,7 +285,7 @@ class Traffic:
         if not act.any():
             return
         p = self.params
-        rows = np.arange(self.capacity)
+        rows = self._rows
         lane, s_lane = self.lane_positions()
         zi = np.flatnonzero(act)
         e_lane = np.concatenate([lane[zi], [o.lane for o in others]]).astype(np.int64)
@@ -355,7 +359,7 @@ class Traffic:
                                np.maximum(stop_gap[stopping], 0.0) + p.min_gap, v_own[stopping])
             np.minimum.at(accel, own[stopping], a_stop)
 
-        accel = np.clip(accel, -p.max_brake, p.max_accel)
+        accel = np.minimum(np.maximum(accel, -p.max_brake), p.max_accel)
         v_new = np.maximum(self.v + accel * dt, 0.0)
         ds = 0.5 * (self.v + v_new) * dt
         # never drive into the leader: cap the advance by the free gap

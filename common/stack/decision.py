@@ -151,9 +151,12 @@ def compute_masks(space: DecisionSpace, scene) -> DecisionMasks:
 
 
 def _leader(scene):
-    """The car ahead in the ego's lane (a Neighbour), or None."""
-    lane, offset = scene.route.lane_at(scene.route_pos)
-    return lane_neighbours(scene, offset, lane.width)[0]
+    """The car ahead in the ego's lane (a Neighbour), or None; once per state of the scene (the
+    masks, the follow class and the junction check all ask)."""
+    def find():
+        lane, offset = scene.route.lane_at(scene.route_pos)
+        return lane_neighbours(scene, offset, lane.width)[0]
+    return scene.memo("decision.leader", find)
 
 
 def follow_speed(space: DecisionSpace, leader) -> float:

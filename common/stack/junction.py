@@ -4,7 +4,6 @@ the rule-based module's gap acceptance and the safety masks' junction check both
 from __future__ import annotations
 
 import math
-from collections.abc import Iterator
 from dataclasses import dataclass
 
 import numpy as np
@@ -23,20 +22,30 @@ class ConflictAhead:
     dists: np.ndarray    # ... and their distances to it (m, negative once past)
 
 
-def conflicts_ahead(scene, lookahead: float, behind: float = 0.5, signalled: bool = False) -> Iterator[ConflictAhead]:
+def conflicts_ahead(scene, lookahead: float, behind: float = 0.5, signalled: bool = False) -> list[ConflictAhead]:
     """Every conflict the ego's route yields at, whose stop line is at most ``lookahead`` m ahead
     and at most ``behind`` m behind (further past it the ego is committed), with cars approaching it
-    (with ``signalled`` only those whose indicators say they take the priority lane)."""
+    (with ``signalled`` only those whose indicators say they take the priority lane). Worked out
+    once per state of the scene (``Scene.memo``): the masks, the observation and the rule-based
+    module ask the same question several times a tick. The list and its arrays are shared: read only."""
+    return scene.memo(f"junction.conflicts_ahead:{lookahead}:{behind}:{signalled}",
+                      lambda: _conflicts_ahead(scene, lookahead, behind, signalled))
+
+
+def _conflicts_ahead(scene, lookahead: float, behind: float, signalled: bool) -> list[ConflictAhead]:
     route, rp, tr = scene.route, scene.route_pos, scene.traffic
-    for k, c in enumerate(tr.conflicts):
-        if c.yield_lane not in route.lane_ids[rp.index:rp.index + ROUTE_LANES_AHEAD] or c.stop_lane not in route.lane_ids:
+    out = []
+    for k, occurs, yield_idx, stop_idx in scene.route_conflicts():
+        if not any(rp.index <= i < rp.index + ROUTE_LANES_AHEAD for i in occurs):
             continue
-        yield_idx = route.lane_ids.index(c.yield_lane)
-        to_stop = route.starts[route.lane_ids.index(c.stop_lane)] - rp.s
+        to_stop = route.starts[stop_idx] - rp.s
         if to_stop > lookahead or to_stop < -behind:
             continue
-        slots, dists = tr.approach_distances(k, signalled)
+        slots, dists = scene.memo(f"traffic.approach_distances:{k}:{signalled}", lambda: tr.approach_distances(
+            k, signalled, scene.memo("traffic.lane_positions", tr.lane_positions)))
         if len(slots) == 0:
             continue
-        yield ConflictAhead(k, to_stop, route.starts[yield_idx] + c.yield_s - rp.s,
-                            math.isclose(c.yield_s, route.lanes[yield_idx].length), slots, dists)
+        c = tr.conflicts[k]
+        out.append(ConflictAhead(k, to_stop, route.starts[yield_idx] + c.yield_s - rp.s,
+                                 math.isclose(c.yield_s, route.lanes[yield_idx].length), slots, dists))
+    return out

@@ -102,6 +102,25 @@ class DecisionAlgorithm(Algorithm):
         logits (masked ones at ``MASKED_LOGIT``), their log-softmax in float64, and the class whose
         cumulative probability first exceeds a uniform draw (a class of probability 0, masked or
         padding, is never drawn)."""
+        rows = len(out)
+        logits, logp = DecisionAlgorithm._head_logits(out, head_sizes, masks)
+        if deterministic:
+            actions = logits.argmax(axis=2)
+        else:
+            cum = np.cumsum(np.exp(logp), axis=2)
+            draws = rng.random((rows, len(head_sizes), 1)) * cum[:, :, -1:]
+            actions = (cum <= draws).sum(axis=2)
+        log_prob = np.take_along_axis(logp, actions[:, :, None], axis=2)[:, :, 0]
+        return actions.astype(np.int64), log_prob.astype(np.float32)
+
+    @staticmethod
+    def log_probs(out, head_sizes, masks) -> np.ndarray:
+        """Every class's log-probability under the masks, (B, heads, widest head), float64; padding
+        slots are -inf (what ``choose`` samples from)."""
+        return DecisionAlgorithm._head_logits(out, head_sizes, masks)[1]
+
+    @staticmethod
+    def _head_logits(out, head_sizes, masks) -> tuple[np.ndarray, np.ndarray]:
         if not np.all(np.isfinite(out)):
             raise FloatingPointError("the decision policy's logits are not finite (NaN or inf in its weights or input)")
         index, real = _head_layout(tuple(head_sizes))
@@ -111,15 +130,7 @@ class DecisionAlgorithm(Algorithm):
             allowed = np.concatenate([np.broadcast_to(m, (rows, n)) for m, n in zip(masks, head_sizes)], axis=1)[:, index]
             logits = np.where(allowed | ~real, logits, MASKED_LOGIT)
         z = logits - logits.max(axis=2, keepdims=True)
-        logp = z - np.log(np.exp(z).sum(axis=2, keepdims=True))
-        if deterministic:
-            actions = logits.argmax(axis=2)
-        else:
-            cum = np.cumsum(np.exp(logp), axis=2)
-            draws = rng.random((rows, len(head_sizes), 1)) * cum[:, :, -1:]
-            actions = (cum <= draws).sum(axis=2)
-        log_prob = np.take_along_axis(logp, actions[:, :, None], axis=2)[:, :, 0]
-        return actions.astype(np.int64), log_prob.astype(np.float32)
+        return logits, z - np.log(np.exp(z).sum(axis=2, keepdims=True))
 
 
 @lru_cache(maxsize=None)

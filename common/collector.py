@@ -17,6 +17,7 @@ import numpy as np
 
 from moddec.common.algorithms import Algorithm
 from moddec.common.batch import Batch
+from moddec.common.models.acting import greedy_wait
 from moddec.common.scenarios import ScenarioConfig
 from moddec.common.sim.episode import EpisodeLoop
 from moddec.common.sim.outcome import Termination
@@ -37,17 +38,31 @@ class Policy(Protocol):
 
 
 class PolicyAgent:
-    """The learned decision policy as a DecisionAgent for the modular stack."""
+    """The learned decision policy as a DecisionAgent for the modular stack: it samples its
+    decisions, or with ``deterministic`` takes the most likely ones, except that at a stop it goes
+    at the median of the sampling policy's waiting time (``greedy_wait``; ``stop``: the speed
+    head's stop class, ``DecisionSpace.stop_index``; None: the most likely decision throughout)."""
 
-    def __init__(self, learner: Policy, deterministic: bool = False) -> None:
-        self.learner, self.deterministic = learner, deterministic
+    def __init__(self, learner: Policy, deterministic: bool = False, stop: int | None = None) -> None:
+        self.learner, self.deterministic, self.stop = learner, deterministic, stop
+        self.waiting = 1.0
 
     def reset(self, scene: Scene) -> None:
-        pass
+        self.waiting = 1.0
 
     def act(self, obs: np.ndarray, masks: DecisionMasks, scene: Scene) -> AgentOutput:
-        actions, log_prob = self.learner.act(obs, list(masks.heads()), self.deterministic)
-        return AgentOutput(tuple(int(a) for a in actions[0]), tuple(float(x) for x in log_prob[0]))
+        heads = list(masks.heads())
+        actions, log_prob = self.learner.act(obs, heads, self.deterministic)
+        decision, log_prob = [int(a) for a in actions[0]], [float(x) for x in log_prob[0]]
+        if self.deterministic and self.stop is not None:
+            if decision[2] == self.stop:
+                speed_logp = self.learner.log_probs(obs, heads)[0, 2]
+                go, self.waiting = greedy_wait(speed_logp, masks.speed, self.stop, self.waiting)
+                if go is not None:
+                    decision[2], log_prob[2] = go, float(speed_logp[go])
+            else:
+                self.waiting = 1.0
+        return AgentOutput(tuple(decision), tuple(log_prob))
 
 
 class ControlPolicyDriver:

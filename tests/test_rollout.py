@@ -355,3 +355,55 @@ def test_a_schedule_is_a_hold_or_a_commitment_and_bad_ones_are_refused():
                                   (4, 20, "two schedules")]:
         with pytest.raises(ValueError, match=message):
             StackDriver(RuleBasedAgent(), hold=hold, commit=commit)
+
+
+class _FixedSpeedHead:
+    """A stand-in policy whose speed head always gives the stop ``p_stop`` and the rest to one go
+    class; the other heads keep their first allowed class. What PolicyAgent needs: act, log_probs."""
+
+    def __init__(self, p_stop: float, go: int) -> None:
+        self.p_stop, self.go = p_stop, go
+
+    def log_probs(self, obs, masks):
+        sizes = [len(m) for m in masks]
+        out = np.full((1, 3, max(sizes)), -np.inf)
+        for h, m in enumerate(masks[:2]):
+            out[0, h, int(np.flatnonzero(m)[0])] = 0.0
+        speed = np.full(sizes[2], 1e-12)
+        speed[0], speed[self.go] = self.p_stop, 1.0 - self.p_stop
+        out[0, 2, :sizes[2]] = np.log(speed)
+        return out
+
+    def act(self, obs, masks, deterministic=False):
+        logp = self.log_probs(obs, masks)
+        a = logp.argmax(axis=2)
+        return a, np.take_along_axis(logp, a[:, :, None], axis=2)[:, :, 0]
+
+
+def test_greedy_goes_at_the_median_of_the_sampling_policys_wait():
+    """Stop at 0.6 at every decision: the most likely decision is to wait forever, sampling has
+    gone with probability 1 - 0.6**n after n decisions, so the greedy policy goes at the second
+    decision (0.36 < 1/2), with the most likely allowed go class, and a new wait starts afresh."""
+    from moddec.common.collector import PolicyAgent
+    from moddec.common.models.acting import greedy_wait
+    space = DecisionSpace()
+    stop = space.stop_index
+    assert stop == 0 and DecisionSpace(target_speeds=(10.0, 20.0)).stop_index is None
+    masks = DecisionMasks(np.array([False, True, False]), np.ones(4, bool), np.ones(space.sizes[2], bool))
+    agent = PolicyAgent(_FixedSpeedHead(0.6, go=2), deterministic=True, stop=stop)
+    agent.reset(None)
+    speeds = [agent.act(np.zeros(LAYOUT.size), masks, None).decision[2] for _ in range(5)]
+    assert speeds == [0, 2, 0, 2, 0]
+    out = agent.act(np.zeros(LAYOUT.size), masks, None)
+    assert out.decision[2] == 2 and out.log_prob[2] == pytest.approx(math.log(0.4))
+    # where the masks allow no go class the wait does not advance; a decision to go ends it
+    only_stop = masks.speed.copy()
+    only_stop[1:] = False
+    logp = np.log(np.array([0.6, 0.4, 1e-12, 1e-12, 1e-12, 1e-12]))
+    assert greedy_wait(logp, only_stop, stop, 0.7) == (None, 0.7)
+    assert greedy_wait(logp, masks.speed, stop, 1.0) == (None, pytest.approx(0.6))
+    assert greedy_wait(logp, masks.speed, stop, 0.6) == (1, 1.0)
+    # sampling and the literal most likely decision are unchanged
+    assert PolicyAgent(_FixedSpeedHead(0.6, go=2), deterministic=True).act(np.zeros(LAYOUT.size), masks, None).decision[2] == 0
+    assert [PolicyAgent(_FixedSpeedHead(0.4, go=3), deterministic=True, stop=stop).act(np.zeros(LAYOUT.size), masks, None).decision[2]
+            for _ in range(2)] == [3, 3]

@@ -8,6 +8,8 @@ names and layout (``moddec.common.models.mlp``).
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from moddec.common.algorithms import Algorithm
@@ -51,6 +53,15 @@ class ActingPolicy:
         m = [np.atleast_2d(np.asarray(x, dtype=bool)) for x in masks] if masks is not None else None
         return self.algorithm.choose(out, self.params, self.head_sizes, m, deterministic, self.rng)
 
+    def log_probs(self, obs: np.ndarray, masks: list[np.ndarray] | None = None) -> np.ndarray:
+        """Every decision class's log-probability, (B, heads, widest head), for policies over the
+        stack's decisions (``DecisionAlgorithm.log_probs``)."""
+        if not hasattr(self.algorithm, "log_probs"):
+            raise TypeError(f"a {self.algorithm.name} policy has no decision classes")
+        out = mlp_forward(self.params, self.norm(np.atleast_2d(obs)), self.net)
+        m = [np.atleast_2d(np.asarray(x, dtype=bool)) for x in masks] if masks is not None else None
+        return self.algorithm.log_probs(out, self.head_sizes, m)
+
     def reseed(self, seed: int) -> None:
         self.rng = np.random.default_rng(seed)
 
@@ -58,3 +69,26 @@ class ActingPolicy:
         """Take another's weights and version, keep this policy's random stream."""
         self.algorithm, self.params, self.head_sizes, self.net = other.algorithm, other.params, other.head_sizes, other.net
         self.norm, self.version = other.norm, other.version
+
+
+def greedy_wait(speed_log_probs: np.ndarray, allowed: np.ndarray, stop: int, waiting: float) -> tuple[int | None, float]:
+    """The greedy policy's answer at a stop, a pure function with explicit state (``waiting``: the
+    chance that the sampling policy, deciding as often, would still be standing; 1 when a wait begins).
+
+    Taken literally, the most likely decision at a stop line is to go only where more than half of
+    the drivers would go at once; drivers differ in the gaps they accept (the policy cannot see
+    whose style it imitates), so for gaps most of them take after a while the most likely decision
+    stays "stop" at every decision and the greedy policy waits forever where sampling goes. Here
+    the greedy policy goes at the median of the sampling policy's waiting time instead: each
+    decision whose most likely speed is the stop multiplies ``waiting`` by the chance of going,
+    and once it falls below one half the most likely allowed go class is taken. Returns (the speed
+    class to take instead of the stop, or None to stay; the new ``waiting``)."""
+    p_stop = math.exp(speed_log_probs[stop])
+    go = allowed.copy()
+    go[stop] = False
+    if not go.any():
+        return None, waiting
+    waiting *= p_stop   # sampling stays with the stop's probability
+    if waiting >= 0.5:
+        return None, waiting
+    return int(np.flatnonzero(go)[np.argmax(speed_log_probs[:len(allowed)][go])]), 1.0

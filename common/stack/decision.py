@@ -81,6 +81,11 @@ class DecisionSpace(Frozen):
         return len(LATERAL), len(self.goal_distances), len(self.target_speeds) + int(self.follow)
 
     @property
+    def stop_index(self) -> int | None:
+        """The speed head's class that stops (target speed 0), None without one."""
+        return self.target_speeds.index(0.0) if 0.0 in self.target_speeds else None
+
+    @property
     def follow_index(self) -> int | None:
         """The speed head's follow class, None without one."""
         return len(self.target_speeds) if self.follow else None

@@ -80,8 +80,9 @@ def greedy_wait(speed_log_probs: np.ndarray, allowed: np.ndarray, stop: int, wai
     whose style it imitates), so for gaps most of them take after a while the most likely decision
     stays "stop" at every decision and the greedy policy waits forever where sampling goes. Here
     the greedy policy goes at the median of the sampling policy's waiting time instead: each
-    decision whose most likely speed is the stop multiplies ``waiting`` by the chance of going,
-    and once it falls below one half the most likely allowed go class is taken. Returns (the speed
+    decision whose most likely speed is the stop multiplies ``waiting`` by the stop's probability
+    (the chance that sampling stays), and once it falls below one half the most likely allowed go
+    class is taken; a decision with no go class allowed leaves it as it is. Returns (the speed
     class to take instead of the stop, or None to stay; the new ``waiting``)."""
     p_stop = math.exp(speed_log_probs[stop])
     go = allowed.copy()

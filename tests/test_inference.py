@@ -207,3 +207,22 @@ def test_a_driver_setting_off_from_a_stop_line_is_labelled_going_once_their_reac
     assert len(setting_off[None]) >= 3, setting_off
     assert all(c != 0 for c in setting_off[None]), setting_off
     assert any(c == 0 for c in setting_off[0.0]), setting_off
+
+
+def test_a_keep_label_takes_the_lane_change_begun_within_the_lookahead():
+    """Labels 0.2 s apart, a lookahead of 1 s (5 labels): the four "keep"s before a driver's
+    pull-out become the pull-out, where the masks allow it; earlier ones and the labels after stay."""
+    from moddec.common.demos.inference import lane_changes_ahead
+    left, keep, right = 0, 1, 2
+    lateral = [keep] * 8 + [left] * 3 + [keep] * 3 + [right]
+    decisions = [(lat, 2, 3) for lat in lateral]
+    allowed = (np.ones(3, bool), np.ones(4, bool), np.ones(6, bool))
+    no_left = (np.array([False, True, True]), np.ones(4, bool), np.ones(6, bool))
+    masks = [allowed] * len(lateral)
+    masks[5] = no_left
+    out = lane_changes_ahead(decisions, masks, 5)
+    assert [d[0] for d in out] == [keep] * 4 + [left, keep, left, left] + [left] * 3 + [right] * 3 + [right]
+    assert all(d[1:] == (2, 3) for d in out)
+    assert lane_changes_ahead(decisions, masks, 1) == decisions
+    with pytest.raises(ValueError, match="lane_change_lookahead"):
+        InferenceConfig(lane_change_lookahead=-1.0)

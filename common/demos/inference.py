@@ -54,7 +54,7 @@ from moddec.common.recording.mcap_file import RecordingError
 from moddec.common.scenarios import expand_scenarios
 from moddec.common.sim.episode import EpisodeLoop
 from moddec.common.sim.scene import Scene
-from moddec.common.stack.decision import Decision, DecisionSpace, compute_masks
+from moddec.common.stack.decision import KEEP, Decision, DecisionSpace, compute_masks
 from moddec.common.stack.modular import ModularDriver
 from moddec.common.stack.observation import LocalMapObserver
 
@@ -73,13 +73,20 @@ class InferenceConfig:
                                     # float32 controls drift the replay slowly (about 1e-3 after 1800 ticks)
     reaction: float | None = None   # s, the driver's pedal delay: a tick's candidates are compared with the pedal this
                                     # much later (rounded to ticks); None: DRIVER_REACTION, 0 for the oracle (the stack)
+    lane_change_lookahead: float = 1.0  # s: a tick labelled "keep" takes the lane change the driver's labels begin
+                                    # within this much of it (the masks allowing), so that a committed decision,
+                                    # taken about once a second (TrainConfig.commit, 20 ticks), sees a driver's
+                                    # pulling out as often as the driver does it; 0: each tick's own label
+                                    # (docs/results.md, overtake at layout 3). Not for the oracle (the stack),
+                                    # whose labels are its committed decisions already
     plan_together: bool = True      # the candidates of a tick are planned together (shared paths, one exact
                                     # vectorised speed solve); False: each alone with OSQP, the reference that
                                     # `moddec bench infer` compares against (labels the same; fit errors within 1e-9)
 
     def __post_init__(self) -> None:
-        if self.stride < 1 or self.max_episodes < 0 or (self.reaction is not None and self.reaction < 0):
-            raise ValueError("stride must be >= 1, max_episodes >= 0 and reaction >= 0")
+        if self.stride < 1 or self.max_episodes < 0 or (self.reaction is not None and self.reaction < 0) \
+                or self.lane_change_lookahead < 0:
+            raise ValueError("stride must be >= 1, max_episodes >= 0, reaction >= 0 and lane_change_lookahead >= 0")
 
 
 @dataclass
@@ -217,11 +224,28 @@ def infer_episode(ep: Episode, cfg: InferenceConfig) -> InferredLabels:
     finally:
         scene.close()
     rows, sizes = labeller.rows, labeller.driver.space.sizes
+    window = int(round(cfg.lane_change_lookahead / (cfg.stride * scene.sim.tick)))
+    if window > 1 and ep.meta.get("driver") != "oracle":   # the oracle's labels are its committed decisions already
+        rows["decision"] = lane_changes_ahead(rows["decision"], rows["masks"], window)
     return InferredLabels(np.array(rows["obs"], dtype=np.float32).reshape(-1, ep.obs.shape[1]),
                           np.array(rows["decision"], dtype=np.int64).reshape(-1, 3),
                           [np.array([m[k] for m in rows["masks"]], dtype=bool).reshape(-1, n) for k, n in enumerate(sizes)],
                           np.array(rows["error"], dtype=np.float64),
                           np.array(rows["planted"], dtype=np.int64).reshape(-1, 3) if ep.oracle is not None else None)
+
+
+def lane_changes_ahead(decisions: list[tuple[int, int, int]], masks: list, window: int) -> list[tuple[int, int, int]]:
+    """One episode's labels with every "keep" that a lane change follows within ``window`` labels
+    (the next ``window - 1``) labelled with that lane change, where its masks allow it."""
+    lateral = [d[0] for d in decisions]
+    out = list(decisions)
+    for i, lat in enumerate(lateral):
+        if lat != KEEP:
+            continue
+        nxt = next((lateral[j] for j in range(i + 1, min(i + window, len(lateral))) if lateral[j] != KEEP), None)
+        if nxt is not None and masks[i][0][nxt]:
+            out[i] = (nxt, *decisions[i][1:])
+    return out
 
 
 def _infer_file(path: str, cfg: InferenceConfig, oracle: bool) -> InferredLabels:

@@ -357,27 +357,22 @@ def test_a_schedule_is_a_hold_or_a_commitment_and_bad_ones_are_refused():
             StackDriver(RuleBasedAgent(), hold=hold, commit=commit)
 
 
-class _FixedSpeedHead:
-    """A stand-in policy whose speed head always gives the stop ``p_stop`` and the rest to one go
-    class; the other heads keep their first allowed class. What PolicyAgent needs: act, log_probs."""
-
-    def __init__(self, p_stop: float, go: int) -> None:
-        self.p_stop, self.go = p_stop, go
-
-    def log_probs(self, obs, masks):
-        sizes = [len(m) for m in masks]
-        out = np.full((1, 3, max(sizes)), -np.inf)
-        for h, m in enumerate(masks[:2]):
-            out[0, h, int(np.flatnonzero(m)[0])] = 0.0
-        speed = np.full(sizes[2], 1e-12)
-        speed[0], speed[self.go] = self.p_stop, 1.0 - self.p_stop
-        out[0, 2, :sizes[2]] = np.log(speed)
-        return out
-
-    def act(self, obs, masks, deterministic=False):
-        logp = self.log_probs(obs, masks)
-        a = logp.argmax(axis=2)
-        return a, np.take_along_axis(logp, a[:, :, None], axis=2)[:, :, 0]
+def _fixed_policy(p_stop: float, go: int):
+    """A real ActingPolicy whose network answers the same for every observation (zero weights):
+    the stop ``p_stop`` and ``go`` the rest, the other heads their first class, before the masks."""
+    from moddec.common.algorithms import ALGORITHMS
+    from moddec.common.models.acting import ActingPolicy
+    from moddec.common.models.mlp import NetConfig
+    from moddec.common.models.normalizer import RunningNorm
+    lbm, net, sizes = ALGORITHMS["lbm"], NetConfig(), DecisionSpace().sizes
+    params = {k: np.zeros(shape, dtype=np.float32) for k, shape in lbm.param_shapes(LAYOUT.size, sizes, net).items()}
+    logits = np.full(sum(sizes), -30.0)
+    logits[0] = logits[sizes[0]] = 0.0
+    speed = np.full(sizes[2], -30.0)
+    speed[0], speed[go] = math.log(p_stop), math.log(1.0 - p_stop)
+    logits[sizes[0] + sizes[1]:] = speed
+    params[f"net.{2 * len(net.hidden)}.bias"] = logits.astype(np.float32)   # the output layer's
+    return ActingPolicy(lbm, params, sizes, net, RunningNorm(LAYOUT.size))
 
 
 def test_greedy_goes_at_the_median_of_the_sampling_policys_wait():
@@ -390,7 +385,7 @@ def test_greedy_goes_at_the_median_of_the_sampling_policys_wait():
     stop = space.stop_index
     assert stop == 0 and DecisionSpace(target_speeds=(10.0, 20.0)).stop_index is None
     masks = DecisionMasks(np.array([False, True, False]), np.ones(4, bool), np.ones(space.sizes[2], bool))
-    agent = PolicyAgent(_FixedSpeedHead(0.6, go=2), deterministic=True, stop=stop)
+    agent = PolicyAgent(_fixed_policy(0.6, go=2), deterministic=True, stop=stop)
     agent.reset(None)
     speeds = [agent.act(np.zeros(LAYOUT.size), masks, None).decision[2] for _ in range(5)]
     assert speeds == [0, 2, 0, 2, 0]
@@ -404,6 +399,6 @@ def test_greedy_goes_at_the_median_of_the_sampling_policys_wait():
     assert greedy_wait(logp, masks.speed, stop, 1.0) == (None, pytest.approx(0.6))
     assert greedy_wait(logp, masks.speed, stop, 0.6) == (1, 1.0)
     # sampling and the literal most likely decision are unchanged
-    assert PolicyAgent(_FixedSpeedHead(0.6, go=2), deterministic=True).act(np.zeros(LAYOUT.size), masks, None).decision[2] == 0
-    assert [PolicyAgent(_FixedSpeedHead(0.4, go=3), deterministic=True, stop=stop).act(np.zeros(LAYOUT.size), masks, None).decision[2]
+    assert PolicyAgent(_fixed_policy(0.6, go=2), deterministic=True).act(np.zeros(LAYOUT.size), masks, None).decision[2] == 0
+    assert [PolicyAgent(_fixed_policy(0.4, go=3), deterministic=True, stop=stop).act(np.zeros(LAYOUT.size), masks, None).decision[2]
             for _ in range(2)] == [3, 3]

@@ -74,7 +74,9 @@ class InferenceConfig:
     reaction: float | None = None   # s, the driver's pedal delay: a tick's candidates are compared with the pedal this
                                     # much later (rounded to ticks); None: DRIVER_REACTION, 0 for the oracle (the stack)
     lane_change_lookahead: float = 1.0  # s: a tick labelled "keep" takes the lane change the driver's labels begin
-                                    # within this much of it (the masks allowing), so that a committed decision,
+                                    # within the next lookahead / (stride ticks) labels (about this many s: a label
+                                    # comes every stride ticks, and where the held one turns illegal), the masks
+                                    # allowing, so that a committed decision,
                                     # taken about once a second (TrainConfig.commit, 20 ticks), sees a driver's
                                     # pulling out as often as the driver does it; 0: each tick's own label
                                     # (docs/results.md, overtake at layout 3). Not for the oracle (the stack),

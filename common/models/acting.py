@@ -49,8 +49,7 @@ class ActingPolicy:
             deterministic: bool = False) -> tuple[np.ndarray, np.ndarray]:
         """Actions and per-component log-probabilities for a batch of raw observations (the most
         likely actions with ``deterministic``, which draws nothing from the generator)."""
-        out = mlp_forward(self.params, self.norm(np.atleast_2d(obs)), self.net)
-        m = [np.atleast_2d(np.asarray(x, dtype=bool)) for x in masks] if masks is not None else None
+        out, m = self._forward(obs, masks)
         return self.algorithm.choose(out, self.params, self.head_sizes, m, deterministic, self.rng)
 
     def log_probs(self, obs: np.ndarray, masks: list[np.ndarray] | None = None) -> np.ndarray:
@@ -58,9 +57,13 @@ class ActingPolicy:
         stack's decisions (``DecisionAlgorithm.log_probs``)."""
         if not hasattr(self.algorithm, "log_probs"):
             raise TypeError(f"a {self.algorithm.name} policy has no decision classes")
-        out = mlp_forward(self.params, self.norm(np.atleast_2d(obs)), self.net)
-        m = [np.atleast_2d(np.asarray(x, dtype=bool)) for x in masks] if masks is not None else None
+        out, m = self._forward(obs, masks)
         return self.algorithm.log_probs(out, self.head_sizes, m)
+
+    def _forward(self, obs: np.ndarray, masks) -> tuple[np.ndarray, list[np.ndarray] | None]:
+        """The network's output for a batch of raw observations, and the masks as batches."""
+        out = mlp_forward(self.params, self.norm(np.atleast_2d(obs)), self.net)
+        return out, [np.atleast_2d(np.asarray(x, dtype=bool)) for x in masks] if masks is not None else None
 
     def reseed(self, seed: int) -> None:
         self.rng = np.random.default_rng(seed)

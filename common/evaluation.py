@@ -2,8 +2,8 @@
 processes, and summarise the paper's way (collision rate, success rate, time taken, mean
 |acceleration|, mean |jerk|).
 
-An agent is named in ``AGENTS``: decision agents drive through GENERATE-TRAJ (decision -> plan ->
-control); control-level drivers (the scripted autopilot, the experts) drive directly; every
+An agent is named in ``AGENTS``: decision agents drive through the modular stack (``StackDriver``:
+decision -> plan -> control, keeping no record, so observing only when deciding); control-level drivers (the scripted autopilot, the experts) drive directly; every
 learning algorithm's trained policy is an agent under the algorithm's name, read from a
 checkpoint (``moddec.common.models.checkpoint``).
 """
@@ -31,7 +31,7 @@ from moddec.common.sim.outcome import EpisodeMetrics
 from moddec.common.sim.scene import Scene
 from moddec.common.stack.modular import ModularDriver, stack_driver
 from moddec.common.stack.observation import LocalMapObserver
-from moddec.common.stack.rollout import generate_traj
+from moddec.common.stack.rollout import StackDriver
 from moddec.common.stack.rule_based import RuleBasedAgent
 
 EpisodeRunner = Callable[..., tuple[EpisodeMetrics, np.ndarray]]
@@ -42,8 +42,7 @@ def _rule_based(checkpoint: str | None = None, greedy: bool = False) -> EpisodeR
     agent, driver = RuleBasedAgent(), ModularDriver()
 
     def run(scene: Scene, seed: int, on_tick=None, progress=None):
-        r = generate_traj(scene, agent, seed, driver=driver, on_tick=on_tick, progress=progress)
-        return r.metrics, r.path
+        return run_episode(scene, StackDriver(agent, driver, record=False), seed, on_tick, progress)
 
     return run
 
@@ -82,9 +81,8 @@ def policy_runner(policy, greedy: bool = False, hold: int = 1, safety_masks: boo
 
         def run(scene: Scene, seed: int, on_tick=None, progress=None):
             policy.reseed(seed)
-            r = generate_traj(scene, agent, seed, driver=driver, hold=hold, on_tick=on_tick, progress=progress,
-                              commit=commit)
-            return r.metrics, r.path
+            stack = StackDriver(agent, driver, hold=hold, commit=commit, record=False)
+            return run_episode(scene, stack, seed, on_tick, progress)
         return run
     driver, observer = ControlPolicyDriver(policy, deterministic=greedy), LocalMapObserver()
 

@@ -219,10 +219,10 @@ def bench_sim(ticks: int, zombies: str, name: str, peer: bool) -> None:
 
             cfg, tick = get_scenario("roundabout_merge@25"), SimConfig().tick
             scene_rtf = bench_scenario(cfg, ticks, visuals=False).ticks_per_s * tick   # as training runs it
-            loop_rtf = bench_loop(cfg, ticks)[0] * tick
+            loop_rtf = bench_loop(cfg, ticks, record=False)[0] * tick
             click.echo(f"\nreal-time factor on this core: highway-env roundabout-v0 {peer_rtf:.1f}x; moddec "
                        f"roundabout_merge@25 scene step {scene_rtf:.1f}x ({scene_rtf / peer_rtf:.2f} times highway-env's), "
-                       f"full rule-based loop {loop_rtf:.1f}x ({loop_rtf / peer_rtf:.2f} times)")
+                       f"full rule-based loop as evaluation runs it {loop_rtf:.1f}x ({loop_rtf / peer_rtf:.2f} times)")
     if counts:
         click.echo("\ntraffic scaling on roundabout_merge (zombies queued on the other three entries):")
         results = bench_traffic(counts, ticks)
@@ -249,17 +249,24 @@ def bench_plan(calls: int, repeats: int) -> None:
 @click.option("--ticks", type=int, default=2000, show_default=True, help="At least this many ticks per scenario.")
 @click.option("--scenario", "-s", "name", default="all", show_default=True)
 def bench_loop_cmd(ticks: int, name: str) -> None:
-    """Full-loop ticks/s with the rule-based agent: observe, decide, plan, control, step."""
+    """Full-loop ticks/s with the rule-based agent (decide, plan, control, step), as evaluation runs
+    it and as training records it (observing every tick), against the bare scene step."""
     from moddec.common.sim.bench import bench_scenario, pin_to_one_core
     from moddec.common.stack.rollout import bench_loop
 
-    click.echo(f"pinned to core {pin_to_one_core()}; whole episodes, resets included; the bare scene step "
-               "(Scene.step alone, the same scenario) is measured in the same run as the reference")
-    click.echo(f"{'scenario':28} {'ticks/s':>9} {'episodes':>8} {'scene step/s':>12} {'loop/scene':>10}")
+    click.echo(f"pinned to core {pin_to_one_core()}; whole episodes, resets included; the reference, measured in "
+               "the same run: the bare scene step (Scene.step alone, the same scenario, no visual bodies, as the "
+               "loop runs it).\n'evaluated': the loop as evaluation runs it (no record; the rule-based module reads "
+               "the scene, so nothing is observed); 'recorded': GENERATE-TRAJ as training runs it (the observation "
+               "made and every tick recorded)")
+    click.echo(f"{'scenario':28} {'evaluated/s':>11} {'recorded/s':>10} {'scene step/s':>12} {'evaluated/scene':>15}"
+               f" {'recorded/scene':>14}")
     for cfg in scenario_list(name, None):
-        rate, episodes = bench_loop(cfg, ticks)
-        scene = bench_scenario(cfg, ticks).ticks_per_s
-        click.echo(f"{cfg.label:28} {rate:9.0f} {episodes:8d} {scene:12.0f} {rate / scene:10.0%}")
+        evaluated = bench_loop(cfg, ticks, record=False)[0]
+        recorded = bench_loop(cfg, ticks)[0]
+        scene = bench_scenario(cfg, ticks, visuals=False).ticks_per_s
+        click.echo(f"{cfg.label:28} {evaluated:11.0f} {recorded:10.0f} {scene:12.0f} {evaluated / scene:15.0%}"
+                   f" {recorded / scene:14.0%}")
 
 
 # the other modules' commands, added explicitly (they import nothing from this module)

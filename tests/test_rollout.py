@@ -402,3 +402,50 @@ def test_greedy_goes_at_the_median_of_the_sampling_policys_wait():
     assert PolicyAgent(_fixed_policy(0.6, go=2), deterministic=True).act(np.zeros(LAYOUT.size), masks, None).decision[2] == 0
     assert [PolicyAgent(_fixed_policy(0.4, go=3), deterministic=True, stop=stop).act(np.zeros(LAYOUT.size), masks, None).decision[2]
             for _ in range(2)] == [3, 3]
+
+
+class _ReadsObservation(RuleBasedAgent):
+    """The rule-based decisions, but an agent that reads the observation: it keeps every one it is given."""
+
+    reads_observation = True
+
+    def reset(self, scene) -> None:
+        super().reset(scene)
+        self.seen: list[np.ndarray] = []
+
+    def act(self, obs, masks, scene):
+        self.seen.append(np.array(obs))
+        return super().act(obs, masks, scene)
+
+
+class _CountingObserver(LocalMapObserver):
+    def __init__(self) -> None:
+        super().__init__()
+        self.calls = 0
+
+    def observe(self, scene):
+        self.calls += 1
+        return super().observe(scene)
+
+
+@pytest.mark.parametrize("name", ["crossroad_turn_left@26", "overtake"])
+def test_a_stack_without_a_record_observes_only_to_decide_and_drives_the_same_episode(scenes, name):
+    """Evaluation keeps no record: the observation is made only when a decision is due (never for
+    the rule-based module, which reads the scene), and the episode is the one GENERATE-TRAJ drives,
+    to the bit, with the same observations at every decision."""
+    from moddec.common.sim.episode import run_episode
+    scene = scenes(name, 15.0)
+    for agent, commit in ((RuleBasedAgent(), 0), (_ReadsObservation(), 20)):
+        recorded = generate_traj(scene, agent, 3, commit=commit)
+        seen_recorded = list(getattr(agent, "seen", []))
+        observer = _CountingObserver()
+        stack = StackDriver(agent, observer=observer, commit=commit, record=False)
+        metrics, path = run_episode(scene, stack, 3)
+        assert metrics == recorded.metrics and np.array_equal(path, recorded.path)
+        decisions = int(recorded.decided.sum())
+        if agent.reads_observation:
+            assert observer.calls == decisions < len(recorded) // 5
+            assert len(agent.seen) == len(seen_recorded) == decisions
+            assert all(np.array_equal(a, b) for a, b in zip(agent.seen, seen_recorded))
+        else:
+            assert observer.calls == 0 and stack.last.obs is None

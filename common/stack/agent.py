@@ -22,6 +22,10 @@ class AgentOutput:
 
 
 class DecisionAgent(Protocol):
+    """``act`` sees the observation, the masks and the scene. An agent may set
+    ``reads_observation = False`` (the rule-based module) when it decides from the scene alone; a
+    stack that keeps no record then makes no observation for it (``StackDriver``)."""
+
     def reset(self, scene: Scene) -> None: ...
 
     def act(self, obs: np.ndarray, masks: DecisionMasks, scene: Scene) -> AgentOutput: ...

@@ -15,7 +15,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from moddec.common.sim.bench import whole_episode_rate
-from moddec.common.sim.episode import EpisodeLoop, EpisodeObserver, PathRecorder, SceneCallback, Tick, TickCounter
+from moddec.common.sim.episode import (EpisodeLoop, EpisodeObserver, PathRecorder, SceneCallback, Tick, TickCounter,
+                                       run_episode)
 from moddec.common.sim.outcome import EpisodeMetrics
 from moddec.common.sim.perception import lane_neighbours
 from moddec.common.sim.scene import Scene
@@ -50,7 +51,7 @@ class Rollout:
 
 @dataclass(frozen=True)
 class TickRecord:
-    obs: np.ndarray
+    obs: np.ndarray | None        # None: not observed (``StackDriver(record=False)`` between decisions)
     masks: DecisionMasks
     decision: Decision
     output: AgentOutput
@@ -66,14 +67,21 @@ class StackDriver:
 
     When a decision is due: every ``hold`` ticks; with ``commit`` > 0, instead, when the held
     decision is done or the situation it was taken in has gone (``commitment_over``), and after
-    ``commit`` ticks at the latest. Either way at once when the masks forbid the held decision."""
+    ``commit`` ticks at the latest. Either way at once when the masks forbid the held decision.
+
+    ``record`` False is for a caller that keeps no record of the ticks (evaluation): the
+    observation is then made only when a decision is due, and never for an agent that does not
+    read it (``reads_observation`` False: the rule-based module reads the scene). The episode is
+    the same; ``last.obs`` is None on the ticks without one."""
 
     def __init__(self, agent: DecisionAgent, driver: ModularDriver | None = None,
-                 observer: LocalMapObserver | None = None, hold: int = 1, commit: int = 0) -> None:
+                 observer: LocalMapObserver | None = None, hold: int = 1, commit: int = 0,
+                 record: bool = True) -> None:
         check_schedule(hold, commit)
-        self.agent, self.hold, self.commit = agent, hold, commit
+        self.agent, self.hold, self.commit, self.record = agent, hold, commit, record
         self.driver = driver or ModularDriver()
         self.observer = observer or LocalMapObserver()
+        self._reads = getattr(agent, "reads_observation", True)
 
     def reset(self, scene: Scene, seed: int | None = None) -> None:
         self.driver.reset()
@@ -102,10 +110,13 @@ class StackDriver:
 
     def tick(self, scene: Scene, obs: np.ndarray | None = None) -> TickRecord:
         """One tick's decision and control (the controller state advances; the scene does not)."""
-        obs = validate_observation(self.observer.observe(scene) if obs is None else obs)
-        space = self.driver.space
-        masks = compute_masks(space, scene)
+        masks = compute_masks(self.driver.space, scene)
         decide = self._due(scene, masks)
+        if obs is None and (self.record or (decide and self._reads)):
+            obs = self.observer.observe(scene)
+        if obs is not None:
+            obs = validate_observation(obs)
+        space = self.driver.space
         if decide:
             out = self.agent.act(obs, masks, scene)
             d = check_decision(space, out.decision, masks)
@@ -204,12 +215,20 @@ def generate_traj(scene: Scene, agent: DecisionAgent, seed: int, driver: Modular
     return recorder.rollout(path.path, metrics)
 
 
-def bench_loop(scenario, ticks: int = 2000, seed: int = 0) -> tuple[float, int]:
-    """Full-loop rate with the rule-based agent (observe, decide, plan, control, step): ticks per
-    second over at least ``ticks`` ticks of whole episodes, and the episodes it took."""
+def bench_loop(scenario, ticks: int = 2000, seed: int = 0, record: bool = True) -> tuple[float, int]:
+    """Full-loop rate with the rule-based agent: ticks per second over at least ``ticks`` ticks of
+    whole episodes, and the episodes it took. ``record`` True: GENERATE-TRAJ as training runs it
+    (observe, decide, plan, control, step, every tick recorded); False: as evaluation runs it (no
+    record, and so no observation: the rule-based module reads the scene)."""
     scene = Scene(scenario, visuals=False)
     agent, driver = RuleBasedAgent(), ModularDriver()
+
+    def episode(s: int) -> int:
+        if record:
+            return len(generate_traj(scene, agent, s, driver=driver))
+        return len(run_episode(scene, StackDriver(agent, driver, record=False), s)[1]) - 1
+
     try:
-        return whole_episode_rate(lambda s: len(generate_traj(scene, agent, s, driver=driver)), ticks, seed)
+        return whole_episode_rate(episode, ticks, seed)
     finally:
         scene.close()

@@ -73,6 +73,8 @@ def _allowed_below(mask: np.ndarray, k: int) -> int:
 
 
 class RuleBasedAgent:
+    reads_observation = False   # it reads the scene (privileged), not the observation
+
     def __init__(self, space: DecisionSpace | None = None, cfg: RuleConfig | None = None) -> None:
         self.space = space or DecisionSpace()
         self.cfg = cfg or RuleConfig()

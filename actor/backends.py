@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import ctypes
 import logging
 import os
 import signal
@@ -14,17 +13,9 @@ from datetime import datetime, timezone
 from pathlib import Path
 
 from moddec.actor.watchdog import Slot
+from moddec.common.workers import die_with_parent
 
 log = logging.getLogger("moddec.watchdog")
-PR_SET_PDEATHSIG = 1
-
-
-def die_with_parent() -> None:
-    """preexec_fn for children: the kernel sends SIGTERM when their parent dies, so no orphans stay."""
-    try:
-        ctypes.CDLL("libc.so.6", use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGTERM)
-    except OSError:
-        pass
 
 
 class LocalProcessBackend:

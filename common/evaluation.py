@@ -13,9 +13,8 @@ from __future__ import annotations
 import json
 import math
 from collections.abc import Callable, Iterable
-from concurrent.futures import ProcessPoolExecutor, as_completed
+from concurrent.futures import as_completed
 from dataclasses import dataclass
-from multiprocessing import get_context
 from pathlib import Path
 
 import numpy as np
@@ -33,6 +32,7 @@ from moddec.common.stack.modular import ModularDriver, stack_driver
 from moddec.common.stack.observation import LocalMapObserver
 from moddec.common.stack.rollout import StackDriver
 from moddec.common.stack.rule_based import RuleBasedAgent
+from moddec.common.workers import process_pool
 
 EpisodeRunner = Callable[..., tuple[EpisodeMetrics, np.ndarray]]
 """run(scene, seed, on_tick=None, progress=None) -> (episode record, ego path)."""
@@ -164,7 +164,7 @@ def evaluate(jobs: list[Job], workers: int, progress=None) -> list[tuple[dict, l
                 progress.update(len(part))
         return [r for part in results for r in part]
     slots: list[list | None] = [None] * len(jobs)
-    with ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn")) as pool:
+    with process_pool(workers) as pool:
         futures = {pool.submit(run_job, job): i for i, job in enumerate(jobs)}
         for fut in as_completed(futures):
             slots[futures[fut]] = fut.result()

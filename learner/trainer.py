@@ -555,8 +555,7 @@ def _train_run(cfg) -> int:
 def train_runs(cfgs, parallel: int = 2) -> None:
     """Train several runs, ``parallel`` at a time in worker processes, with one progress bar over
     all their updates (read from each run's metrics.csv)."""
-    from concurrent.futures import ProcessPoolExecutor
-    from multiprocessing import get_context
+    from moddec.common.workers import process_pool
 
     def done_updates() -> int:  # rows of every run's metrics.csv so far
         n = 0
@@ -570,7 +569,7 @@ def train_runs(cfgs, parallel: int = 2) -> None:
     for c in cfgs:  # a run trained again starts afresh
         (Path(c.out) / "metrics.csv").unlink(missing_ok=True)
     total = sum(c.steps // c.batch for c in cfgs)
-    with ProcessPoolExecutor(max_workers=max(1, parallel), mp_context=get_context("spawn")) as pool, \
+    with process_pool(parallel) as pool, \
             tqdm(total=total, desc=f"training {len(cfgs)} runs", unit="update", disable=None) as bar:
         futures = [pool.submit(_train_run, c) for c in cfgs]
         while not all(f.done() for f in futures):

@@ -320,7 +320,7 @@ def saturation(rows: list[dict]) -> dict | None:
 
 
 def start_synthetic(spec: SyntheticSpec, log: Path) -> subprocess.Popen:
-    from moddec.actor.backends import die_with_parent
+    from moddec.common.workers import die_with_parent
 
     spec_file = Path(spec.out_file).with_suffix(".spec.json")
     spec_file.write_text(json.dumps(spec.__dict__))

@@ -18,11 +18,11 @@ from pathlib import Path
 
 import click
 
-from moddec.actor.backends import die_with_parent
 from moddec.actor.service import ActorConfig
 from moddec.actor.watchdog import WatchdogConfig
 from moddec.common.wire.keys import DEFAULT_RUN
 from moddec.common.wire.session import DEFAULT_ENDPOINT
+from moddec.common.workers import die_with_parent
 from moddec.learner.service import LearnerServiceConfig
 from moddec.learner.trainer import TrainConfig
 

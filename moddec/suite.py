@@ -534,8 +534,9 @@ def git_commit() -> str:
 def run_suite(units: list[Unit], root: Path, jobs: int, progress=None, echo=print) -> list[str]:
     """Run every unit that is not done, ``jobs`` at a time, each once its dependencies are done;
     returns the keys of the units that failed (their dependants are skipped)."""
-    from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
-    from multiprocessing import get_context
+    from concurrent.futures import FIRST_COMPLETED, wait
+
+    from moddec.common.workers import process_pool
 
     commit = git_commit()
     by_key = {u.key: u for u in units}
@@ -543,7 +544,7 @@ def run_suite(units: list[Unit], root: Path, jobs: int, progress=None, echo=prin
     rates = measured_rates(root, units)
     failed: set[str] = set()
     running: dict = {}
-    with ProcessPoolExecutor(max_workers=max(1, jobs), mp_context=get_context("spawn")) as pool:
+    with process_pool(jobs) as pool:
         while todo or running:
             for u in list(todo):
                 if len(running) >= max(1, jobs):

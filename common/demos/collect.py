@@ -15,9 +15,8 @@ import json
 import math
 import time
 from collections import Counter
-from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
+from concurrent.futures import FIRST_COMPLETED, Future, wait
 from dataclasses import dataclass
-from multiprocessing import get_context
 from pathlib import Path
 
 from moddec.common.demos.dataset import Dataset, write_index
@@ -29,6 +28,7 @@ from moddec.common.sim.episode import EpisodeLoop, EpisodeObserver, SceneCallbac
 from moddec.common.sim.outcome import EpisodeMetrics
 from moddec.common.sim.scene import Scene
 from moddec.common.stack.observation import LocalMapObserver
+from moddec.common.workers import process_pool
 
 BLOCK = 10  # seeds per worker task at most
 
@@ -192,7 +192,7 @@ def collect(variants: list[ScenarioConfig], out_dir: Path, cfg: CollectConfig, p
             v, block = task
             absorb(v, collect_block(v.config, cfg.driver, block, str(out_dir)))
     else:
-        with ProcessPoolExecutor(max_workers=cfg.workers, mp_context=get_context("spawn")) as pool:
+        with process_pool(cfg.workers) as pool:
             running: dict[Future, _Variant] = {}
             while True:
                 # keep every worker busy with the blocks the sub-environments still need

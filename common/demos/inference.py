@@ -37,9 +37,7 @@ import itertools
 import json
 import warnings
 import zipfile
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass
-from multiprocessing import get_context
 from pathlib import Path
 
 import numpy as np
@@ -57,6 +55,7 @@ from moddec.common.sim.scene import Scene
 from moddec.common.stack.decision import KEEP, Decision, DecisionSpace, compute_masks
 from moddec.common.stack.modular import ModularDriver
 from moddec.common.stack.observation import LocalMapObserver
+from moddec.common.workers import process_pool
 
 
 DRIVER_REACTION = 0.25  # s, the pedal delay assumed for a driver: the middle of the scripted drivers' 0.1-0.4 s
@@ -314,7 +313,7 @@ def _infer_label(ds: Dataset, label: str, cfg: InferenceConfig, workers: int, pr
     oracle = ds.index.get("protocol", {}).get("driver") == "oracle"
     parts: list[InferredLabels] = []
     with contextlib.ExitStack() as stack:
-        pool = stack.enter_context(ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn"))) \
+        pool = stack.enter_context(process_pool(workers)) \
             if workers > 1 else None
         for part in (pool.map if pool else map)(_infer_file, files, itertools.repeat(cfg), itertools.repeat(oracle)):
             parts.append(part)

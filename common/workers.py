@@ -1,0 +1,39 @@
+"""Worker processes that do not outlive their parent: evaluation, collection, decision inference,
+the trainer's parallel runs and the results suite's units run in pools of these, and the local
+actor backend starts its actors the same way.
+
+Why: a pool's workers are processes of their own. When the parent is killed (a signal, the
+session ending, a user's kill) they would go on computing and writing into the same output
+folders as a rerun of the command, two writers for one unit. On Linux each worker asks the kernel
+to send it SIGTERM when its parent dies (``prctl(PR_SET_PDEATHSIG)``); elsewhere nothing changes.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import os
+import signal
+from concurrent.futures import ProcessPoolExecutor
+from multiprocessing import get_context
+
+PR_SET_PDEATHSIG = 1
+
+
+def die_with_parent(parent: int | None = None) -> None:
+    """In a child: the kernel sends it SIGTERM when its parent dies. ``parent``, the pid that
+    started it: if that one has died already (before the request took effect), the child
+    terminates itself now."""
+    try:
+        libc = ctypes.CDLL("libc.so.6", use_errno=True)
+    except OSError:           # not glibc Linux: no parent-death signal
+        return
+    libc.prctl(PR_SET_PDEATHSIG, signal.SIGTERM)
+    if parent is not None and os.getppid() != parent:
+        os.kill(os.getpid(), signal.SIGTERM)
+
+
+def process_pool(workers: int) -> ProcessPoolExecutor:
+    """A pool of ``workers`` spawned processes (a fresh interpreter each: no state inherited from
+    the parent's simulators) that terminate when the process that made the pool dies."""
+    return ProcessPoolExecutor(max_workers=max(1, workers), mp_context=get_context("spawn"),
+                               initializer=die_with_parent, initargs=(os.getpid(),))

@@ -2,7 +2,9 @@
 
 Speeds in the configuration are km/h, as the paper writes them; the simulator converts to m/s.
 A scenario with several ``speed_envs`` has one sub-environment per zombie target speed
-(e.g. Roundabout Merge at 21, 25 or 35 km/h); ``Scenario.variant(speed)`` selects one.
+(e.g. Roundabout Merge at 21, 25 or 35 km/h); ``Scenario.variant(speed)`` selects one. An
+``unseen_speeds`` entry (Crossroad Merge at 15 km/h) is a speed to drive a trained policy at that
+is no sub-environment: nothing is demonstrated or trained there.
 """
 
 from __future__ import annotations
@@ -41,6 +43,9 @@ class ScenarioConfig(Frozen):
     ego_start_speed: float = Field(25.2, ge=0.0, le=150.0, description="km/h")
     zombies: tuple[ZombieGroup, ...] = ()
     speed_envs: tuple[float, ...] = Field((), description="zombie target speeds (km/h), one sub-environment each")
+    unseen_speeds: tuple[float, ...] = Field((), description="zombie target speeds (km/h) a policy may be driven at "
+                                             "that are no sub-environment (no demonstrations, no training): the "
+                                             "paper's unseen speeds")
     speed: float | None = Field(None, description="the selected sub-environment's speed, km/h")
     goal_length: float = Field(15.0, gt=0.0, description="the goal region: the last metres of the route")
     time_limit: float = Field(60.0, gt=0.0, description="s")
@@ -51,8 +56,11 @@ class ScenarioConfig(Frozen):
 
     @model_validator(mode="after")
     def _speed_is_a_sub_environment(self) -> "ScenarioConfig":
-        if self.speed is not None and self.speed_envs and self.speed not in self.speed_envs:
-            raise ValueError(f"speed {self.speed} is not one of the sub-environments {list(self.speed_envs)}")
+        if self.speed is not None and self.speed_envs and self.speed not in self.speed_envs + self.unseen_speeds:
+            raise ValueError(f"speed {self.speed} is not one of the sub-environments {list(self.speed_envs)}"
+                             + (f" or the unseen speeds {list(self.unseen_speeds)}" if self.unseen_speeds else ""))
+        if set(self.unseen_speeds) & set(self.speed_envs):
+            raise ValueError(f"unseen speeds {list(self.unseen_speeds)} must not be sub-environments {list(self.speed_envs)}")
         return self
 
     @property
@@ -62,8 +70,10 @@ class ScenarioConfig(Frozen):
     def variant(self, speed: float | None) -> "ScenarioConfig":
         if speed is None:
             return self
-        if self.speed_envs and speed not in self.speed_envs:
-            raise ValueError(f"{self.name}: speed {speed} km/h is not a sub-environment; valid: {list(self.speed_envs)}")
+        if self.speed_envs and speed not in self.speed_envs + self.unseen_speeds:
+            unseen = f", or unseen (evaluation only): {list(self.unseen_speeds)}" if self.unseen_speeds else ""
+            raise ValueError(f"{self.name}: speed {speed} km/h is not a sub-environment; valid: "
+                             f"{list(self.speed_envs)}{unseen}")
         return self.model_copy(update={"speed": speed})
 
     @property
@@ -105,6 +115,7 @@ SCENARIOS: dict[str, ScenarioConfig] = {s.name: s for s in (
         zombies=(ZombieGroup(path=("arm180:b0", "arm0:f0"), count=3, first_s=95.0,
                              spacing=20.0, start_speed=10.0, speed_offsets=(0.0, -1.0, -1.0)),),
         speed_envs=(21.0, 25.0), speed=21.0, goal_length=20.0, time_limit=60.0,
+        unseen_speeds=(15.0,),   # the paper: the model trained at 25 km/h "also performs well at 15km/h"
     ),
     ScenarioConfig(
         name="roundabout_merge", title="Roundabout Merge", map="roundabout",

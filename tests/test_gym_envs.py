@@ -139,6 +139,28 @@ def test_speed_selects_the_sub_environment():
         gym.make("moddec/RoundaboutMerge-v0", speed="fast")
 
 
+def test_an_unseen_speed_is_drivable_but_no_sub_environment():
+    """Crossroad Merge at 15 km/h (the paper's unseen speed): a scene drives it, with the zombies at
+    about 15 km/h, but no list of sub-environments (demonstrations, training, Table 1) holds it."""
+    from moddec.common.scenarios import ScenarioConfig, all_variants, expand_scenarios, get_scenario
+    from moddec.common.sim.scene import Scene
+    cfg = get_scenario("crossroad_merge@15")
+    assert cfg.speed == 15.0 and cfg.label == "crossroad_merge@15"
+    assert "crossroad_merge@15" not in {c.label for c in all_variants()}
+    assert [c.label for c in expand_scenarios(["crossroad_merge"])] == ["crossroad_merge@21", "crossroad_merge@25"]
+    scene = Scene(cfg, visuals=False)
+    try:
+        scene.reset(0)
+        targets = scene.traffic.v_target[scene.traffic.active] * 3.6
+        assert len(targets) and np.all(np.abs(targets - 15.0) < 6.0), targets
+    finally:
+        scene.close()
+    with pytest.raises(ValueError, match=r"valid: \[21.0, 25.0\], or unseen \(evaluation only\): \[15.0\]"):
+        get_scenario("crossroad_merge@16")
+    with pytest.raises(ValueError, match="must not be sub-environments"):
+        ScenarioConfig(name="x", title="x", map="crossroad", speed_envs=(21.0,), unseen_speeds=(21.0,))
+
+
 def test_masked_actions_are_replaced_or_refused():
     env = gym.make("moddec/SingleLaneFollowing-v0")  # one lane each way: no lane change is ever allowed
     strict = gym.make("moddec/SingleLaneFollowing-v0", masked_action="raise")

@@ -831,8 +831,35 @@ def _differences(e: Experiment, labels: list[str], pooled: dict) -> list[dict]:
     return out
 
 
-def report_markdown(suite: Suite, rows: list[dict], missing: dict, units: list[Unit], root: Path) -> str:
+def evaluate_command(u: Unit, out: str = "OUT") -> str:
+    """The ``moddec evaluate`` command that drives an evaluation unit's episodes again (the same
+    seeds, the checkpoint of its training run under the suite's output folder ``out``): its rows
+    are the unit's, field for field, at the unit's commit."""
+    c = u.config
+    checkpoint = "" if c["run"] is None else f" --checkpoint {out}/train/{c['run']}/checkpoint.pt"
+    return (f"moddec evaluate -a {c['algo']}{checkpoint} -s {c['scenario']} -n {c['episodes']} --seed {c['seed']}"
+            + (" --greedy" if c["greedy"] else ""))
+
+
+def _commands(e: Experiment, by_name: dict, root: Path, out: str) -> list[str]:
+    """The commands that re-create a table's cells from its finished evaluations."""
+    lines = []
+    agents = [(a, False) for a in e.agents] + [(a, True) for a in e.greedy] + [(a, False) for a in e.fixed]
+    for label in e.all_labels():
+        for agent, greedy in agents:
+            names = ([eval_name(agent, label)] if agent in e.fixed else
+                     [eval_name(agent, label, e.policy_of(label), s, greedy) for s in e.agents[agent]])
+            for n in names:
+                u = by_name.get(n)
+                if u is not None and is_done(root, u):
+                    lines.append(f"{n}: {evaluate_command(u, out)}")
+    return lines
+
+
+def report_markdown(suite: Suite, rows: list[dict], missing: dict, units: list[Unit], root: Path,
+                    out_name: str = "OUT") -> str:
     cell = {(r["table"], r["scenario"], r["agent"], r["metric"]): r for r in rows}
+    by_name = {u.name: u for u in units}
     done = [read_state(root, u) for u in units if is_done(root, u)]
     commits = sorted({s.get("commit", "?") for s in done})
     dates = sorted(s.get("finished", "")[:10] for s in done if s.get("finished"))
@@ -918,6 +945,11 @@ def report_markdown(suite: Suite, rows: list[dict], missing: dict, units: list[U
                 return f"{agent}: " + "; ".join(([f"nothing yet on {', '.join(none)}"] if none else []) + part)
             out += ["Not yet measured (evaluations not done), per agent: " + " · ".join(
                 gap(agent, ls) for agent, ls in gaps.items()) + ".", ""]
+        commands = [] if e.curves else _commands(e, by_name, root, out_name)
+        if commands:
+            out += ["<details><summary>The commands that re-create this table's cells (at the commit of their "
+                    f"units; {out_name}: the suite's output folder)</summary>", "", "```",
+                    *commands, "```", "", "</details>", ""]
     out.append(END)
     return "\n".join(out) + "\n"
 
@@ -977,7 +1009,7 @@ def write_report(suite: Suite, units: list[Unit], root: Path, results: Path) -> 
     js = results / "results.json"
     js.write_text(json.dumps(rows, indent=1) + "\n")
     md = results / "results.md"
-    section = report_markdown(suite, rows, missing, units, root)
+    section = report_markdown(suite, rows, missing, units, root, str(root))
     if figures:   # the figures, linked under the section's last table
         links = " · ".join(f"[{f.stem}](paper/{f.name})" for f in figures)
         section = section.replace(END, f"Figures (trajectories: the paper's Fig. 4, each agent's first evaluation episode; "
@@ -1010,16 +1042,21 @@ def write_report(suite: Suite, units: list[Unit], root: Path, results: Path) -> 
               help="Units run side by side, one core each.")
 @click.option("--status", is_flag=True, help="List every unit with its state and cost; run nothing.")
 @click.option("--report", "report_only", is_flag=True, help="Write the report from what is done; run nothing.")
-def paper(suite_file, out, results, only, agents, seeds, jobs, status, report_only) -> None:
+@click.option("--code", default=None, metavar="VERSION",
+              help="With --report or --status: the units of this code version (the \"code\" of a unit's state file) "
+                   "instead of this checkout's, to report a pass made at another commit (a committed campaign folder).")
+def paper(suite_file, out, results, only, agents, seeds, jobs, status, report_only, code) -> None:
     """The paper's evaluation: every training run and evaluation of the suite as a unit keyed by its
     configuration and code; finished units are kept, interrupted ones resume. Stop it at any moment
     (Ctrl-C) and run it again to continue."""
     from moddec.common.progress import progress
     from moddec.errors import ModdecError
 
+    if code is not None and not (status or report_only):
+        raise ModdecError("--code is for --report and --status only: units run with this checkout's code")
     try:
         suite = load_suite(suite_file)
-        units = plan_units(suite, code_version(), tuple(only))
+        units = plan_units(suite, code or code_version(), tuple(only))
         known = {*suite.agents, *(a for e in suite.experiments for a in e.fixed)}
         if set(agents) - known:
             raise SuiteError(f"no agent named {', '.join(sorted(set(agents) - known))} (the suite has "

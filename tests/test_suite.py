@@ -351,3 +351,41 @@ def test_a_finished_runs_checkpoint_drops_the_discriminator_replay_and_keeps_the
     assert path.stat().st_size < before - 1000 * 5 * 4
     _drop_replay(path)      # nothing to drop: left as it is
     assert read_checkpoint_file(path)["obs_size"] == 3
+
+
+def test_the_reports_printed_command_re_creates_a_cells_episodes_and_code_reports_another_commits_units(tmp_path):
+    suite_file = _suite_file(tmp_path, TINY.replace("episodes = 2", "episodes = 1")
+                             .replace('fixed = ["rule-based", "expert"]', 'fixed = ["rule-based"]'))
+    out, results = tmp_path / "out", tmp_path / "results"
+    run = subprocess.run([sys.executable, "-m", "moddec", "paper", "--suite", str(suite_file), "--out", str(out),
+                          "--results", str(results), "-j", "1"], capture_output=True, text=True, timeout=300)
+    assert run.returncode == 0, run.stdout + run.stderr
+    text = (results / "results.md").read_text()
+    line = next(x for x in text.splitlines() if x.startswith("eval/rule-based/crossroad_merge@25: "))
+    command = line.split(": ", 1)[1]
+    assert command == "moddec evaluate -a rule-based -s crossroad_merge@25 -n 1 --seed 500000"
+    again = subprocess.run([sys.executable, "-m", *command.split(), "--out", str(tmp_path / "ev")],
+                           capture_output=True, text=True, timeout=300)
+    assert again.returncode == 0, again.stdout + again.stderr
+    unit = next(u for u in plan_units(load_suite(suite_file), _code()) if u.name == "eval/rule-based/crossroad_merge@25")
+    suite_row = json.loads((unit_folder(out, unit) / "episodes.jsonl").read_text().splitlines()[0])
+    cli_row = json.loads((tmp_path / "ev" / "episodes.jsonl").read_text().splitlines()[0])
+    shared = set(suite_row) & set(cli_row)
+    assert {"time_taken", "mean_abs_jerk", "ticks", "reason", "min_ttc"} <= shared
+    assert {k: suite_row[k] for k in shared} == {k: cli_row[k] for k in shared}
+
+    # the report of these units from a checkout whose code differs: --code names the units' version
+    state = read_state(out, unit)
+    elsewhere = tmp_path / "elsewhere"
+    report = subprocess.run([sys.executable, "-m", "moddec", "paper", "--suite", str(suite_file), "--out", str(out),
+                             "--results", str(elsewhere), "--report", "--code", state["code"]],
+                            capture_output=True, text=True, timeout=120)
+    assert report.returncode == 0, report.stderr
+    assert json.loads((elsewhere / "results.json").read_text()) == json.loads((results / "results.json").read_text())
+    other = subprocess.run([sys.executable, "-m", "moddec", "paper", "--suite", str(suite_file), "--out", str(out),
+                            "--results", str(elsewhere), "--report", "--code", "0000000000000000"],
+                           capture_output=True, text=True, timeout=120)
+    assert other.returncode == 0 and json.loads((elsewhere / "results.json").read_text()) == []
+    refused = subprocess.run([sys.executable, "-m", "moddec", "paper", "--suite", str(suite_file), "--out", str(out),
+                              "--code", state["code"]], capture_output=True, text=True, timeout=120)
+    assert refused.returncode != 0 and "--code is for --report and --status only" in refused.stdout + refused.stderr

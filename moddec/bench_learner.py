@@ -275,12 +275,15 @@ def received_chunks(status: dict) -> int:
 
 
 def level_row(actors: int, rate: float, chunk_steps: int, a: dict, b: dict, updates: list[dict], results: list[dict],
-              cpu: dict[str, float]) -> dict:
+              cpu: dict[str, float], wall: float) -> dict:
     """One line of the table from two learner statuses ``a`` and ``b`` (the window) and what the
-    synthetic actors report."""
+    synthetic actors report. A learner whose statuses span less than half of the ``wall`` seconds
+    measured was too busy to say what it did: its rates are taken over the whole wall window (what
+    its last status had counted, a lower bound) and the row does not keep up."""
     t0, t1 = a["time"], b["time"]
-    dt = max(1e-9, t1 - t0)
-    sent = sum(1 for r in results for t, _ in r["sends"] if t0 <= t < t1) * chunk_steps
+    silent = t1 - t0 < 0.5 * wall
+    dt = wall if silent else t1 - t0
+    sent = sum(1 for r in results for t, _ in r["sends"] if t0 <= t < t0 + dt) * chunk_steps
     arrivals: dict[int, list[float]] = {}
     for r in results:
         for v, _, t in r["arrivals"]:
@@ -299,12 +302,14 @@ def level_row(actors: int, rate: float, chunk_steps: int, a: dict, b: dict, upda
             "fanout_ms": 1e3 * statistics.median(fanout) if fanout else float("nan"),
             "fanout_p95_ms": 1e3 * sorted(fanout)[int(0.95 * len(fanout))] if fanout else float("nan"),
             "behind_s": sum(r["behind_s"] for r in results), "pending": b["pending_steps"],
-            "refused": {k: v for k, v in refused.items() if v}, "cpu": cpu}
+            "refused": {k: v for k, v in refused.items() if v}, "cpu": cpu, "learner_silent": silent}
 
 
 def keeps_up(r: dict, keep_up: float = 0.9) -> bool:
     """The learner validated at least ``keep_up`` of what the actors offered, give or take the two
-    chunks by which a window of whole chunks can miss a rate."""
+    chunks by which a window of whole chunks can miss a rate; a learner too busy to report does not."""
+    if r.get("learner_silent"):
+        return False
     return r["validated"] >= keep_up * r["offered"] - 2 * r["chunk_steps"] / r["seconds"]
 
 
@@ -362,16 +367,17 @@ def run_level(actors: int, procs: int, endpoint: str, chunks_file: Path, rate: f
         wait_for([Path(s.ready_file) for s in specs], children, 120, f"{actors} synthetic actors")
         time.sleep(warmup)
         a = watch.snapshot()
+        w0 = time.monotonic()
         cpu0 = {name: cpu_seconds(pid) for name, pid in pids.items()} | {"actors": sum(cpu_seconds(c.pid) for c in children)}
         time.sleep(seconds)
         b = watch.snapshot()
         cpu1 = {name: cpu_seconds(pid) for name, pid in pids.items()} | {"actors": sum(cpu_seconds(c.pid) for c in children)}
+        wall = time.monotonic() - w0
     finally:
         stop_children(children)
     results = [json.loads(Path(s.out_file).read_text()) for s in specs]
-    dt = max(1e-9, b["time"] - a["time"])
-    cpu = {k: (cpu1[k] - cpu0[k]) / dt for k in cpu0}
-    return level_row(actors, rate, chunk_steps, a, b, watch.updates_between(a["time"], b["time"]), results, cpu)
+    cpu = {k: (cpu1[k] - cpu0[k]) / wall for k in cpu0}
+    return level_row(actors, rate, chunk_steps, a, b, watch.updates_between(a["time"], b["time"]), results, cpu, wall)
 
 
 def run_learner_bench(scenario: str, levels: list[int], seconds: float, warmup: float, procs: int, chunk_steps: int,
@@ -449,7 +455,7 @@ def table_line(r: dict) -> str:
             f"{r['batched']:>8.0f} {r['trained']:>8.0f} {r['update_ms']:>7.0f} "
             f"{r['fanout_ms']:>6.1f}/{r['fanout_p95_ms']:<6.1f} "
             f"{100 * cpu['learner']:>8.0f}%/{100 * cpu['router']:>4.0f}%/{100 * cpu['actors']:>4.0f}%  "
-            f"{r['refused'] or ''}")
+            f"{r['refused'] or ''}" + ("  the learner sent no status for most of the window (busy)" if r.get("learner_silent") else ""))
 
 
 def summary_line(sat: dict | None, rows: list[dict], rate: float) -> str:

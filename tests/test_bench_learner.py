@@ -61,3 +61,19 @@ def test_the_benchmark_runs_end_to_end_and_its_numbers_agree(tmp_path):
         assert r["sent"] > 0 and r["cpu"]["learner"] > 0
     # two actors offer twice what one does, and a learner that keeps up receives about that
     assert rows[1]["received"] > 1.3 * rows[0]["received"]
+
+
+def test_a_learner_too_busy_to_report_is_not_counted_as_keeping_up():
+    """Two statuses from the same moment (the learner sent none during the window): the rates are
+    over the bench's own clock, not over a zero-length window, and the row does not keep up."""
+    from moddec.bench_learner import keeps_up, level_row, saturation
+    status = {"time": 100.0, "rejected": {}, "actors": {"syn-0": {"chunks": 10}}, "steps_received": 1280,
+              "used_steps": 1024, "env_steps": 1024, "pending_steps": 0}
+    sends = {"sends": [[100.0 + 0.1 * k, 0] for k in range(40)], "arrivals": [], "behind_s": 0.0}
+    busy = level_row(8, 300.0, 128, status, dict(status), [], [sends], {"learner": 4.9, "router": 0.1, "actors": 0.5}, 5.0)
+    assert busy["learner_silent"] and busy["validated"] == 0.0 and busy["seconds"] == 5.0
+    assert busy["sent"] == 40 * 128 / 5.0 and not keeps_up(busy)
+    later = {**status, "time": 105.0, "actors": {"syn-0": {"chunks": 22}}, "steps_received": 1280 + 12 * 128}
+    fine = level_row(1, 300.0, 128, status, later, [], [sends], {"learner": 0.5, "router": 0.1, "actors": 0.1}, 5.0)
+    assert not fine["learner_silent"] and fine["validated"] == 12 * 128 / 5.0 and keeps_up(fine)
+    assert saturation([fine, busy]) is fine

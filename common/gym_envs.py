@@ -94,8 +94,10 @@ ENV_IDS: dict[str, tuple[str, str]] = {name: (env_id(name), env_id(name, control
 
 
 def select_scenario(scenario: str | ScenarioConfig, speed: float | None) -> ScenarioConfig:
-    """The scenario at sub-environment ``speed`` (km/h); None keeps the scenario's default. A speed
-    that is not a sub-environment, or any speed for a scenario without sub-environments, is refused."""
+    """The scenario at sub-environment ``speed`` (km/h); None keeps the scenario's default. An
+    unseen speed (``ScenarioConfig.unseen_speeds``) is accepted, for driving a trained policy there;
+    any other speed that is not a sub-environment, or any speed for a scenario without
+    sub-environments, is refused."""
     cfg = get_scenario(scenario) if isinstance(scenario, str) else scenario
     if speed is None:
         return cfg

@@ -34,6 +34,10 @@ def die_with_parent(parent: int | None = None) -> None:
 
 def process_pool(workers: int) -> ProcessPoolExecutor:
     """A pool of ``workers`` spawned processes (a fresh interpreter each: no state inherited from
-    the parent's simulators) that terminate when the process that made the pool dies."""
+    the parent's simulators) that terminate when the process that made the pool dies. Strictly,
+    the kernel watches the thread that started each worker: the pool starts them in ``submit``,
+    so submit from a thread that lives as long as the pool (every caller here submits from the
+    thread that made it), and do not add ``max_tasks_per_child`` (its replacement workers are
+    started by the pool's manager thread)."""
     return ProcessPoolExecutor(max_workers=max(1, workers), mp_context=get_context("spawn"),
                                initializer=die_with_parent, initargs=(os.getpid(),))

@@ -275,15 +275,17 @@ def received_chunks(status: dict) -> int:
 
 
 def level_row(actors: int, rate: float, chunk_steps: int, a: dict, b: dict, updates: list[dict], results: list[dict],
-              cpu: dict[str, float], wall: float) -> dict:
-    """One line of the table from two learner statuses ``a`` and ``b`` (the window) and what the
-    synthetic actors report. A learner whose statuses span less than half of the ``wall`` seconds
-    measured was too busy to say what it did: its rates are taken over the whole wall window (what
-    its last status had counted, a lower bound) and the row does not keep up."""
-    t0, t1 = a["time"], b["time"]
-    silent = t1 - t0 < 0.5 * wall
-    dt = wall if silent else t1 - t0
-    sent = sum(1 for r in results for t, _ in r["sends"] if t0 <= t < t0 + dt) * chunk_steps
+              cpu: dict[str, float], window: tuple[float, float]) -> dict:
+    """One line of the table from two learner statuses ``a`` and ``b`` and what the synthetic
+    actors report. The window is the statuses' span; a learner whose statuses span less than half
+    of the bench's own ``window`` (wall-clock start and end) was too busy to say what it did: then
+    the window is the bench's, its rates are what its statuses counted over it, and the row does not
+    keep up."""
+    silent = b["time"] - a["time"] < 0.5 * (window[1] - window[0])
+    t0, t1 = window if silent else (a["time"], b["time"])
+    dt = t1 - t0
+    updates = [u for u in updates if t0 <= u["time"] <= t1]
+    sent = sum(1 for r in results for t, _ in r["sends"] if t0 <= t < t1) * chunk_steps
     arrivals: dict[int, list[float]] = {}
     for r in results:
         for v, _, t in r["arrivals"]:
@@ -367,17 +369,18 @@ def run_level(actors: int, procs: int, endpoint: str, chunks_file: Path, rate: f
         wait_for([Path(s.ready_file) for s in specs], children, 120, f"{actors} synthetic actors")
         time.sleep(warmup)
         a = watch.snapshot()
-        w0 = time.monotonic()
+        e0 = time.time()   # the bench's own window, on the wall clock every message is stamped with
         cpu0 = {name: cpu_seconds(pid) for name, pid in pids.items()} | {"actors": sum(cpu_seconds(c.pid) for c in children)}
         time.sleep(seconds)
         b = watch.snapshot()
         cpu1 = {name: cpu_seconds(pid) for name, pid in pids.items()} | {"actors": sum(cpu_seconds(c.pid) for c in children)}
-        wall = time.monotonic() - w0
+        e1 = time.time()
     finally:
         stop_children(children)
     results = [json.loads(Path(s.out_file).read_text()) for s in specs]
-    cpu = {k: (cpu1[k] - cpu0[k]) / wall for k in cpu0}
-    return level_row(actors, rate, chunk_steps, a, b, watch.updates_between(a["time"], b["time"]), results, cpu, wall)
+    cpu = {k: (cpu1[k] - cpu0[k]) / (e1 - e0) for k in cpu0}
+    updates = watch.updates_between(min(a["time"], e0), max(b["time"], e1))
+    return level_row(actors, rate, chunk_steps, a, b, updates, results, cpu, (e0, e1))
 
 
 def run_learner_bench(scenario: str, levels: list[int], seconds: float, warmup: float, procs: int, chunk_steps: int,

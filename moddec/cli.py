@@ -31,11 +31,13 @@ def scenarios(as_json: bool) -> None:
     click.echo(f"{'name':24} {'map':20} {'zombies':>7} {'ego km/h':>8} {'limit s':>7}  speeds (km/h)")
     for cfg in SCENARIOS.values():
         speeds = ", ".join(f"{v:g}" for v in cfg.speed_envs) or "-"
+        speeds += "".join(f", ({v:g} unseen)" for v in cfg.unseen_speeds)
         zombies = sum(g.count for g in cfg.zombies)
         cont = "+" if any(g.continuous for g in cfg.zombies) else ""
         click.echo(f"{cfg.name:24} {cfg.map:20} {str(zombies) + cont:>7} {cfg.ego_start_speed:8.2f} "
                    f"{cfg.time_limit:7.0f}  {speeds}")
-    click.echo("('+': continuous traffic; NAME@SPEED selects one sub-environment, e.g. roundabout_merge@25)")
+    click.echo("('+': continuous traffic; NAME@SPEED selects one sub-environment, e.g. roundabout_merge@25; an "
+               "unseen speed is for evaluation only: nothing is demonstrated or trained there)")
 
 
 @main.command()

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import click
 
-from moddec.errors import ModdecError, scenario_list
+from moddec.errors import ModdecError, scenario_list, unseen_speed_problem
 
 DEFAULT_DATASET = Path("outputs/demos/expert")
 
@@ -42,6 +42,8 @@ def collect(name, all_, episodes, keep, seed, driver, workers, out) -> None:
     except ValueError as e:
         raise ModdecError(str(e)) from None
     configs = scenario_list("all" if all_ else name, None)
+    if (problem := unseen_speed_problem(configs, "demonstrated")) is not None:
+        raise ModdecError(problem)
     out = out or Path("outputs/demos") / driver
     with progress(total=keep * len(configs), desc=f"collect {driver}", unit="episode") as bar:
         index = run_collect(configs, out, cfg, progress=bar)

@@ -140,9 +140,14 @@ def load_suite(path: Path = SUITE_FILE) -> Suite:
     for e in data.get("experiments", []):
         name = e.get("name") or "?"
         try:
-            expand_scenarios(e["scenarios"])
-        except KeyError as err:
-            raise SuiteError(f"{path}: experiment {name!r}: {err}") from None
+            trained_on = expand_scenarios(e["scenarios"])
+        except (KeyError, ValueError) as err:
+            raise SuiteError(f"{path}: experiment {name!r}: {str(err).strip(chr(34))}") from None
+        for cfg in trained_on:
+            if cfg.speed in cfg.unseen_speeds:
+                raise SuiteError(f"{path}: experiment {name!r} trains on {cfg.label}, an unseen speed (evaluation "
+                                 f"only: nothing is demonstrated or trained there); drive a policy there with "
+                                 "'transfer' or 'unseen'")
         trained = {a: tuple(int(s) for s in seeds) for a, seeds in e.get("train", {}).items()}
         for a in (*trained, *e.get("greedy", [])):
             if a not in agents:
@@ -155,8 +160,8 @@ def load_suite(path: Path = SUITE_FILE) -> Suite:
         unseen = tuple(e.get("unseen", ()))
         try:
             expand_scenarios([x for v in transfer.values() for x in v] + list(unseen))
-        except KeyError as err:
-            raise SuiteError(f"{path}: experiment {name!r} transfer or unseen: {err}") from None
+        except (KeyError, ValueError) as err:
+            raise SuiteError(f"{path}: experiment {name!r} transfer or unseen: {str(err).strip(chr(34))}") from None
         if unseen and not e.get("joint"):
             raise SuiteError(f"{path}: experiment {name!r}: 'unseen' is for a joint policy (joint = true); "
                              "per-scenario policies name theirs in 'transfer'")
@@ -833,12 +838,14 @@ def _differences(e: Experiment, labels: list[str], pooled: dict) -> list[dict]:
 
 def evaluate_command(u: Unit, out: str = "OUT") -> str:
     """The ``moddec evaluate`` command that drives an evaluation unit's episodes again (the same
-    seeds, the checkpoint of its training run under the suite's output folder ``out``): its rows
-    are the unit's, field for field, at the unit's commit."""
+    seeds, the checkpoint of its training run under the suite's output folder ``out``), writing
+    to ``outputs/recreated/KEY``: its rows are the unit's, field for field, at the unit's commit."""
+    import shlex
+
     c = u.config
-    checkpoint = "" if c["run"] is None else f" --checkpoint {out}/train/{c['run']}/checkpoint.pt"
+    checkpoint = "" if c["run"] is None else " --checkpoint " + shlex.quote(f"{out}/train/{c['run']}/checkpoint.pt")
     return (f"moddec evaluate -a {c['algo']}{checkpoint} -s {c['scenario']} -n {c['episodes']} --seed {c['seed']}"
-            + (" --greedy" if c["greedy"] else ""))
+            + (" --greedy" if c["greedy"] else "") + f" --out outputs/recreated/{u.key}")
 
 
 def _commands(e: Experiment, by_name: dict, root: Path, out: str) -> list[str]:

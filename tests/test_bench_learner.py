@@ -69,11 +69,15 @@ def test_a_learner_too_busy_to_report_is_not_counted_as_keeping_up():
     from moddec.bench_learner import keeps_up, level_row, saturation
     status = {"time": 100.0, "rejected": {}, "actors": {"syn-0": {"chunks": 10}}, "steps_received": 1280,
               "used_steps": 1024, "env_steps": 1024, "pending_steps": 0}
-    sends = {"sends": [[100.0 + 0.1 * k, 0] for k in range(40)], "arrivals": [], "behind_s": 0.0}
-    busy = level_row(8, 300.0, 128, status, dict(status), [], [sends], {"learner": 4.9, "router": 0.1, "actors": 0.5}, 5.0)
+    # the bench's window is 103-108 s; the learner's last status is from 100 s, before it began
+    sends = {"sends": [[101.0 + 0.1 * k, 0] for k in range(70)], "arrivals": [], "behind_s": 0.0}   # 101-107.9 s
+    busy = level_row(8, 300.0, 128, status, dict(status), [{"time": 104.0, "update_s": 2.2, "version": 3}], [sends],
+                     {"learner": 4.9, "router": 0.1, "actors": 0.5}, (103.0, 108.0))
     assert busy["learner_silent"] and busy["validated"] == 0.0 and busy["seconds"] == 5.0
-    assert busy["sent"] == 40 * 128 / 5.0 and not keeps_up(busy)
+    assert busy["sent"] == 50 * 128 / 5.0 and not keeps_up(busy)     # the sends in 103-108 s only
+    assert busy["updates"] == 1 and busy["update_ms"] == 2200.0
     later = {**status, "time": 105.0, "actors": {"syn-0": {"chunks": 22}}, "steps_received": 1280 + 12 * 128}
-    fine = level_row(1, 300.0, 128, status, later, [], [sends], {"learner": 0.5, "router": 0.1, "actors": 0.1}, 5.0)
+    fine = level_row(1, 300.0, 128, status, later, [], [sends], {"learner": 0.5, "router": 0.1, "actors": 0.1},
+                     (100.0, 105.0))
     assert not fine["learner_silent"] and fine["validated"] == 12 * 128 / 5.0 and keeps_up(fine)
     assert saturation([fine, busy]) is fine

@@ -23,6 +23,17 @@ def test_scenarios_lists_every_scenario_and_its_speeds():
             assert f"{v:g}" in line
     dumped = json.loads(CliRunner().invoke(main, ["scenarios", "--json"]).output)
     assert dumped["roundabout_merge"]["speed_envs"] == [21.0, 25.0, 35.0]
+    assert "21, 25, (15 unseen)" in next(l for l in result.output.splitlines() if l.startswith("crossroad_merge "))
+
+
+def test_nothing_is_demonstrated_or_trained_at_an_unseen_speed(tmp_path):
+    for args, doing in ((["demos", "collect", "-s", "crossroad_merge@15", "--keep", "1", "--out", str(tmp_path / "d")],
+                         "demonstrated"),
+                        (["train", "-s", "crossroad_merge@15", "--steps", "512", "--out", str(tmp_path / "t")], "trained")):
+        result = CliRunner().invoke(main, args)
+        assert result.exit_code == 2, result.output
+        assert f"crossroad_merge@15 is an unseen speed, for evaluation only: nothing is {doing} there" in result.output
+        assert not any(tmp_path.iterdir())
 
 
 @pytest.mark.slow

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import os
+import shlex
 import signal
 import subprocess
 import sys
@@ -75,6 +76,10 @@ def test_the_code_version_ignores_docstrings_and_comments_but_not_code():
     ("[agents.x]\nalgo = 'dqn'\n", "dqn"),
     ("[[experiments]]\nname = 'e'\nscenarios = ['nowhere']\n", "nowhere"),
     ("[[experiments]]\nname = 'e'\nscenarios = ['overtake']\n[experiments.train]\nlbm = [0]\n", "does not define"),
+    ("[[experiments]]\nname = 'e'\nscenarios = ['crossroad_merge@16']\n", r"16.0 km/h is not a sub-environment"),
+    ("[[experiments]]\nname = 'e'\nscenarios = ['crossroad_merge@15']\n", r"trains on crossroad_merge@15, an unseen speed"),
+    ("[[experiments]]\nname = 'e'\nscenarios = ['crossroad_merge@25']\ntransfer = { 'crossroad_merge@25' = ['roundabout_merge@30'] }\n",
+     "transfer or unseen: roundabout_merge: speed 30.0"),
 ])
 def test_a_suite_file_that_cannot_run_is_refused_naming_the_problem(tmp_path, text, match):
     with pytest.raises(SuiteError, match=match):
@@ -363,13 +368,14 @@ def test_the_reports_printed_command_re_creates_a_cells_episodes_and_code_report
     text = (results / "results.md").read_text()
     line = next(x for x in text.splitlines() if x.startswith("eval/rule-based/crossroad_merge@25: "))
     command = line.split(": ", 1)[1]
-    assert command == "moddec evaluate -a rule-based -s crossroad_merge@25 -n 1 --seed 500000"
-    again = subprocess.run([sys.executable, "-m", *command.split(), "--out", str(tmp_path / "ev")],
-                           capture_output=True, text=True, timeout=300)
-    assert again.returncode == 0, again.stdout + again.stderr
     unit = next(u for u in plan_units(load_suite(suite_file), _code()) if u.name == "eval/rule-based/crossroad_merge@25")
+    assert command == ("moddec evaluate -a rule-based -s crossroad_merge@25 -n 1 --seed 500000 "
+                       f"--out outputs/recreated/{unit.key}")
+    again = subprocess.run([sys.executable, "-m", *shlex.split(command)], capture_output=True, text=True, timeout=300,
+                           cwd=tmp_path)
+    assert again.returncode == 0, again.stdout + again.stderr
     suite_row = json.loads((unit_folder(out, unit) / "episodes.jsonl").read_text().splitlines()[0])
-    cli_row = json.loads((tmp_path / "ev" / "episodes.jsonl").read_text().splitlines()[0])
+    cli_row = json.loads((tmp_path / "outputs" / "recreated" / unit.key / "episodes.jsonl").read_text().splitlines()[0])
     shared = set(suite_row) & set(cli_row)
     assert {"time_taken", "mean_abs_jerk", "ticks", "reason", "min_ttc"} <= shared
     assert {k: suite_row[k] for k in shared} == {k: cli_row[k] for k in shared}

@@ -554,7 +554,12 @@ def run_suite(units: list[Unit], root: Path, jobs: int, progress=None, echo=prin
             for u in list(todo):
                 if len(running) >= max(1, jobs):
                     break
-                if any(d in failed for d in u.deps):
+                if is_done(root, u):     # finished meanwhile (another suite process on the same folder)
+                    todo.remove(u)
+                    echo(f"done {u.name} already")
+                    if progress is not None:
+                        progress.update(1)
+                elif any(d in failed for d in u.deps):
                     todo.remove(u)
                     failed.add(u.key)
                     echo(f"skipped {u.name}: a unit it needs failed")

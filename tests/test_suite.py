@@ -395,3 +395,27 @@ def test_the_reports_printed_command_re_creates_a_cells_episodes_and_code_report
     refused = subprocess.run([sys.executable, "-m", "moddec", "paper", "--suite", str(suite_file), "--out", str(out),
                               "--code", state["code"]], capture_output=True, text=True, timeout=120)
     assert refused.returncode != 0 and "--code is for --report and --status only" in refused.stdout + refused.stderr
+
+
+def test_a_unit_another_suite_process_finished_meanwhile_is_not_run_again(tmp_path):
+    import threading
+
+    from moddec.suite import _write_state, run_suite
+    suite = load_suite(_suite_file(tmp_path, TINY.replace("episodes = 2", "episodes = 1")))
+    out = tmp_path / "out"
+    first, second = plan_units(suite, _code())
+    log: list[str] = []
+    worker = threading.Thread(target=lambda: log.extend(["failed"] * len(run_suite([first, second], out, 1, echo=log.append))))
+    worker.start()
+    deadline = time.monotonic() + 120
+    while read_state(out, first).get("state") != "running" and time.monotonic() < deadline:
+        time.sleep(0.05)
+    folder = unit_folder(out, second)          # another process finishes the second unit meanwhile
+    folder.mkdir(parents=True)
+    (folder / "episodes.jsonl").write_text('{"planted": true}\n')
+    _write_state(out, second, state="done", pid=None, wall_s=1.0)
+    worker.join(180)
+    assert not worker.is_alive() and "failed" not in log, log
+    assert f"done {second.name} already" in log and not any(x.startswith(f"started {second.name}") for x in log)
+    assert (folder / "episodes.jsonl").read_text() == '{"planted": true}\n'
+    assert read_state(out, first)["state"] == "done"

@@ -32,6 +32,7 @@ import hashlib
 import json
 import math
 import os
+import socket
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -316,11 +317,15 @@ def _pid_alive(pid: int | None) -> bool:
 
 
 def unit_status(root: Path, u: Unit) -> str:
+    """done, running (a live process on this host works on it), interrupted, failed or pending. A
+    unit left "running" by another host (a folder carried to another machine) counts as interrupted:
+    its pid means nothing here."""
     s = read_state(root, u)
     if s.get("state") == "done":
         return "done"
     if s.get("state") == "running":
-        return "running" if _pid_alive(s.get("pid")) else "interrupted"
+        here = s.get("host", socket.gethostname()) == socket.gethostname()
+        return "running" if here and _pid_alive(s.get("pid")) else "interrupted"
     return "failed" if s.get("state") == "failed" else "pending"
 
 
@@ -385,7 +390,7 @@ def run_unit(u: Unit, root: Path, commit: str) -> dict:
 
     torch.set_num_threads(1)
     started = time.time()
-    _write_state(root, u, state="running", pid=os.getpid(), started=started)
+    _write_state(root, u, state="running", pid=os.getpid(), host=socket.gethostname(), started=started)
     folder = unit_folder(root, u)
     folder.mkdir(parents=True, exist_ok=True)
     log = open(folder / "unit.log", "a")
@@ -554,11 +559,14 @@ def run_suite(units: list[Unit], root: Path, jobs: int, progress=None, echo=prin
             for u in list(todo):
                 if len(running) >= max(1, jobs):
                     break
-                if is_done(root, u):     # finished meanwhile (another suite process on the same folder)
+                status = unit_status(root, u)
+                if status == "done":     # finished meanwhile (another suite process on the same folder)
                     todo.remove(u)
                     echo(f"done {u.name} already")
                     if progress is not None:
                         progress.update(1)
+                elif status == "running":   # another suite process works on it: left to that one
+                    continue
                 elif any(d in failed for d in u.deps):
                     todo.remove(u)
                     failed.add(u.key)
@@ -568,6 +576,10 @@ def run_suite(units: list[Unit], root: Path, jobs: int, progress=None, echo=prin
                     running[pool.submit(run_unit, u, root, commit)] = u
                     echo(f"started {u.name} ({u.key}; about {_duration(estimate_s(u, rates))})")
             if not running:
+                elsewhere = [u for u in todo if unit_status(root, u) == "running"]
+                if elsewhere:     # wait for the other process, then take what it leaves
+                    time.sleep(5.0)
+                    continue
                 if todo:   # what is left waits on units outside this plan
                     for u in todo:
                         echo(f"skipped {u.name}: it needs units that are not done")

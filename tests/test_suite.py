@@ -419,3 +419,31 @@ def test_a_unit_another_suite_process_finished_meanwhile_is_not_run_again(tmp_pa
     assert f"done {second.name} already" in log and not any(x.startswith(f"started {second.name}") for x in log)
     assert (folder / "episodes.jsonl").read_text() == '{"planted": true}\n'
     assert read_state(out, first)["state"] == "done"
+
+
+def test_a_unit_another_live_process_runs_is_left_to_it_and_a_foreign_hosts_running_unit_is_interrupted(tmp_path):
+    import socket
+    import threading
+
+    from moddec.suite import _write_state, run_suite, unit_status
+    suite = load_suite(_suite_file(tmp_path, TINY.replace("episodes = 2", "episodes = 1")))
+    out = tmp_path / "out"
+    first, second = plan_units(suite, _code())
+    _write_state(out, second, state="running", pid=os.getpid(), host="another-machine")
+    assert unit_status(out, second) == "interrupted"          # its pid means nothing on this host
+    _write_state(out, second, state="running", pid=os.getpid(), host=socket.gethostname())
+    assert unit_status(out, second) == "running"               # this (live) process works on it
+    log: list[str] = []
+    worker = threading.Thread(target=lambda: log.extend(["failed"] * len(run_suite([first, second], out, 1, echo=log.append))))
+    worker.start()
+    deadline = time.monotonic() + 120
+    while read_state(out, first).get("state") != "done" and time.monotonic() < deadline:
+        time.sleep(0.1)
+    time.sleep(6.0)
+    assert worker.is_alive() and not any(x.startswith(f"started {second.name}") for x in log), log   # it waits
+    folder = unit_folder(out, second)
+    folder.mkdir(parents=True)
+    (folder / "episodes.jsonl").write_text('{"planted": true}\n')
+    _write_state(out, second, state="done", pid=None)          # the other process finishes it
+    worker.join(60)
+    assert not worker.is_alive() and "failed" not in log and f"done {second.name} already" in log, log

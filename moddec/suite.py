@@ -125,6 +125,7 @@ def load_suite(path: Path = SUITE_FILE) -> Suite:
     import tomllib
 
     from moddec.common.scenarios import expand_scenarios
+    from moddec.errors import unseen_speed_problem
     from moddec.learner.trainer import TrainConfig
 
     try:
@@ -144,11 +145,9 @@ def load_suite(path: Path = SUITE_FILE) -> Suite:
             trained_on = expand_scenarios(e["scenarios"])
         except (KeyError, ValueError) as err:
             raise SuiteError(f"{path}: experiment {name!r}: {str(err).strip(chr(34))}") from None
-        for cfg in trained_on:
-            if cfg.speed in cfg.unseen_speeds:
-                raise SuiteError(f"{path}: experiment {name!r} trains on {cfg.label}, an unseen speed (evaluation "
-                                 f"only: nothing is demonstrated or trained there); drive a policy there with "
-                                 "'transfer' or 'unseen'")
+        if (problem := unseen_speed_problem(trained_on, "demonstrated or trained")) is not None:
+            raise SuiteError(f"{path}: experiment {name!r}: {problem}; drive a policy there with "
+                             "'transfer' or 'unseen'")
         trained = {a: tuple(int(s) for s in seeds) for a, seeds in e.get("train", {}).items()}
         for a in (*trained, *e.get("greedy", [])):
             if a not in agents:

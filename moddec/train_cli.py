@@ -90,11 +90,10 @@ def train_config(scenarios, algo, steps, batch, seed, dataset, demos_dir, demo_k
                  state_baseline, disc_inputs, **rest):
     """One TrainConfig from the shared options; ValueError names what is wrong."""
     from moddec.common.demos.inference import InferenceConfig
+    from moddec.common.scenarios import get_scenario
     from moddec.learner.algo import LearnerConfig
     from moddec.learner.gail import GAILConfig
     from moddec.learner.trainer import TrainConfig
-
-    from moddec.common.scenarios import get_scenario
 
     if window < 1:
         raise ValueError(f"--window must be at least 1, got {window}")

@@ -77,7 +77,7 @@ def test_the_code_version_ignores_docstrings_and_comments_but_not_code():
     ("[[experiments]]\nname = 'e'\nscenarios = ['nowhere']\n", "nowhere"),
     ("[[experiments]]\nname = 'e'\nscenarios = ['overtake']\n[experiments.train]\nlbm = [0]\n", "does not define"),
     ("[[experiments]]\nname = 'e'\nscenarios = ['crossroad_merge@16']\n", r"16.0 km/h is not a sub-environment"),
-    ("[[experiments]]\nname = 'e'\nscenarios = ['crossroad_merge@15']\n", r"trains on crossroad_merge@15, an unseen speed"),
+    ("[[experiments]]\nname = 'e'\nscenarios = ['crossroad_merge@15']\n", r"experiment .e.: crossroad_merge@15 is an unseen speed, for evaluation only: nothing is demonstrated or trained there"),
     ("[[experiments]]\nname = 'e'\nscenarios = ['crossroad_merge@25']\ntransfer = { 'crossroad_merge@25' = ['roundabout_merge@30'] }\n",
      "transfer or unseen: roundabout_merge: speed 30.0"),
 ])
@@ -397,19 +397,32 @@ def test_the_reports_printed_command_re_creates_a_cells_episodes_and_code_report
     assert refused.returncode != 0 and "--code is for --report and --status only" in refused.stdout + refused.stderr
 
 
-def test_a_unit_another_suite_process_finished_meanwhile_is_not_run_again(tmp_path):
+def _suite_in_a_thread(units, out: Path):
+    """``run_suite`` (one worker) in a thread of this process, as a second suite process would run
+    beside whatever the test does; its log lines, and "failed" once per failed unit."""
     import threading
 
-    from moddec.suite import _write_state, run_suite
+    from moddec.suite import run_suite
+    log: list[str] = []
+    worker = threading.Thread(target=lambda: log.extend(["failed"] * len(run_suite(units, out, 1, echo=log.append))))
+    worker.start()
+    return worker, log
+
+
+def _wait_for_state(out: Path, u, state: str, timeout: float = 120.0) -> None:
+    deadline = time.monotonic() + timeout
+    while read_state(out, u).get("state") != state:
+        assert time.monotonic() < deadline, f"{u.name} never reached {state}"
+        time.sleep(0.05)
+
+
+def test_a_unit_another_suite_process_finished_meanwhile_is_not_run_again(tmp_path):
+    from moddec.suite import _write_state
     suite = load_suite(_suite_file(tmp_path, TINY.replace("episodes = 2", "episodes = 1")))
     out = tmp_path / "out"
     first, second = plan_units(suite, _code())
-    log: list[str] = []
-    worker = threading.Thread(target=lambda: log.extend(["failed"] * len(run_suite([first, second], out, 1, echo=log.append))))
-    worker.start()
-    deadline = time.monotonic() + 120
-    while read_state(out, first).get("state") != "running" and time.monotonic() < deadline:
-        time.sleep(0.05)
+    worker, log = _suite_in_a_thread([first, second], out)
+    _wait_for_state(out, first, "running")
     folder = unit_folder(out, second)          # another process finishes the second unit meanwhile
     folder.mkdir(parents=True)
     (folder / "episodes.jsonl").write_text('{"planted": true}\n')
@@ -423,9 +436,8 @@ def test_a_unit_another_suite_process_finished_meanwhile_is_not_run_again(tmp_pa
 
 def test_a_unit_another_live_process_runs_is_left_to_it_and_a_foreign_hosts_running_unit_is_interrupted(tmp_path):
     import socket
-    import threading
 
-    from moddec.suite import _write_state, run_suite, unit_status
+    from moddec.suite import _write_state, unit_status
     suite = load_suite(_suite_file(tmp_path, TINY.replace("episodes = 2", "episodes = 1")))
     out = tmp_path / "out"
     first, second = plan_units(suite, _code())
@@ -433,12 +445,8 @@ def test_a_unit_another_live_process_runs_is_left_to_it_and_a_foreign_hosts_runn
     assert unit_status(out, second) == "interrupted"          # its pid means nothing on this host
     _write_state(out, second, state="running", pid=os.getpid(), host=socket.gethostname())
     assert unit_status(out, second) == "running"               # this (live) process works on it
-    log: list[str] = []
-    worker = threading.Thread(target=lambda: log.extend(["failed"] * len(run_suite([first, second], out, 1, echo=log.append))))
-    worker.start()
-    deadline = time.monotonic() + 120
-    while read_state(out, first).get("state") != "done" and time.monotonic() < deadline:
-        time.sleep(0.1)
+    worker, log = _suite_in_a_thread([first, second], out)
+    _wait_for_state(out, first, "done")
     time.sleep(6.0)
     assert worker.is_alive() and not any(x.startswith(f"started {second.name}") for x in log), log   # it waits
     folder = unit_folder(out, second)

@@ -39,29 +39,33 @@ class Policy(Protocol):
 
 class PolicyAgent:
     """The learned decision policy as a DecisionAgent for the modular stack: it samples its
-    decisions, or with ``deterministic`` takes the most likely ones, except that at a stop it goes
-    at the median of the sampling policy's waiting time (``greedy_wait``; ``stop``: the speed
-    head's stop class, ``DecisionSpace.stop_index``; None: the most likely decision throughout)."""
+    decisions, or with ``deterministic`` takes the most likely ones, except where it would wait:
+    there it leaves at the median of the sampling policy's waiting time (``greedy_wait``).
+    ``waits``: the (head, class) pairs that wait, ``DecisionSpace.waits`` (standing at a stop,
+    keeping the lane); empty: the most likely decision throughout."""
 
-    def __init__(self, learner: Policy, deterministic: bool = False, stop: int | None = None) -> None:
-        self.learner, self.deterministic, self.stop = learner, deterministic, stop
-        self.waiting = 1.0
+    def __init__(self, learner: Policy, deterministic: bool = False, waits: tuple[tuple[int, int], ...] = ()) -> None:
+        self.learner, self.deterministic, self.waits = learner, deterministic, tuple(waits)
+        self.waiting = {head: 1.0 for head, _ in self.waits}
 
     def reset(self, scene: Scene) -> None:
-        self.waiting = 1.0
+        self.waiting = {head: 1.0 for head, _ in self.waits}
 
     def act(self, obs: np.ndarray, masks: DecisionMasks, scene: Scene) -> AgentOutput:
         heads = list(masks.heads())
         actions, log_prob = self.learner.act(obs, heads, self.deterministic)
         decision, log_prob = [int(a) for a in actions[0]], [float(x) for x in log_prob[0]]
-        if self.deterministic and self.stop is not None:
-            if decision[2] == self.stop:
-                speed_logp = self.learner.log_probs(obs, heads)[0, 2]
-                go, self.waiting = greedy_wait(speed_logp, masks.speed, self.stop, self.waiting)
-                if go is not None:
-                    decision[2], log_prob[2] = go, float(speed_logp[go])
-            else:
-                self.waiting = 1.0
+        if self.deterministic:
+            logp = None
+            for head, stay in self.waits:
+                if decision[head] != stay:
+                    self.waiting[head] = 1.0
+                    continue
+                if logp is None:
+                    logp = self.learner.log_probs(obs, heads)[0]
+                other, self.waiting[head] = greedy_wait(logp[head], heads[head], stay, self.waiting[head])
+                if other is not None:
+                    decision[head], log_prob[head] = other, float(logp[head][other])
         return AgentOutput(tuple(decision), tuple(log_prob))
 
 

@@ -70,10 +70,11 @@ def policy_runner(policy, greedy: bool = False, hold: int = 1, safety_masks: boo
     """Episodes driven by a learned policy (an ``ActingPolicy``): through the modular stack when its algorithm acts through it (LBM), on the
     controls directly otherwise (E2E, BC). It samples its actions as in training, seeded by the
     episode seed so that episodes repeat, or takes the most likely ones with ``greedy`` (LBM: at
-    a stop it goes at the median of the sampling policy's waiting time, ``PolicyAgent``)."""
+    a stop, and keeping its lane where it may change, it leaves at the median of the sampling
+    policy's waiting time, ``PolicyAgent``)."""
     if policy.algorithm.acts_through_stack:
         driver = stack_driver(safety_masks, junction_safety)
-        agent = PolicyAgent(policy, deterministic=greedy, stop=driver.space.stop_index)
+        agent = PolicyAgent(policy, deterministic=greedy, waits=driver.space.waits)
         heads = policy.head_sizes
         if heads != driver.space.sizes:
             raise ValueError(f"the policy decides over heads of sizes {heads}, this decision space has {driver.space.sizes}"

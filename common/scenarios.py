@@ -56,6 +56,12 @@ class ScenarioConfig(Frozen):
 
     @model_validator(mode="after")
     def _speed_is_a_sub_environment(self) -> "ScenarioConfig":
+        if self.speed is not None and not self.speed_envs:
+            raise ValueError(f"speed {self.speed} km/h needs speed sub-environments (speed_envs): without them "
+                             "the zombies keep their own speeds")
+        if self.unseen_speeds and not self.speed_envs:
+            raise ValueError(f"unseen speeds {list(self.unseen_speeds)} need speed sub-environments (speed_envs) "
+                             "to be unseen beside")
         if self.speed is not None and self.speed_envs and self.speed not in self.speed_envs + self.unseen_speeds:
             raise ValueError(f"speed {self.speed} is not one of the sub-environments {list(self.speed_envs)}"
                              + (f" or the unseen speeds {list(self.unseen_speeds)}" if self.unseen_speeds else ""))
@@ -70,7 +76,10 @@ class ScenarioConfig(Frozen):
     def variant(self, speed: float | None) -> "ScenarioConfig":
         if speed is None:
             return self
-        if self.speed_envs and speed not in self.speed_envs + self.unseen_speeds:
+        if not self.speed_envs:
+            raise ValueError(f"{self.name} has no speed sub-environments: its zombies keep their own speeds; "
+                             f"name it without @SPEED")
+        if speed not in self.speed_envs + self.unseen_speeds:
             unseen = f", or unseen (evaluation only): {list(self.unseen_speeds)}" if self.unseen_speeds else ""
             raise ValueError(f"{self.name}: speed {speed} km/h is not a sub-environment; valid: "
                              f"{list(self.speed_envs)}{unseen}")
@@ -174,3 +183,14 @@ def expand_scenarios(names) -> list[ScenarioConfig]:
         sc = get_scenario(name)
         out += [sc] if "@" in name or not sc.speed_envs else [sc.variant(v) for v in sc.speed_envs]
     return out
+
+
+def unseen_speed_problem(configs, doing: str) -> str | None:
+    """What is wrong with demonstrating or training (``doing``) on these scenario configurations:
+    an unseen speed is for evaluation only; None when nothing is."""
+    for cfg in configs:
+        if cfg.speed is not None and cfg.speed in cfg.unseen_speeds:
+            subs = ", ".join(f"{cfg.name}@{v:g}" for v in cfg.speed_envs)
+            return (f"{cfg.label} is an unseen speed, for evaluation only: nothing is {doing} there "
+                    f"(its sub-environments: {subs})")
+    return None

@@ -23,13 +23,12 @@ def die_with_parent(parent: int | None = None) -> None:
     """In a child: the kernel sends it SIGTERM when its parent dies. ``parent``, the pid that
     started it: if that one has died already (before the request took effect), the child
     terminates itself now."""
-    try:
-        libc = ctypes.CDLL("libc.so.6", use_errno=True)
-    except OSError:           # not glibc Linux: no parent-death signal
+    prctl = getattr(ctypes.CDLL(None, use_errno=True), "prctl", None)  # the C library the process runs on
+    if prctl is None:         # not Linux: no parent-death signal
         return
-    libc.prctl(PR_SET_PDEATHSIG, signal.SIGTERM)
+    prctl(PR_SET_PDEATHSIG, signal.SIGTERM)
     if parent is not None and os.getppid() != parent:
-        os.kill(os.getpid(), signal.SIGTERM)
+        os._exit(128 + signal.SIGTERM)  # as if the signal had come, whatever handler the process has for it
 
 
 def process_pool(workers: int) -> ProcessPoolExecutor:

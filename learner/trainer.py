@@ -32,7 +32,7 @@ from moddec.common.demos.collect import CollectConfig, ensure_dataset
 from moddec.common.demos.dataset import Dataset
 from moddec.common.demos.inference import InferenceConfig, InferredLabels, episode_count, infer_dataset
 from moddec.common.evaluation import policy_runner
-from moddec.common.scenarios import expand_scenarios, get_scenario
+from moddec.common.scenarios import expand_scenarios, get_scenario, unseen_speed_problem
 from moddec.common.sim.scene import Scene
 from moddec.common.stack.decision import DecisionSpace
 from moddec.common.stack.observation import LAYOUT
@@ -134,8 +134,9 @@ class TrainConfig:
         if self.steps < self.batch and not (self.steps == 0 and self.uses_inferred_decisions):
             raise ValueError(f"steps ({self.steps}) must be at least one batch ({self.batch}), or 0 for the warm "
                              "start alone (no GAIL; LBM with --warm-start > 0)")
-        for name in self.scenarios:
-            get_scenario(name)  # unknown names fail here, listing the valid ones
+        configs = [get_scenario(name) for name in self.scenarios]  # unknown names fail here, listing the valid ones
+        if (problem := unseen_speed_problem(configs, "trained")) is not None:
+            raise ValueError(problem)
 
 
 def sample_efficiency(metrics_csv: Path, target: float, key: str = "eval_success_rate") -> int | None:

@@ -128,8 +128,8 @@ def sim(name, speed, seed, episodes, out, video, camera, fps, time_limit, agent,
 @click.option("--agent", "-a", default="rule-based", show_default=True,
               help="rule-based, expert, autopilot, or a trained lbm, e2e or bc policy (with --checkpoint).")
 @click.option("--checkpoint", type=click.Path(dir_okay=False), default=None, help="Checkpoint of a trained policy.")
-@click.option("--greedy", is_flag=True, help="A learned policy takes its most likely action (LBM: at a stop it goes at the median of "
-              "the sampling policy's waiting time); default: sample, as trained.")
+@click.option("--greedy", is_flag=True, help="A learned policy takes its most likely action (LBM: at a stop, and keeping its lane where "
+              "it may change, it leaves at the median of the sampling policy's waiting time); default: sample, as trained.")
 @click.option("--scenario", "-s", "name", default="all", show_default=True,
               help="Scenario name, NAME@SPEED, or 'all' (every scenario and speed sub-environment).")
 @click.option("--all", "all_", is_flag=True, help="Same as --scenario all.")

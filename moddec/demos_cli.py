@@ -7,7 +7,7 @@ from pathlib import Path
 
 import click
 
-from moddec.errors import ModdecError, scenario_list, unseen_speed_problem
+from moddec.errors import ModdecError, scenario_list
 
 DEFAULT_DATASET = Path("outputs/demos/expert")
 
@@ -31,6 +31,7 @@ def demos() -> None:
 def collect(name, all_, episodes, keep, seed, driver, workers, out) -> None:
     """Run episodes, reject collisions, rule violations and failures, keep the requested number."""
     from moddec.common.progress import progress
+    from moddec.common.scenarios import unseen_speed_problem
     from moddec.common.demos.collect import CollectConfig, collect as run_collect
     from moddec.common.demos.dataset import Dataset
     from moddec.common.demos.stats import dataset_stats, stats_table

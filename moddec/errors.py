@@ -28,14 +28,3 @@ def scenario_list(name: str, speed: float | None = None):
         return [cfg.variant(v) for v in cfg.speed_envs]
     except (KeyError, ValueError) as e:
         raise ModdecError(str(e).strip('"')) from None
-
-
-def unseen_speed_problem(configs, doing: str) -> str | None:
-    """What is wrong with demonstrating or training (``doing``) on these scenario configurations:
-    an unseen speed is for evaluation only; None when nothing is."""
-    for cfg in configs:
-        if cfg.speed is not None and cfg.speed in cfg.unseen_speeds:
-            subs = ", ".join(f"{cfg.name}@{v:g}" for v in cfg.speed_envs)
-            return (f"{cfg.label} is an unseen speed, for evaluation only: nothing is {doing} there "
-                    f"(its sub-environments: {subs})")
-    return None

@@ -124,8 +124,7 @@ def load_suite(path: Path = SUITE_FILE) -> Suite:
     """Read and check a suite file; every problem is a ``SuiteError`` naming the field."""
     import tomllib
 
-    from moddec.common.scenarios import expand_scenarios
-    from moddec.errors import unseen_speed_problem
+    from moddec.common.scenarios import expand_scenarios, unseen_speed_problem
     from moddec.learner.trainer import TrainConfig
 
     try:

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import click
 
-from moddec.errors import ModdecError, scenario_list, unseen_speed_problem
+from moddec.errors import ModdecError, scenario_list
 from moddec.options import config_option
 
 
@@ -98,11 +98,10 @@ def train_config(scenarios, algo, steps, batch, seed, dataset, demos_dir, demo_k
     if window < 1:
         raise ValueError(f"--window must be at least 1, got {window}")
     try:
-        configs = [get_scenario(s) for s in scenarios]
+        for s in scenarios:
+            get_scenario(s)
     except KeyError as e:
         raise ValueError(str(e).strip('"')) from None
-    if (problem := unseen_speed_problem(configs, "trained")) is not None:
-        raise ValueError(problem)
     out = out or Path("outputs/train") / f"{algo}_{'+'.join(s.replace('@', '_') for s in scenarios)}"
     disc_inputs = tuple(x.strip() for item in disc_inputs for x in item.split(",") if x.strip())
     gail = GAILConfig(window=window, grad_penalty=grad_penalty, policy_replay=disc_replay,

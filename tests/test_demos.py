@@ -63,7 +63,7 @@ def test_episode_round_trips_exactly(episode):
     ep = read_episode(path)
     assert len(ep) == metrics.ticks == len(seen["u"])
     assert np.array_equal(ep.obs, np.array(seen["obs"], dtype=np.float32))
-    assert np.array_equal(ep.control, np.array(seen["u"], dtype=np.float32))
+    assert np.array_equal(ep.control, np.array(seen["u"], dtype=np.float64))
     assert ep.obs.shape == (len(ep), LAYOUT.size)
     assert np.allclose(np.diff(ep.time), 0.05)
     assert ep.meta["seed"] == "7" and ep.meta["label"] == "roundabout_merge@25" and ep.meta["driver"] == "expert"

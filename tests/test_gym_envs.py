@@ -159,6 +159,15 @@ def test_an_unseen_speed_is_drivable_but_no_sub_environment():
         get_scenario("crossroad_merge@16")
     with pytest.raises(ValueError, match="must not be sub-environments"):
         ScenarioConfig(name="x", title="x", map="crossroad", speed_envs=(21.0,), unseen_speeds=(21.0,))
+    with pytest.raises(ValueError, match="need speed sub-environments"):
+        ScenarioConfig(name="x", title="x", map="crossroad", unseen_speeds=(15.0,))
+    with pytest.raises(ValueError, match="overtake has no speed sub-environments"):
+        get_scenario("overtake@3")                  # its zombies keep their own speeds: no speed to select
+    with pytest.raises(ValueError, match="needs speed sub-environments"):
+        ScenarioConfig(name="x", title="x", map="crossroad", speed=3.0)
+    from moddec.learner.trainer import TrainConfig
+    with pytest.raises(ValueError, match="crossroad_merge@15 is an unseen speed, for evaluation only: nothing is trained"):
+        TrainConfig(scenarios=("crossroad_merge@15",))
 
 
 def test_masked_actions_are_replaced_or_refused():

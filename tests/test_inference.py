@@ -3,6 +3,7 @@ safety masks: real episodes, real planner and controller."""
 
 import json
 import shutil
+import warnings
 
 import numpy as np
 import pytest
@@ -11,7 +12,8 @@ from moddec.common.demos.collect import record_episode
 from moddec.common.demos.dataset import Dataset, write_index
 from moddec.common.demos.drivers import make_driver
 from moddec.common.demos.format import read_episode
-from moddec.common.demos.inference import InferenceConfig, agreement_with_planted, infer_dataset, infer_episode
+from moddec.common.demos.inference import (InferenceConfig, agreement_with_planted, changes_ahead, infer_dataset,
+                                           infer_episode)
 from moddec.common.config import SimConfig
 from moddec.common.recording.mcap_file import RecordingError
 from moddec.common.scenarios import expand_scenarios, get_scenario
@@ -64,6 +66,18 @@ def test_planning_candidates_together_gives_the_labels_of_planning_each_alone_wi
     assert np.array_equal(together.decision, alone.decision)
     np.testing.assert_allclose(together.error, alone.error, rtol=0.0, atol=1e-9)
     assert agreement_with_planted(together) == agreement_with_planted(alone)
+
+
+def test_a_replay_reproduces_its_recording_exactly(oracle_dataset):
+    """The replay applies the recorded controls as they were recorded (float64): every checked
+    observation equals the recorded one to the bit, so no tolerance is needed and no episode
+    leaves its recording part-way (float32 controls drifted a long replay off it)."""
+    ep = read_episode(next((oracle_dataset / LABEL).glob("*.mcap")), oracle=True)
+    assert ep.control.dtype == np.float64
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")               # a ReplayDriftWarning fails the test
+        labels = infer_episode(ep, InferenceConfig(stride=4, replay_tolerance=0.0))
+    assert len(labels) >= len(ep) // 4
 
 
 def test_a_replay_that_diverges_from_the_recording_is_refused(oracle_dataset):
@@ -212,7 +226,6 @@ def test_a_driver_setting_off_from_a_stop_line_is_labelled_going_once_their_reac
 def test_a_keep_label_takes_the_lane_change_begun_within_the_lookahead():
     """Labels 0.2 s apart, a lookahead of 1 s (5 labels): the four "keep"s before a driver's
     pull-out become the pull-out, where the masks allow it; earlier ones and the labels after stay."""
-    from moddec.common.demos.inference import lane_changes_ahead
     left, keep, right = 0, 1, 2
     lateral = [keep] * 8 + [left] * 3 + [keep] * 3 + [right]
     decisions = [(lat, 2, 3) for lat in lateral]
@@ -220,9 +233,26 @@ def test_a_keep_label_takes_the_lane_change_begun_within_the_lookahead():
     no_left = (np.array([False, True, True]), np.ones(4, bool), np.ones(6, bool))
     masks = [allowed] * len(lateral)
     masks[5] = no_left
-    out = lane_changes_ahead(decisions, masks, 5)
+    out = changes_ahead(decisions, masks, 5, head=0, stay=keep)
     assert [d[0] for d in out] == [keep] * 4 + [left, keep, left, left] + [left] * 3 + [right] * 3 + [right]
     assert all(d[1:] == (2, 3) for d in out)
-    assert lane_changes_ahead(decisions, masks, 1) == decisions
+    assert changes_ahead(decisions, masks, 1, head=0, stay=keep) == decisions
     with pytest.raises(ValueError, match="lane_change_lookahead"):
         InferenceConfig(lane_change_lookahead=-1.0)
+
+
+def test_a_standing_stop_label_takes_the_setting_off_begun_within_the_lookahead():
+    """A driver standing at a line: its stop labels within 1 s (5 labels) before it sets off become
+    the setting-off, where the ego stands and the masks allow it; a stop while rolling stays."""
+    stop, ten, twenty = 0, 1, 2
+    speed = [stop] * 8 + [ten, twenty, twenty] + [stop] * 2 + [ten]
+    standing = [True] * 9 + [False] * 2 + [False, True, True]
+    decisions = [(1, 0, v) for v in speed]
+    allowed = (np.ones(3, bool), np.ones(4, bool), np.ones(6, bool))
+    masks = [allowed] * len(speed)
+    masks[5] = (np.ones(3, bool), np.ones(4, bool), np.array([True, False, True, True, True, True]))
+    out = changes_ahead(decisions, masks, 5, head=2, stay=stop, where=standing)
+    assert [d[2] for d in out] == [stop] * 4 + [ten, stop, ten, ten] + [ten, twenty, twenty] + [stop, ten, ten]
+    assert all(d[:2] == (1, 0) for d in out)
+    with pytest.raises(ValueError, match="set_off_lookahead"):
+        InferenceConfig(set_off_lookahead=-1.0)

@@ -357,9 +357,10 @@ def test_a_schedule_is_a_hold_or_a_commitment_and_bad_ones_are_refused():
             StackDriver(RuleBasedAgent(), hold=hold, commit=commit)
 
 
-def _fixed_policy(p_stop: float, go: int):
+def _fixed_policy(p_stop: float, go: int, p_keep: float | None = None):
     """A real ActingPolicy whose network answers the same for every observation (zero weights):
-    the stop ``p_stop`` and ``go`` the rest, the other heads their first class, before the masks."""
+    the stop ``p_stop`` and ``go`` the rest; lateral "keep" ``p_keep`` and "left" the rest (None:
+    "left" only); the goal distance its first class; before the masks."""
     from moddec.common.algorithms import ALGORITHMS
     from moddec.common.models.acting import ActingPolicy
     from moddec.common.models.mlp import NetConfig
@@ -368,6 +369,8 @@ def _fixed_policy(p_stop: float, go: int):
     params = {k: np.zeros(shape, dtype=np.float32) for k, shape in lbm.param_shapes(LAYOUT.size, sizes, net).items()}
     logits = np.full(sum(sizes), -30.0)
     logits[0] = logits[sizes[0]] = 0.0
+    if p_keep is not None:
+        logits[0], logits[1] = math.log(1.0 - p_keep), math.log(p_keep)
     speed = np.full(sizes[2], -30.0)
     speed[0], speed[go] = math.log(p_stop), math.log(1.0 - p_stop)
     logits[sizes[0] + sizes[1]:] = speed
@@ -385,7 +388,7 @@ def test_greedy_goes_at_the_median_of_the_sampling_policys_wait():
     stop = space.stop_index
     assert stop == 0 and DecisionSpace(target_speeds=(10.0, 20.0)).stop_index is None
     masks = DecisionMasks(np.array([False, True, False]), np.ones(4, bool), np.ones(space.sizes[2], bool))
-    agent = PolicyAgent(_fixed_policy(0.6, go=2), deterministic=True, stop=stop)
+    agent = PolicyAgent(_fixed_policy(0.6, go=2), deterministic=True, waits=((2, stop),))
     agent.reset(None)
     speeds = [agent.act(np.zeros(LAYOUT.size), masks, None).decision[2] for _ in range(5)]
     assert speeds == [0, 2, 0, 2, 0]
@@ -400,8 +403,25 @@ def test_greedy_goes_at_the_median_of_the_sampling_policys_wait():
     assert greedy_wait(logp, masks.speed, stop, 0.6) == (1, 1.0)
     # sampling and the literal most likely decision are unchanged
     assert PolicyAgent(_fixed_policy(0.6, go=2), deterministic=True).act(np.zeros(LAYOUT.size), masks, None).decision[2] == 0
-    assert [PolicyAgent(_fixed_policy(0.4, go=3), deterministic=True, stop=stop).act(np.zeros(LAYOUT.size), masks, None).decision[2]
+    assert [PolicyAgent(_fixed_policy(0.4, go=3), deterministic=True, waits=((2, stop),)).act(np.zeros(LAYOUT.size), masks, None).decision[2]
             for _ in range(2)] == [3, 3]
+
+
+def test_greedy_changes_lanes_at_the_median_of_the_sampling_policys_wait():
+    """Keep at 0.6 at every decision where a change is allowed: the greedy policy pulls out at the
+    second decision, as at a stop; where no change is allowed it keeps and the wait stands still;
+    the stop and the lane wait apart (DecisionSpace.waits)."""
+    from moddec.common.collector import PolicyAgent
+    space = DecisionSpace()
+    assert space.waits == ((0, 1), (2, space.stop_index))
+    left_allowed = DecisionMasks(np.ones(3, bool), np.ones(4, bool), np.ones(space.sizes[2], bool))
+    keep_only = DecisionMasks(np.array([False, True, False]), np.ones(4, bool), np.ones(space.sizes[2], bool))
+    agent = PolicyAgent(_fixed_policy(0.01, go=2, p_keep=0.6), deterministic=True, waits=space.waits)
+    agent.reset(None)
+    act = lambda masks: agent.act(np.zeros(LAYOUT.size), masks, None).decision  # noqa: E731
+    lateral = [act(m)[0] for m in (left_allowed, keep_only, keep_only, left_allowed, left_allowed)]
+    assert lateral == [1, 1, 1, 0, 1]
+    assert act(left_allowed)[2] == 2                 # the speed head goes as it would (stop at 0.01)
 
 
 class _ReadsObservation(RuleBasedAgent):

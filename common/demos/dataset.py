@@ -125,5 +125,5 @@ class Dataset:
         if not eps:
             raise RecordingError(f"{self.root}: no episodes for {labels or 'any sub-environment'}")
         starts = np.cumsum([0] + [len(e) for e in eps[:-1]])
-        return DemoArrays(np.concatenate([e.obs for e in eps]), np.concatenate([e.control for e in eps]),
+        return DemoArrays(np.concatenate([e.obs for e in eps]), np.concatenate([e.control for e in eps]).astype(np.float32),
                           np.concatenate([e.speed for e in eps]), starts, [e.label for e in eps])

@@ -130,7 +130,7 @@ class Episode:
     outcome: dict | None      # None: the episode was cut short (a salvaged file)
     time: np.ndarray          # (T,)
     obs: np.ndarray           # (T, obs_size) float32
-    control: np.ndarray       # (T, 2) float32: steer, throttle_brake
+    control: np.ndarray       # (T, 2) float64, as recorded: steer, throttle_brake (a replay applies them exactly)
     pose: np.ndarray          # (T, 3) x, y, yaw
     speed: np.ndarray         # (T,)
     oracle: np.ndarray | None = field(default=None)  # (T, 3) planted decisions, oracle episodes when asked
@@ -181,7 +181,7 @@ def read_episode(path: Path, oracle: bool = False, expected_layout: str = LAYOUT
     ep = Episode(Path(path), meta, outcome,
                  np.array([s["t"] for s in steps], dtype=np.float64),
                  np.stack([s["obs"] for s in steps]) if n else np.zeros((0, size), np.float32),
-                 np.array([s["u"] for s in steps], dtype=np.float32).reshape(n, 2),
+                 np.array([s["u"] for s in steps], dtype=np.float64).reshape(n, 2),
                  np.array([s["pose"] for s in steps], dtype=np.float64).reshape(n, 3),
                  np.array([s["speed"] for s in steps], dtype=np.float64))
     if oracle:

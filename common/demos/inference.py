@@ -68,8 +68,8 @@ class InferenceConfig:
                                     # demonstrations give about 6,000 labels; the results suite uses 30
     steer_weight: float = 1.0       # squared-error weights of the two controls
     throttle_weight: float = 1.0
-    replay_tolerance: float = 0.05  # largest observation difference a faithful replay may show; the recorded
-                                    # float32 controls drift the replay slowly (about 1e-3 after 1800 ticks)
+    replay_tolerance: float = 0.05  # largest observation difference a faithful replay may show (the replay applies
+                                    # the recorded float64 controls and reproduces the recording exactly)
     reaction: float | None = None   # s, the driver's pedal delay: a tick's candidates are compared with the pedal this
                                     # much later (rounded to ticks); None: DRIVER_REACTION, 0 for the oracle (the stack)
     lane_change_lookahead: float = 1.0  # s: a tick labelled "keep" takes the lane change the driver's labels begin
@@ -80,14 +80,22 @@ class InferenceConfig:
                                     # pulling out as often as the driver does it; 0: each tick's own label
                                     # (docs/results.md, overtake at layout 3). Not for the oracle (the stack),
                                     # whose labels are its committed decisions already
+    set_off_lookahead: float = 1.0  # s: a tick where the ego stands, labelled "stop" (speed 0), takes the go speed the
+                                    # driver's labels begin within the next lookahead / (stride ticks) labels, the
+                                    # masks allowing: a standing driver's setting off is one label among the stops of
+                                    # its wait, while the committed policy, standing, re-decides about once a second
+                                    # (its stop holds TrainConfig.commit ticks), so each tick's own label makes the
+                                    # policy wait about five times longer than the driver (docs/results.md, the left
+                                    # turn); 0: each tick's own label. Not for the oracle
     plan_together: bool = True      # the candidates of a tick are planned together (shared paths, one exact
                                     # vectorised speed solve); False: each alone with OSQP, the reference that
                                     # `moddec bench infer` compares against (labels the same; fit errors within 1e-9)
 
     def __post_init__(self) -> None:
         if self.stride < 1 or self.max_episodes < 0 or (self.reaction is not None and self.reaction < 0) \
-                or self.lane_change_lookahead < 0:
-            raise ValueError("stride must be >= 1, max_episodes >= 0, reaction >= 0 and lane_change_lookahead >= 0")
+                or self.lane_change_lookahead < 0 or self.set_off_lookahead < 0:
+            raise ValueError("stride must be >= 1, max_episodes >= 0, reaction >= 0, lane_change_lookahead >= 0 "
+                             "and set_off_lookahead >= 0")
 
 
 @dataclass
@@ -163,7 +171,7 @@ class ReplayLabeller:
             self.driver.planner.reuse_paths = False
         self.observer = LocalMapObserver()
         self.weights = np.array([cfg.steer_weight, cfg.throttle_weight])
-        self.rows: dict[str, list] = {k: [] for k in ("obs", "decision", "masks", "error", "planted")}
+        self.rows: dict[str, list] = {k: [] for k in ("obs", "decision", "masks", "error", "planted", "standing")}
 
     def reset(self, scene: Scene, seed: int | None) -> None:
         self.held: Decision | None = None
@@ -192,6 +200,7 @@ class ReplayLabeller:
             rows["decision"].append(self.held.as_tuple())
             rows["masks"].append(masks.heads())
             rows["error"].append(err)
+            rows["standing"].append(scene.stopped_time > 0.0)
             if ep.oracle is not None:
                 rows["planted"].append(ep.oracle[t])
         else:
@@ -224,10 +233,15 @@ def infer_episode(ep: Episode, cfg: InferenceConfig) -> InferredLabels:
                       f"by {e.drift:.3g}); only the ticks before it are labelled", ReplayDriftWarning, stacklevel=2)
     finally:
         scene.close()
-    rows, sizes = labeller.rows, labeller.driver.space.sizes
-    window = int(round(cfg.lane_change_lookahead / (cfg.stride * scene.sim.tick)))
-    if window > 1 and ep.meta.get("driver") != "oracle":   # the oracle's labels are its committed decisions already
-        rows["decision"] = lane_changes_ahead(rows["decision"], rows["masks"], window)
+    rows, space = labeller.rows, labeller.driver.space
+    if ep.meta.get("driver") != "oracle":   # the oracle's labels are its committed decisions already
+        per_label = cfg.stride * scene.sim.tick   # s between labels
+        rows["decision"] = changes_ahead(rows["decision"], rows["masks"], round(cfg.lane_change_lookahead / per_label),
+                                         head=0, stay=KEEP)
+        if space.stop_index is not None:
+            rows["decision"] = changes_ahead(rows["decision"], rows["masks"], round(cfg.set_off_lookahead / per_label),
+                                             head=2, stay=space.stop_index, where=rows["standing"])
+    sizes = space.sizes
     return InferredLabels(np.array(rows["obs"], dtype=np.float32).reshape(-1, ep.obs.shape[1]),
                           np.array(rows["decision"], dtype=np.int64).reshape(-1, 3),
                           [np.array([m[k] for m in rows["masks"]], dtype=bool).reshape(-1, n) for k, n in enumerate(sizes)],
@@ -235,17 +249,21 @@ def infer_episode(ep: Episode, cfg: InferenceConfig) -> InferredLabels:
                           np.array(rows["planted"], dtype=np.int64).reshape(-1, 3) if ep.oracle is not None else None)
 
 
-def lane_changes_ahead(decisions: list[tuple[int, int, int]], masks: list, window: int) -> list[tuple[int, int, int]]:
-    """One episode's labels with every "keep" that a lane change follows within ``window`` labels
-    (the next ``window - 1``) labelled with that lane change, where its masks allow it."""
-    lateral = [d[0] for d in decisions]
+def changes_ahead(decisions: list[tuple[int, int, int]], masks: list, window: int, head: int, stay: int,
+                  where: list[bool] | None = None) -> list[tuple[int, int, int]]:
+    """One episode's labels with every label whose ``head`` is ``stay`` (at the labels ``where``
+    says, all by default) that another value of that head follows within ``window`` labels (the
+    next ``window - 1``) labelled with that value, where its masks allow it: lane changes after
+    "keep" (head 0), a setting-off after "stop" (head 2, where the ego stands). A window of 1 or
+    less changes nothing."""
     out = list(decisions)
-    for i, lat in enumerate(lateral):
-        if lat != KEEP:
+    for i, d in enumerate(decisions):
+        if d[head] != stay or (where is not None and not where[i]):
             continue
-        nxt = next((lateral[j] for j in range(i + 1, min(i + window, len(lateral))) if lateral[j] != KEEP), None)
-        if nxt is not None and masks[i][0][nxt]:
-            out[i] = (nxt, *decisions[i][1:])
+        nxt = next((decisions[j][head] for j in range(i + 1, min(i + window, len(decisions)))
+                    if decisions[j][head] != stay), None)
+        if nxt is not None and masks[i][head][nxt]:
+            out[i] = tuple(nxt if k == head else v for k, v in enumerate(d))
     return out
 
 

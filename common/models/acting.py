@@ -74,25 +74,29 @@ class ActingPolicy:
         self.norm, self.version = other.norm, other.version
 
 
-def greedy_wait(speed_log_probs: np.ndarray, allowed: np.ndarray, stop: int, waiting: float) -> tuple[int | None, float]:
-    """The greedy policy's answer at a stop, a pure function with explicit state (``waiting``: the
-    chance that the sampling policy, deciding as often, would still be standing; 1 when a wait begins).
+def greedy_wait(log_probs: np.ndarray, allowed: np.ndarray, stay: int, waiting: float) -> tuple[int | None, float]:
+    """The greedy policy's answer where it would wait, a pure function with explicit state: at a
+    stop (the speed head's ``stay`` is the stop) or keeping its lane where it may change (the
+    lateral head's ``stay`` is "keep"). ``log_probs``: that head's log-probabilities; ``waiting``:
+    the chance that the sampling policy, deciding as often, would still be waiting (1 when a wait
+    begins).
 
     Taken literally, the most likely decision at a stop line is to go only where more than half of
     the drivers would go at once; drivers differ in the gaps they accept (the policy cannot see
     whose style it imitates), so for gaps most of them take after a while the most likely decision
-    stays "stop" at every decision and the greedy policy waits forever where sampling goes. Here
-    the greedy policy goes at the median of the sampling policy's waiting time instead: each
-    decision whose most likely speed is the stop multiplies ``waiting`` by the stop's probability
-    (the chance that sampling stays), and once it falls below one half the most likely allowed go
-    class is taken; a decision with no go class allowed leaves it as it is. Returns (the speed
-    class to take instead of the stop, or None to stay; the new ``waiting``)."""
-    p_stop = math.exp(speed_log_probs[stop])
-    go = allowed.copy()
-    go[stop] = False
-    if not go.any():
+    stays "stop" at every decision and the greedy policy waits forever where sampling goes; so it
+    is with a lane change that drivers begin at different moments behind a slow car. Here the greedy
+    policy leaves at the median of the sampling policy's waiting time instead: each decision
+    whose most likely class is ``stay`` multiplies ``waiting`` by its probability (the chance that
+    sampling stays), and once that falls below one half the most likely allowed other class is
+    taken; a decision with no other class allowed leaves it as it is. Returns (the class to take
+    instead of ``stay``, or None to stay; the new ``waiting``)."""
+    p_stay = math.exp(log_probs[stay])
+    other = allowed.copy()
+    other[stay] = False
+    if not other.any():
         return None, waiting
-    waiting *= p_stop   # sampling stays with the stop's probability
+    waiting *= p_stay   # sampling stays with that probability
     if waiting >= 0.5:
         return None, waiting
-    return int(np.flatnonzero(go)[np.argmax(speed_log_probs[:len(allowed)][go])]), 1.0
+    return int(np.flatnonzero(other)[np.argmax(log_probs[:len(allowed)][other])]), 1.0

@@ -86,6 +86,14 @@ class DecisionSpace(Frozen):
         return self.target_speeds.index(0.0) if 0.0 in self.target_speeds else None
 
     @property
+    def waits(self) -> tuple[tuple[int, int], ...]:
+        """The (head, class) pairs of waiting: keeping the lane (where a change may come) and,
+        with a stop class, standing; the greedy policy leaves them at the median of the sampling
+        policy's wait (``moddec.common.models.acting.greedy_wait``)."""
+        stop = self.stop_index
+        return ((0, KEEP),) + (((2, stop),) if stop is not None else ())
+
+    @property
     def follow_index(self) -> int | None:
         """The speed head's follow class, None without one."""
         return len(self.target_speeds) if self.follow else None

@@ -370,6 +370,39 @@ def test_a_yielding_ego_stops_at_a_near_line_though_the_shortest_goal_lies_past_
         scene.close()
 
 
+class _StopFar:
+    """Decides to stop, with the farthest goal the masks allow, every tick."""
+
+    def reset(self, scene) -> None:
+        pass
+
+    def act(self, obs, masks, scene) -> AgentOutput:
+        return AgentOutput((1, int(np.flatnonzero(masks.distance)[-1]), 0), (0.0, 0.0, 0.0))
+
+
+@pytest.mark.parametrize("name", JUNCTIONS)
+def test_a_decision_to_stop_before_a_line_stops_at_the_line_not_in_the_junction(name):
+    """3 m before the line at 12 km/h with the car with priority 7.5 s from the point (no need to
+    yield): a stop with a 40 m goal would come to rest past the line, in the junction; it ends at
+    the line."""
+    from moddec.common.stack.decision import JUNCTION_SLACK, junction_stop, next_stop_line
+    from moddec.common.stack.rollout import StackDriver
+    space = DecisionSpace(junction_safety=True)
+    scene, c = _at_a_junction(name, 3.0, 3.4, 60.0, 8.0)
+    try:
+        assert junction_stop(space, scene) is None and next_stop_line(space, scene) == pytest.approx(3.0, abs=0.3)
+        line = scene.route.starts[scene.route.lane_ids.index(c.stop_lane)]
+        stack = StackDriver(_StopFar(), ModularDriver(space=space))
+        stack.reset(scene)
+        past = []
+        for _ in range(80):
+            scene.step(stack.act(scene))
+            past.append(scene.route_pos.s - line)
+        assert max(past) <= JUNCTION_SLACK + 0.3 and scene.state.speed < 0.2, (max(past), scene.state.speed)
+    finally:
+        scene.close()
+
+
 @pytest.mark.parametrize("name", JUNCTIONS)
 def test_the_observation_reads_the_traffic_with_priority_at_the_next_stop_line(name):
     from moddec.common.stack.junction import conflicts_ahead

@@ -267,6 +267,16 @@ def clearing_speed(space: DecisionSpace, scene) -> float:
     return need
 
 
+def next_stop_line(space: DecisionSpace, scene) -> float | None:
+    """m to the nearest stop line ahead (the ego's centre, >= 0) that traffic approaches and that
+    the ego can still stop before at ``emergency_brake``, or None: where a decision to stop ends,
+    at the line rather than in the junction beyond it."""
+    v = max(scene.state.speed, 0.0)
+    lines = [max(c.to_stop, 0.0) for c in conflicts_ahead(scene, space.junction_range, behind=JUNCTION_SLACK)
+             if not _committed(space, v, c.to_stop)]
+    return min(lines) if lines else None
+
+
 def junction_stop(space: DecisionSpace, scene) -> float | None:
     """m to the nearest stop line ahead (the ego's centre, >= 0) where the ego must yield now, or
     None: a crossing car with priority that reaches the conflict point before the ego has cleared

@@ -25,6 +25,7 @@ from moddec.common.stack.decision import (
     check_decision,
     follow_target,
     junction_stop,
+    next_stop_line,
 )
 
 YIELD_GOAL = 0.25   # m: the shortest goal of a stop at a line the ego is at (a plan needs a goal ahead)
@@ -82,12 +83,16 @@ class ModularDriver:
         """The target a decision drives at this tick: a follow decision's speed tracks the car
         ahead as it is now; with junction safety, a goal beyond a stop line the ego must yield at
         (``junction_stop``) ends at the line, at rest (the shortest goal distance can lie past a
-        near line, and a plan to it would stop inside the junction)."""
+        near line, and a plan to it would stop inside the junction), and so does a decision to stop
+        before a line with traffic (``next_stop_line``): one that rolled over its line slowly left
+        the ego in the roundabout's entry in front of a ring car."""
         space = self.space
         if decision.speed == space.follow_index:
             target = replace(target, speed=follow_target(space, scene, target.lateral_offset))
         if space.safety and space.junction_safety:
             stop = junction_stop(space, scene)
+            if stop is None and target.speed == 0.0:
+                stop = next_stop_line(space, scene)   # a stop ends at the line, never in the junction
             if stop is not None and target.goal_distance > max(stop, YIELD_GOAL):
                 target = replace(target, goal_distance=max(stop, YIELD_GOAL), speed=0.0)
         return target

@@ -26,6 +26,12 @@ def test_scenarios_lists_every_scenario_and_its_speeds():
     assert "21, 25, (15 unseen)" in next(l for l in result.output.splitlines() if l.startswith("crossroad_merge "))
 
 
+def test_training_on_an_unknown_scenario_names_the_valid_ones(tmp_path):
+    result = CliRunner().invoke(main, ["train", "-s", "nowhere", "--steps", "512", "--out", str(tmp_path / "t")])
+    assert result.exit_code == 2 and "unknown scenario 'nowhere'; valid: empty_town" in result.output, result.output
+    assert not any(tmp_path.iterdir())
+
+
 def test_nothing_is_demonstrated_or_trained_at_an_unseen_speed(tmp_path):
     for args, doing in ((["demos", "collect", "-s", "crossroad_merge@15", "--keep", "1", "--out", str(tmp_path / "d")],
                          "demonstrated"),

@@ -62,7 +62,7 @@ class ScenarioConfig(Frozen):
         if self.unseen_speeds and not self.speed_envs:
             raise ValueError(f"unseen speeds {list(self.unseen_speeds)} need speed sub-environments (speed_envs) "
                              "to be unseen beside")
-        if self.speed is not None and self.speed_envs and self.speed not in self.speed_envs + self.unseen_speeds:
+        if self.speed is not None and self.speed not in self.speed_envs + self.unseen_speeds:
             raise ValueError(f"speed {self.speed} is not one of the sub-environments {list(self.speed_envs)}"
                              + (f" or the unseen speeds {list(self.unseen_speeds)}" if self.unseen_speeds else ""))
         if set(self.unseen_speeds) & set(self.speed_envs):

@@ -134,7 +134,10 @@ class TrainConfig:
         if self.steps < self.batch and not (self.steps == 0 and self.uses_inferred_decisions):
             raise ValueError(f"steps ({self.steps}) must be at least one batch ({self.batch}), or 0 for the warm "
                              "start alone (no GAIL; LBM with --warm-start > 0)")
-        configs = [get_scenario(name) for name in self.scenarios]  # unknown names fail here, listing the valid ones
+        try:
+            configs = [get_scenario(name) for name in self.scenarios]
+        except KeyError as e:   # an unknown name: the message lists the valid ones
+            raise ValueError(str(e).strip('"')) from None
         if (problem := unseen_speed_problem(configs, "trained")) is not None:
             raise ValueError(problem)
 

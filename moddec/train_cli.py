@@ -90,18 +90,12 @@ def train_config(scenarios, algo, steps, batch, seed, dataset, demos_dir, demo_k
                  state_baseline, disc_inputs, **rest):
     """One TrainConfig from the shared options; ValueError names what is wrong."""
     from moddec.common.demos.inference import InferenceConfig
-    from moddec.common.scenarios import get_scenario
     from moddec.learner.algo import LearnerConfig
     from moddec.learner.gail import GAILConfig
     from moddec.learner.trainer import TrainConfig
 
     if window < 1:
         raise ValueError(f"--window must be at least 1, got {window}")
-    try:
-        for s in scenarios:
-            get_scenario(s)
-    except KeyError as e:
-        raise ValueError(str(e).strip('"')) from None
     out = out or Path("outputs/train") / f"{algo}_{'+'.join(s.replace('@', '_') for s in scenarios)}"
     disc_inputs = tuple(x.strip() for item in disc_inputs for x in item.split(",") if x.strip())
     gail = GAILConfig(window=window, grad_penalty=grad_penalty, policy_replay=disc_replay,

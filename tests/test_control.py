@@ -22,6 +22,9 @@ from moddec.common.stack.rollout import generate_traj
 STRAIGHT_CROSS_TRACK_MAX = 0.10  # three_lane straight at 30 km/h [0.06]
 U_BEND_CROSS_TRACK_MAX = 0.50    # following_single U-bend, radius 40 m, at 30 km/h [0.43]
 TURN_CROSS_TRACK_MAX = 1.50      # crossroad right turn (radius 7.75 m) at the speed the planner allows [1.40]
+JUNCTION_CROSS_TRACK_MAX = 1.3  # roundabout ring and exit, the left turn: any goal distance, fastest speed allowed
+                                # [1.15, the 20 m goal; with a third of the goal as Q1's lateral lever the 40 m
+                                # goal swung 1.6 m at the roundabout's exit or left the road there]
 STEER_STEP_MAX = 0.005           # mean |steer change| per tick on the straight: no tick-to-tick chatter
 REST_SPEED = 0.1                 # m/s
 PLANNER_A_MIN = 4.0              # m/s^2, the speed QP's braking bound
@@ -81,6 +84,27 @@ def test_lane_keeping_on_straight_bend_and_turn(seed):
     junction = next(i for i, ln in enumerate(route.lanes) if ln.junction is not None)
     assert r.termination == "success" and tr[-1, 0] > route.starts[junction + 1]
     assert np.abs(tr[:, 1]).max() < TURN_CROSS_TRACK_MAX
+
+
+@pytest.mark.parametrize("name", ["roundabout_merge@25", "crossroad_turn_left@26"])
+def test_the_longest_goal_keeps_the_lane_through_tight_curves(name):
+    """A 40 m goal through a roundabout's ring into its exit (radius about 10 m) and through the
+    left turn keeps the lane: the lateral lever of the plan's start is no longer than a 20 m
+    goal's, so a few degrees between the body and the lane are not stretched into a swing across it."""
+    longest = len(ModularDriver().space.goal_distances) - 1
+    r, tr, _ = drive(name, MODEL_SEEDS["suv"], FixedAgent(distance=longest, speed=None), time_limit=120.0)
+    assert r.termination == "success"
+    assert np.abs(tr[:, 1]).max() < JUNCTION_CROSS_TRACK_MAX
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("seed", SEEDS)
+def test_every_goal_distance_keeps_the_lane_through_tight_curves(seed):
+    for name in ("roundabout_merge@25", "crossroad_turn_left@26"):
+        for distance in range(len(ModularDriver().space.goal_distances)):
+            r, tr, _ = drive(name, seed, FixedAgent(distance=distance, speed=None), time_limit=120.0)
+            assert r.termination == "success", (name, distance)
+            assert np.abs(tr[:, 1]).max() < JUNCTION_CROSS_TRACK_MAX, (name, distance)
 
 
 def _stop_run(seed: int, ticks: int = 300, driver: ModularDriver | None = None):

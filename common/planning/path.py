@@ -243,6 +243,12 @@ class BezierPathBuilder:
 
 FRENET_SAMPLES = 32          # Bezier parameter intervals of a Frenet-frame path
 MAX_FRENET_ANGLE = math.radians(60.0)  # start tangent clipped so s stays monotone along the Bezier
+MAX_FRENET_START_SWING = 20.0 / 3.0    # m: Q1's lateral lever is at most a 20 m goal's third. With a third of a
+                                       # 40 m goal, 8 degrees between the body and the lane in a roundabout's ring
+                                       # became a planned 1.5 m swing past the lane centre, which the receding horizon
+                                       # then drove, off the road at the exit (docs/results.md, "Long goals through
+                                       # tight curves"). Q1's lever along s stays l/3: it sets how the Bezier's
+                                       # parameter runs along the path, which the speed QP's fit follows
 _FRENET_U = np.linspace(0.0, 1.0, FRENET_SAMPLES + 1)
 _FRENET_U.flags.writeable = False          # shared by every Frenet path (its bezier_u)
 _FRENET_BASIS = np.stack([(1 - _FRENET_U) ** 3, 3 * (1 - _FRENET_U) ** 2 * _FRENET_U,
@@ -252,10 +258,12 @@ _FRENET_BASIS = np.stack([(1 - _FRENET_U) ** 3, 3 * (1 - _FRENET_U) ** 2 * _FREN
 def frenet_bezier_path(route: Route, s_ego: float, d_ego: float, heading_rel: float, lane: LaneLine,
                        goal_distance: float, extension: float) -> Path:
     """The same cubic Bezier laid in the route's Frenet frame (s along the route, d to its left)
-    and mapped to the world: Q0 = (0, d_ego), Q1 = Q0 + l/3 (cos a, sin a), Q2 = Q3 - (l/3, 0),
-    Q3 = (l, d_target), with a the ego's heading relative to the route and l the goal distance.
+    and mapped to the world: Q0 = (0, d_ego), Q1 = Q0 + (l/3 cos a, h sin a), Q2 = Q3 - (l/3, 0),
+    Q3 = (l, d_target), with a the ego's heading relative to the route, l the goal distance and
+    h = min(l/3, MAX_FRENET_START_SWING): up to a 20 m goal the path starts along the ego's heading;
+    a longer goal starts turned towards the lane, so that the heading's lateral pull is that of a 20 m goal.
 
-    On a straight road this is the world-frame construction; on curves and inside junctions it
+    On a straight road (up to a 20 m goal) this is the world-frame construction; on curves and inside junctions it
     follows the lane instead of cutting the chord (a 20 m chord across a 10 m-radius turn would
     leave the road). The Frenet-to-world map makes the end tangent the lane's heading."""
     for name, val in (("s_ego", s_ego), ("d_ego", d_ego), ("heading_rel", heading_rel),
@@ -267,7 +275,11 @@ def frenet_bezier_path(route: Route, s_ego: float, d_ego: float, heading_rel: fl
     a = max(-MAX_FRENET_ANGLE, min(MAX_FRENET_ANGLE, heading_rel))
     ell, d_t = float(goal_distance), lane.offset
     hl = ell / 3.0
-    ctrl = np.array([[0.0, d_ego], [hl * math.cos(a), d_ego + hl * math.sin(a)], [ell - hl, d_t], [ell, d_t]])
+    q1 = d_ego + hl * math.sin(a)                                   # Q1's offset along the ego's heading
+    if not min(d_ego, d_t) <= q1 <= max(d_ego, d_t):                # ... past the target, or away from it:
+        capped = d_ego + min(hl, MAX_FRENET_START_SWING) * math.sin(a)  # that part of the swing is capped
+        q1 = min(max(q1, min(d_ego, d_t, capped)), max(d_ego, d_t, capped))
+    ctrl = np.array([[0.0, d_ego], [hl * math.cos(a), q1], [ell - hl, d_t], [ell, d_t]])
     u = _FRENET_U
     sd = _FRENET_BASIS @ ctrl
     lane.ensure(s_ego, s_ego + ell + extension + lane.step)

@@ -9,6 +9,7 @@ import pytest
 from scipy.optimize import minimize
 
 from moddec.common.planning import LaneLine, Planner, PlannerConfig, SpeedQP, SpeedQPConfig, bezier_path
+from moddec.common.planning.path import frenet_bezier_path
 from moddec.common.road.geometry import wrap_angle
 from moddec.common.road.maps import build_map
 from moddec.common.road.route import Route
@@ -520,3 +521,24 @@ def test_planner_config_is_frozen():
 def test_planner_config_refuses_an_unknown_frame():
     with pytest.raises(ValueError, match="frame"):
         PlannerConfig(frame="polar")
+
+
+@pytest.mark.parametrize("d_ego, heading_rel, target, q1_d", [
+    (0.64, math.radians(-8.0), 0.0, 0.64 + 20.0 / 3.0 * math.sin(math.radians(-8.0))),  # would pass the lane centre
+    (0.0, math.radians(-8.0), 0.0, 20.0 / 3.0 * math.sin(math.radians(-8.0))),           # points away from it
+    (0.0, math.radians(20.0), 3.5, 3.5),                                               # a lane change that would pass the target
+    (0.0, math.radians(5.0), 3.5, 40.0 / 3.0 * math.sin(math.radians(5.0))),           # one that points at it: untouched
+])
+def test_a_long_goal_swings_no_further_than_a_20_m_goal(three_lane_route, d_ego, heading_rel, target, q1_d):
+    """Q1 of a 40 m goal: a third of the goal along the route; across it, the ego's heading, except
+    the part that would pass the target lane's centre or point away from it (MAX_FRENET_START_SWING)."""
+    path = frenet_bezier_path(three_lane_route, 100.0, d_ego, heading_rel, LaneLine(three_lane_route, target), 40.0, 20.0)
+    q1 = path.control_points[1]
+    assert q1[0] == pytest.approx(40.0 / 3.0 * math.cos(heading_rel))
+    assert q1[1] == pytest.approx(q1_d)
+    d = [three_lane_route.locate(x, y).d for x, y in zip(path.x[:33], path.y[:33])]
+    lo, hi = min(d_ego, target, q1_d), max(d_ego, target, q1_d)
+    assert lo - 1e-6 <= min(d) and max(d) <= hi + 1e-6       # the Bezier stays within its control points' offsets
+    # up to a 20 m goal the start follows the heading, as it always did
+    short = frenet_bezier_path(three_lane_route, 100.0, d_ego, heading_rel, LaneLine(three_lane_route, target), 20.0, 20.0)
+    assert short.control_points[1][1] == pytest.approx(d_ego + 20.0 / 3.0 * math.sin(heading_rel))

@@ -258,10 +258,12 @@ _FRENET_BASIS = np.stack([(1 - _FRENET_U) ** 3, 3 * (1 - _FRENET_U) ** 2 * _FREN
 def frenet_bezier_path(route: Route, s_ego: float, d_ego: float, heading_rel: float, lane: LaneLine,
                        goal_distance: float, extension: float) -> Path:
     """The same cubic Bezier laid in the route's Frenet frame (s along the route, d to its left)
-    and mapped to the world: Q0 = (0, d_ego), Q1 = Q0 + (l/3 cos a, h sin a), Q2 = Q3 - (l/3, 0),
-    Q3 = (l, d_target), with a the ego's heading relative to the route, l the goal distance and
-    h = min(l/3, MAX_FRENET_START_SWING): up to a 20 m goal the path starts along the ego's heading;
-    a longer goal starts turned towards the lane, so that the heading's lateral pull is that of a 20 m goal.
+    and mapped to the world: Q0 = (0, d_ego), Q1 = Q0 + l/3 (cos a, sin a), Q2 = Q3 - (l/3, 0),
+    Q3 = (l, d_target), with a the ego's heading relative to the route and l the goal distance;
+    except that where Q1's offset would pass d_target or point away from it, that part of its
+    lateral lever is at most MAX_FRENET_START_SWING: up to a 20 m goal, and for a heading that
+    points at the target lane without passing it, the path starts along the ego's heading; a
+    longer goal otherwise starts turned towards the lane, swinging no further than a 20 m goal would.
 
     On a straight road (up to a 20 m goal) this is the world-frame construction; on curves and inside junctions it
     follows the lane instead of cutting the chord (a 20 m chord across a 10 m-radius turn would

@@ -243,7 +243,8 @@ class BezierPathBuilder:
 
 FRENET_SAMPLES = 32          # Bezier parameter intervals of a Frenet-frame path
 MAX_FRENET_ANGLE = math.radians(60.0)  # start tangent clipped so s stays monotone along the Bezier
-MAX_FRENET_START_SWING = 20.0 / 3.0    # m: Q1's lateral lever is at most a 20 m goal's third. With a third of a
+MAX_FRENET_START_SWING = 20.0 / 3.0    # m: the part of Q1's offset that passes the target or points away from it
+                                       # has at most a 20 m goal's third as its lever. With a third of a
                                        # 40 m goal, 8 degrees between the body and the lane in a roundabout's ring
                                        # became a planned 1.5 m swing past the lane centre, which the receding horizon
                                        # then drove, off the road at the exit (docs/results.md, "Long goals through
@@ -265,9 +266,9 @@ def frenet_bezier_path(route: Route, s_ego: float, d_ego: float, heading_rel: fl
     points at the target lane without passing it, the path starts along the ego's heading; a
     longer goal otherwise starts turned towards the lane, swinging no further than a 20 m goal would.
 
-    On a straight road (up to a 20 m goal) this is the world-frame construction; on curves and inside junctions it
-    follows the lane instead of cutting the chord (a 20 m chord across a 10 m-radius turn would
-    leave the road). The Frenet-to-world map makes the end tangent the lane's heading."""
+    On a straight road (up to a 20 m goal) this is the world-frame construction; on curves and
+    inside junctions it follows the lane instead of cutting the chord (a 20 m chord across a
+    10 m-radius turn would leave the road). The Frenet-to-world map makes the end tangent the lane's heading."""
     for name, val in (("s_ego", s_ego), ("d_ego", d_ego), ("heading_rel", heading_rel),
                       ("goal_distance", goal_distance), ("extension", extension)):
         if not math.isfinite(val):

@@ -101,13 +101,11 @@ def select_scenario(scenario: str | ScenarioConfig, speed: float | None) -> Scen
     cfg = get_scenario(scenario) if isinstance(scenario, str) else scenario
     if speed is None:
         return cfg
-    if not cfg.speed_envs:
-        raise ValueError(f"{cfg.name} has no speed sub-environments; pass no speed")
     try:
         value = float(speed)
     except (TypeError, ValueError):
-        raise ValueError(f"{cfg.name}: speed must be a number of km/h, one of {list(cfg.speed_envs)}; "
-                         f"got {speed!r}") from None
+        raise ValueError(f"{cfg.name}: speed must be a number of km/h (its sub-environments: "
+                         f"{list(cfg.speed_envs) or 'none'}); got {speed!r}") from None
     return cfg.variant(value)  # refuses a speed that is not a sub-environment, listing the valid ones
 
 

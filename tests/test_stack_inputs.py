@@ -318,8 +318,10 @@ def test_a_committed_ego_may_not_dawdle_in_front_of_a_car_with_priority(name):
 def test_junction_safety_counts_on_no_more_speed_than_the_car_ahead_allows():
     from moddec.common.stack.decision import junction_stop
     space = DecisionSpace(junction_safety=True)
-    # free road beyond the merge: a car with priority 45 m away (over 5 s) leaves time to clear
-    scene, c = _at_a_junction("crossroad_merge@25", 15.0, 4.0, 45.0, 8.0)
+    # free road beyond the merge: a car with priority 75 m away leaves time to clear (driven
+    # without the check, longest goal and fastest speed, that car never brakes below 7.5 m/s; from
+    # 45 m it had to brake from 8 to 1.6 m/s, the ego through the turn at its curve's speed)
+    scene, c = _at_a_junction("crossroad_merge@25", 15.0, 4.0, 75.0, 8.0)
     try:
         assert junction_stop(space, scene) is None
         route = scene.route   # now a slow car just ahead on the ego's own way through the merge
@@ -342,6 +344,82 @@ class _Hasty:
     def act(self, obs, masks, scene) -> AgentOutput:
         speeds = masks.speed[:len(DecisionSpace().target_speeds)]
         return AgentOutput((1, int(np.flatnonzero(masks.distance)[-1]), int(np.flatnonzero(speeds)[-1])), (0.0, 0.0, 0.0))
+
+
+def test_the_clearing_profile_accelerates_to_the_limit_on_a_straight_and_keeps_to_a_curves_speed():
+    from moddec.common.planning.planner import LATERAL_ACCEL_MAX
+    from moddec.common.stack.decision import clearing_profile
+    scene = Scene(get_scenario("single_lane_following"), visuals=False)
+    scene.reset(0)
+    try:   # straight: 4 s from 2 to 10 m/s over 24 m, then 6 m at 10 m/s
+        t, v_out = clearing_profile(scene, 30.0, 2.0, 2.0, 10.0)
+        assert t == pytest.approx(4.6, rel=0.01) and v_out == pytest.approx(10.0)
+    finally:
+        scene.close()
+    scene, _ = _at_a_junction("roundabout_merge@25", 8.0, 6.5, None, 0.0)
+    try:   # 21 m of straight entry, then the ring (10 m radius: 5 m/s at the planner's lateral bound)
+        s = scene.route_pos.s + np.linspace(0.0, 30.0, 31)
+        v_ring = math.sqrt(LATERAL_ACCEL_MAX / np.abs(scene.route.curvature(s)).max())
+        t, v_out = clearing_profile(scene, 30.0, 6.5, 2.0, 13.9)
+        at_the_limit = (-6.5 + math.sqrt(6.5 ** 2 + 2.0 * 2.0 * 30.0)) / 2.0
+        assert v_ring == pytest.approx(5.0, abs=0.3) and v_out == pytest.approx(v_ring)
+        assert t > 1.4 * at_the_limit   # up to what still brakes to the ring speed, then that speed
+    finally:
+        scene.close()
+
+
+@pytest.mark.parametrize("name", JUNCTIONS)
+def test_the_clearing_time_is_the_time_the_stack_takes_to_clear(name):
+    """From the line at rest and from 8 m before it at 23 km/h, the fastest decision driven
+    through the conflict point (its length and 2 m past it) takes no more than 10 % longer, and
+    no less than 20 % shorter, than ``clearing_profile`` works out (it drops to a curve's speed at
+    once, so it errs towards caution); the lane's limit as the ceiling undercut the driven time
+    by up to 35 %. ``-s`` prints the three."""
+    from moddec.common.stack.decision import clearing_profile
+    from moddec.common.stack.junction import conflicts_ahead
+    from moddec.common.stack.rollout import StackDriver
+    space = DecisionSpace(junction_safety=False)
+    for to_stop, speed in ((1.0, 0.0), (8.0, 6.5)):
+        scene, _ = _at_a_junction(name, to_stop, speed, 60.0, 0.0)   # a car standing far back: the point is read
+        try:
+            c = min(conflicts_ahead(scene, space.junction_range, behind=2.0), key=lambda c: c.to_point)
+            d = max(c.to_point, 0.0) + scene.ego.model.length + 2.0
+            limit = scene.route.lanes[scene.route_pos.index].speed_limit
+            estimate, _ = clearing_profile(scene, d, speed, space.safety_accel, limit)
+            at_limit = (-speed + math.sqrt(speed ** 2 + 2.0 * space.safety_accel * d)) / space.safety_accel
+            stack = StackDriver(_Hasty(), ModularDriver(space=space))
+            stack.reset(scene)
+            s0, ticks = scene.route_pos.s, 0
+            while scene.route_pos.s - s0 < d and ticks < 400:
+                scene.step(stack.act(scene))
+                ticks += 1
+            driven = ticks * scene.sim.tick
+            print(f"{name} from {to_stop} m at {speed} m/s: {d:.1f} m, driven {driven:.2f} s, "
+                  f"clearing_profile {estimate:.2f} s, at the limit {at_limit:.2f} s")
+            assert 0.9 * driven <= estimate <= 1.2 * driven and at_limit < min(estimate, driven)
+        finally:
+            scene.close()
+
+
+def test_junction_safety_counts_on_no_more_speed_than_the_ring_allows():
+    """8 m before a roundabout's entry at 23 km/h, a ring car 30 m before the point at 25 km/h:
+    clearing at the lane's limit the ego would be through in time, but the plan keeps to the ring's
+    curve speed (5 m/s) and, driven without the check, the ring car runs into it."""
+    from moddec.common.stack.decision import junction_stop
+    from moddec.common.stack.rollout import StackDriver
+    from moddec.common.sim.outcome import Termination
+    scene, _ = _at_a_junction("roundabout_merge@25", 8.0, 6.5, 30.0, 6.9)
+    try:
+        assert junction_stop(DecisionSpace(junction_safety=True), scene) == pytest.approx(8.0, abs=0.3)
+        stack = StackDriver(_Hasty(), ModularDriver(space=DecisionSpace(junction_safety=False)))
+        stack.reset(scene)
+        for _ in range(150):
+            if scene.done is not None:
+                break
+            scene.step(stack.act(scene))
+        assert scene.done is Termination.COLLISION
+    finally:
+        scene.close()
 
 
 @pytest.mark.parametrize("name", JUNCTIONS)
@@ -370,6 +448,30 @@ def test_a_yielding_ego_stops_at_a_near_line_though_the_shortest_goal_lies_past_
         scene.close()
 
 
+@pytest.mark.parametrize("name", JUNCTIONS)
+@pytest.mark.parametrize("to_stop, speed", [(7.6, 0.0), (25.0, 6.0)])
+def test_a_decision_to_go_that_must_yield_drives_up_to_the_line(name, to_stop, speed):
+    """Standing 7.6 m short of the line, or coming at 22 km/h from 25 m, with a car with priority
+    about 6 s from the point: a decision to go drives up to the line and rests just before it
+    (from a standstill, "at rest at the line" used to keep the ego where it stood)."""
+    from moddec.common.stack.decision import JUNCTION_SLACK, junction_stop
+    from moddec.common.stack.rollout import StackDriver
+    space = DecisionSpace(junction_safety=True)
+    scene, c = _at_a_junction(name, to_stop, speed, 48.0, 8.0)
+    try:
+        line = scene.route.starts[scene.route.lane_ids.index(c.stop_lane)]
+        stack = StackDriver(_Hasty(), ModularDriver(space=space))
+        stack.reset(scene)
+        past = []
+        while junction_stop(space, scene) is not None and len(past) < 200:
+            scene.step(stack.act(scene))
+            past.append(scene.route_pos.s - line)
+        assert len(past) >= 60 and -1.5 < past[-1] and max(past) <= JUNCTION_SLACK, (len(past), past[-1], max(past))
+        assert scene.state.speed < 0.2
+    finally:
+        scene.close()
+
+
 class _StopFar:
     """Decides to stop, with the farthest goal the masks allow, every tick."""
 
@@ -382,13 +484,13 @@ class _StopFar:
 
 @pytest.mark.parametrize("name", JUNCTIONS)
 def test_a_decision_to_stop_before_a_line_stops_at_the_line_not_in_the_junction(name):
-    """3 m before the line at 12 km/h with the car with priority 7.5 s from the point (no need to
+    """3 m before the line at 12 km/h with the car with priority 10 s from the point (no need to
     yield): a stop with a 40 m goal would come to rest past the line, in the junction; it ends at
     the line."""
     from moddec.common.stack.decision import JUNCTION_SLACK, junction_stop, next_stop_line
     from moddec.common.stack.rollout import StackDriver
     space = DecisionSpace(junction_safety=True)
-    scene, c = _at_a_junction(name, 3.0, 3.4, 60.0, 8.0)
+    scene, c = _at_a_junction(name, 3.0, 3.4, 80.0, 8.0)
     try:
         assert junction_stop(space, scene) is None and next_stop_line(space, scene) == pytest.approx(3.0, abs=0.3)
         line = scene.route.starts[scene.route.lane_ids.index(c.stop_lane)]

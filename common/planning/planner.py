@@ -16,6 +16,13 @@ from moddec.common.road.geometry import wrap_angle
 from moddec.common.road.route import Route
 
 
+LATERAL_ACCEL_MAX = 2.5
+"""m/s^2, the planner's default bound on lateral acceleration."""
+CURVE_DECEL = 2.0
+"""m/s^2, the planner's default braking ahead of a curve. The junction check (the stack's
+``junction_stop``) drives its clearing profile under the same two bounds."""
+
+
 @dataclass(frozen=True)
 class PlannerConfig:
     path: PathConfig = field(default_factory=PathConfig)
@@ -26,9 +33,9 @@ class PlannerConfig:
     """Metres of lane beyond the farthest distance the horizon can need (max speed * horizon)."""
     v_now_tolerance: float = 0.1
     """Measured speeds in [-tolerance, 0) are treated as 0 (standstill noise); below that is an error."""
-    lateral_accel_max: float = 2.5
+    lateral_accel_max: float = LATERAL_ACCEL_MAX
     """m/s^2: the path's curvature caps the speed at sqrt(a_lat / |curvature|) ..."""
-    curve_decel: float = 2.0
+    curve_decel: float = CURVE_DECEL
     """m/s^2: ... and the speed now at what can still brake down to that cap where it applies."""
     frame: str = "frenet"
     """Where the Bezier is laid: "frenet" (route frame, follows curves; the default) or "world"

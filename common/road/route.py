@@ -64,18 +64,26 @@ class Route:
         return out
 
     def heading(self, s) -> np.ndarray:
+        return self._along(s, "heading")
+
+    def curvature(self, s) -> np.ndarray:
+        """1/m, signed (left > 0), of the route's lanes at stations s (vectorised)."""
+        return self._along(s, "curvature")
+
+    def _along(self, s, quantity: str) -> np.ndarray:
+        """A lane geometry's ``quantity`` (heading, curvature) at route stations s."""
         if isinstance(s, float):   # one station (drivers ask per car): no searchsorted and masking
             i = min(max(bisect.bisect_right(self._starts, s) - 1, 0), len(self.lanes) - 1)
-            return np.atleast_1d(self.lanes[i].geometry.heading(s - self._starts[i]))
+            return np.atleast_1d(getattr(self.lanes[i].geometry, quantity)(s - self._starts[i]))
         s = np.atleast_1d(np.asarray(s, dtype=float))
         idx = self.index_at(s)
         if idx.size and idx.min() == idx.max():
             i = int(idx[0])
-            return self.lanes[i].geometry.heading(s - self.starts[i])
+            return getattr(self.lanes[i].geometry, quantity)(s - self.starts[i])
         out = np.empty(s.shape)
         for i in np.unique(idx):
             m = idx == i
-            out[m] = self.lanes[i].geometry.heading(s[m] - self.starts[i])
+            out[m] = getattr(self.lanes[i].geometry, quantity)(s[m] - self.starts[i])
         return out
 
     def locate(self, x: float, y: float, hint: int = 0) -> RoutePosition:

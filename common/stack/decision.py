@@ -33,6 +33,7 @@ import numpy as np
 from pydantic import Field, field_validator
 
 from moddec.common.config import Frozen
+from moddec.common.planning.planner import CURVE_DECEL, LATERAL_ACCEL_MAX
 from moddec.common.road.network import LineType
 from moddec.common.sim.perception import lane_neighbours
 from moddec.common.stack import rss
@@ -238,14 +239,26 @@ def stoppable_speed(space: DecisionSpace, distance: float) -> float:
     return b * (-rho + math.sqrt(rho * rho + 2.0 * distance / b))
 
 
-def _time_to_cover(d: float, v: float, a: float, v_max: float) -> float:
-    """s to drive ``d`` m from speed ``v`` accelerating at ``a`` up to ``v_max``."""
-    v_max = max(v_max, v, 0.1)
-    t_up = (v_max - v) / a
-    d_up = 0.5 * (v + v_max) * t_up
-    if d_up >= d:
-        return (-v + math.sqrt(v * v + 2.0 * a * d)) / a
-    return t_up + (d - d_up) / v_max
+def clearing_profile(scene, d: float, v: float, a: float, v_max: float, step: float = 1.0) -> tuple[float, float]:
+    """(s, m/s): the time to drive the next ``d`` m of the route from speed ``v``, accelerating
+    at ``a`` up to ``v_max`` but, as the planner does, no faster through a curve than
+    sqrt(LATERAL_ACCEL_MAX / |curvature|) and braking at CURVE_DECEL before it; and the speed at
+    the end. Counting on the lane's limit instead overstated the speed through a roundabout's
+    entry (about 5 m/s) and the junction check sent the ego in front of a ring car it had judged
+    it would clear (docs/results.md, "Clearing a conflict point at the curve's speed")."""
+    n = max(2, int(math.ceil(d / step)) + 1)
+    s = np.linspace(0.0, max(d, 0.0), n)
+    k = np.abs(scene.route.curvature(scene.route_pos.s + s))
+    cap2 = np.minimum(max(v_max, 0.1) ** 2, LATERAL_ACCEL_MAX / np.maximum(k, 1e-6))
+    # braking ahead of a cap: v(s)^2 <= min over s' >= s of cap(s')^2 + 2 b (s' - s)
+    b = 2.0 * CURVE_DECEL
+    cap2 = np.minimum.accumulate((cap2 + b * s)[::-1])[::-1] - b * s
+    # accelerating from v: v(s)^2 = min(v^2 + 2 a s, min over s' <= s of cap(s')^2 + 2 a (s - s'))
+    v2 = 2.0 * a * s + np.minimum(v * v, np.minimum.accumulate(cap2 - 2.0 * a * s))
+    vel = np.sqrt(np.maximum(v2, 0.0))
+    vel[0] = v
+    mean = np.maximum(0.5 * (vel[1:] + vel[:-1]), 0.05)
+    return float(np.sum(np.diff(s) / mean)), float(vel[-1])
 
 
 def clearing_speed(space: DecisionSpace, scene) -> float:
@@ -280,7 +293,8 @@ def next_stop_line(space: DecisionSpace, scene) -> float | None:
 def junction_stop(space: DecisionSpace, scene) -> float | None:
     """m to the nearest stop line ahead (the ego's centre, >= 0) where the ego must yield now, or
     None: a crossing car with priority that reaches the conflict point before the ego has cleared
-    it (its length and 2 m past the point, accelerating at ``safety_accel`` up to the limit) with
+    it (its length and 2 m past the point, accelerating at ``safety_accel`` up to the limit and
+    no faster than the curves on the way allow: ``clearing_profile``) with
     ``safety_response`` to spare; at a merge, a car that would be closer than the RSS distance
     behind the ego there, or is that close ahead of it. The ego clears no faster than the car ahead
     on its route lets it, where that car is not yet past the point by the distance to clear. A line
@@ -297,8 +311,7 @@ def junction_stop(space: DecisionSpace, scene) -> float | None:
             continue
         d = max(c.to_point, 0.0) + length + 2.0
         v_max = limit if leader is None or leader.gap > 2.0 * d else min(limit, max(leader.speed, 0.0))
-        t_clear = _time_to_cover(d, v, a, v_max)
-        v_out = min(math.sqrt(v * v + 2.0 * a * d), max(v_max, v))
+        t_clear, v_out = clearing_profile(scene, d, v, a, v_max)
         for i, dist in zip(c.slots, c.dists):
             v_z = max(float(tr.v[i]), 0.0)
             if c.merge:

@@ -8,6 +8,7 @@ the same state (used to invert g_s for decision inference).
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field, replace
 
 from moddec.common.control.pid import (
@@ -29,6 +30,9 @@ from moddec.common.stack.decision import (
 )
 
 YIELD_GOAL = 0.25   # m: the shortest goal of a stop at a line the ego is at (a plan needs a goal ahead)
+APPROACH_DECEL = 1.0   # m/s^2: a decision to go that must yield at a line drives up to it no faster than it
+                       # can brake to rest there at this rate (a stop plan's own braking), from a standstill too
+APPROACH_MARGIN = 1.0  # m before the line where that approach comes to rest
 
 
 @dataclass(frozen=True)
@@ -82,10 +86,14 @@ class ModularDriver:
     def now(self, target: Target, decision: Decision, scene) -> Target:
         """The target a decision drives at this tick: a follow decision's speed tracks the car
         ahead as it is now; with junction safety, a goal beyond a stop line the ego must yield at
-        (``junction_stop``) ends at the line, at rest (the shortest goal distance can lie past a
-        near line, and a plan to it would stop inside the junction), and so does a decision to stop
-        before a line with traffic (``next_stop_line``): one that rolled over its line slowly left
-        the ego in the roundabout's entry in front of a ring car."""
+        (``junction_stop``) ends at the line (the shortest goal distance can lie past a near line,
+        and a plan to it would stop inside the junction), at rest for a decision to stop and, for
+        one to go, at no more than the speed that still brakes to rest ``APPROACH_MARGIN`` before
+        the line at ``APPROACH_DECEL``: the ego drives up to the line, from a standstill too (a
+        plan at rest from rest does not move, and an ego that had stopped short waited there, its
+        gaps to clear longer by as much). A decision to stop before a line with traffic
+        (``next_stop_line``) also ends at the line: one that rolled over its line slowly left the
+        ego in the roundabout's entry in front of a ring car."""
         space = self.space
         if decision.speed == space.follow_index:
             target = replace(target, speed=follow_target(space, scene, target.lateral_offset))
@@ -94,7 +102,8 @@ class ModularDriver:
             if stop is None and target.speed == 0.0:
                 stop = next_stop_line(space, scene)   # a stop ends at the line, never in the junction
             if stop is not None and target.goal_distance > max(stop, YIELD_GOAL):
-                target = replace(target, goal_distance=max(stop, YIELD_GOAL), speed=0.0)
+                speed = min(target.speed, math.sqrt(2.0 * APPROACH_DECEL * max(stop - APPROACH_MARGIN, 0.0)))
+                target = replace(target, goal_distance=max(stop, YIELD_GOAL), speed=speed)
         return target
 
     def plan(self, target: Target, scene) -> Trajectory:

@@ -148,9 +148,15 @@ def test_a_killed_suite_resumes_without_redoing_anything_and_gives_the_uninterru
         path = unit_folder(out, next(u for u in units if u.name == name)) / "episodes.jsonl"
         return path.read_text().splitlines() if path.exists() else []
 
+    def logged(name: str) -> str:
+        path = unit_folder(out, next(u for u in units if u.name == name)) / "unit.log"
+        return path.read_text() if path.exists() else ""
+
     proc = _paper(["--suite", str(suite_file), "--out", str(out), "--results", str(results), "-j", "1"])
-    try:   # kill it (the whole process group, workers included) once the second unit is half done
-        _wait_for(lambda: state(first.name).get("state") == "done" and len(rows(second.name)) >= 1, 240, proc)
+    try:   # kill it (the whole process group, workers included) once the second unit is a third done
+        # (its row written and logged: the unit writes the row, then the log line)
+        _wait_for(lambda: state(first.name).get("state") == "done" and len(rows(second.name)) >= 1
+                  and "episode 1/3" in logged(second.name), 240, proc)
         os.killpg(proc.pid, signal.SIGKILL)
         proc.wait(10)
     finally:

@@ -304,6 +304,26 @@ def is_done(root: Path, u: Unit) -> bool:
     return read_state(root, u).get("state") == "done"
 
 
+def units_to_run(units: list[Unit], root: Path) -> list[Unit]:
+    """The units of the plan that are not done and that something not done needs: every unit nothing
+    in the plan depends on, and, through the dependencies of those not done, what they need. A
+    dependency whose dependants are all done is left alone: a campaign folder restored from its
+    committed results has the finished runs but not the demonstrations they were trained on
+    (datasets are regenerated, never committed), and collecting them again would change nothing."""
+    by_key = {u.key: u for u in units}
+    needed_by_some = {d for u in units for d in u.deps}
+    stack = [u.key for u in units if u.key not in needed_by_some]
+    seen: set[str] = set()
+    while stack:
+        k = stack.pop()
+        if k in seen or k not in by_key:
+            continue
+        seen.add(k)
+        if not is_done(root, by_key[k]):
+            stack.extend(by_key[k].deps)
+    return [u for u in units if u.key in seen and not is_done(root, u)]
+
+
 def _pid_alive(pid: int | None) -> bool:
     if not pid:
         return False
@@ -548,7 +568,7 @@ def run_suite(units: list[Unit], root: Path, jobs: int, progress=None, echo=prin
 
     commit = git_commit()
     by_key = {u.key: u for u in units}
-    todo = [u for u in units if not is_done(root, u)]
+    todo = units_to_run(units, root)
     rates = measured_rates(root, units)
     failed: set[str] = set()
     running: dict = {}
@@ -621,8 +641,14 @@ def status_lines(units: list[Unit], root: Path, jobs: int) -> list[str]:
     rates = measured_rates(root, units)
     lines, left = [], 0.0
     counts: dict[str, int] = {}
+    to_run = {u.key for u in units_to_run(units, root)}
     for u in units:
         st = unit_status(root, u)
+        if st != "done" and u.key not in to_run:
+            st = "not needed"     # what it would make is made: every unit that needs it is done
+            counts[st] = counts.get(st, 0) + 1
+            lines.append(f"{st:11s} {u.kind:5s} {u.name:58s} {u.key}  its dependants are done")
+            continue
         counts[st] = counts.get(st, 0) + 1
         s = read_state(root, u)
         share = 0.0 if st == "done" else _share_done(root, u)
@@ -1091,7 +1117,7 @@ def paper(suite_file, out, results, only, agents, seeds, jobs, status, report_on
             click.echo(line)
         return
     if not report_only:
-        todo = [u for u in chosen if not is_done(out, u)]
+        todo = units_to_run(chosen, out)
         click.echo(status_lines(chosen, out, jobs)[-1])
         with progress(total=len(todo), desc="units", unit="unit") as bar:
             failed = run_suite(chosen, out, jobs, progress=bar, echo=click.echo)

@@ -15,8 +15,8 @@ from pathlib import Path
 import pytest
 
 from moddec.common.provenance import source_hash
-from moddec.suite import (BEGIN, END, SuiteError, load_suite, plan_units, read_state, select_units, unit_folder,
-                          write_report)
+from moddec.suite import (BEGIN, END, SuiteError, _write_state, load_suite, plan_units, read_state, select_units,
+                          status_lines, unit_folder, units_to_run, write_report)
 
 TINY = """
 [defaults]
@@ -109,6 +109,36 @@ def test_a_first_pass_selects_agents_and_seeds_with_what_they_need_and_keeps_the
     assert {d for u in chosen for d in u.deps} <= {u.key for u in chosen}
     assert select_units(units) == [u for u in units if u.kind != "demos" or
                                    any(u.key in v.deps for v in units)]   # no filter: everything that is needed
+
+
+def test_a_folder_restored_without_its_demonstrations_runs_only_what_is_missing(tmp_path):
+    units = plan_units(load_suite(), "code-a", only=("table1",))
+    chosen = select_units(units, ("lbm", "rule-based"), (0,))
+    by_name = {u.name: u for u in chosen}
+    assert {u.key for u in units_to_run(chosen, tmp_path)} == {u.key for u in chosen}   # nothing done: all of it
+    # the left turn's run and its evaluations were committed; its demonstrations (a dataset) were not
+    turn = [u for u in chosen if "crossroad_turn_left" in u.name and u.kind != "demos"]
+    for u in turn:
+        _write_state(tmp_path, u, state="done", wall_s=1.0)
+    left = {u.name for u in units_to_run(chosen, tmp_path)}
+    assert "demos/crossroad_turn_left" not in left and not [n for n in left if "crossroad_turn_left" in n]
+    assert {"demos/crossroad_merge", "train/lbm/crossroad_merge/seed0"} <= left
+    # one evaluation of the run is missing: it needs only the finished run, still not the dataset
+    evaluation = by_name["eval/lbm/crossroad_turn_left/crossroad_turn_left@26/seed0"]
+    _write_state(tmp_path, evaluation, state="interrupted")
+    left = {u.name for u in units_to_run(chosen, tmp_path)}
+    assert evaluation.name in left and "demos/crossroad_turn_left" not in left
+    # the run it evaluates is missing too: now the run and its demonstrations are needed again
+    train = by_name["train/lbm/crossroad_turn_left/seed0"]
+    _write_state(tmp_path, train, state="failed")
+    assert {"demos/crossroad_turn_left", train.name, evaluation.name} <= {u.name for u in units_to_run(chosen, tmp_path)}
+    # a run whose evaluations are all done is not redone either
+    _write_state(tmp_path, evaluation, state="done", wall_s=1.0)
+    assert not [u for u in units_to_run(chosen, tmp_path) if "crossroad_turn_left" in u.name]
+    _write_state(tmp_path, train, state="done", wall_s=1.0)
+    lines = status_lines(chosen, tmp_path, 2)
+    assert any(line.startswith("not needed") and "demos/crossroad_turn_left" in line for line in lines)
+    assert "1 not needed" in lines[-1]
 
 
 def test_an_unknown_agent_is_refused_naming_the_suites_agents(tmp_path):

@@ -39,7 +39,7 @@ from pathlib import Path
 
 import click
 
-from moddec.common.provenance import code_hash
+from moddec.common.provenance import closure_hash
 
 SUITE_FILE = Path(__file__).with_name("paper.toml")
 FIXED_AGENTS = ("rule-based", "expert")
@@ -180,13 +180,15 @@ def load_suite(path: Path = SUITE_FILE) -> Suite:
 
 
 # ---- units ------------------------------------------------------------------------------------
-def code_version() -> str:
-    """A hash of what computes results: the syntax trees of moddec.common and moddec.learner, without
-    docstrings (editing a comment or a docstring keeps every finished unit)."""
-    import moddec.common
-    import moddec.learner
+RESULTS_CODE = ("moddec.common", "moddec.learner")   # the packages whose code computes results
 
-    return code_hash(moddec.common, moddec.learner)
+
+def code_version() -> str:
+    """A hash of what computes results: the syntax trees, without docstrings, of the modules of
+    moddec.common and moddec.learner that running a unit can import (``import_closure`` from this
+    module). Editing a comment or a docstring keeps every finished unit, and so does changing a
+    module no unit can reach: the wire, the learner service, the benchmarks."""
+    return closure_hash(__name__, RESULTS_CODE)
 
 
 @dataclass(frozen=True)

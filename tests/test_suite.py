@@ -14,8 +14,8 @@ from pathlib import Path
 
 import pytest
 
-from moddec.common.provenance import source_hash
-from moddec.suite import (BEGIN, END, SuiteError, _write_state, load_suite, plan_units, read_state, select_units,
+from moddec.common.provenance import closure_hash, import_closure, source_hash
+from moddec.suite import (BEGIN, END, RESULTS_CODE, SuiteError, _write_state, load_suite, plan_units, read_state, select_units,
                           status_lines, unit_folder, units_to_run, write_report)
 
 TINY = """
@@ -68,6 +68,56 @@ def test_the_code_version_ignores_docstrings_and_comments_but_not_code():
     b = 'def f(x):\n    """Twice x, documented otherwise."""\n    # a comment\n    return 2 * x\n'
     c = 'def f(x):\n    """Doubles."""\n    return 3 * x\n'
     assert source_hash(a) == source_hash(b) != source_hash(c)
+
+
+def test_the_code_version_covers_the_code_a_unit_can_reach_and_only_that(tmp_path, monkeypatch):
+    pkg = tmp_path / "closurepkg"
+    (pkg / "sub").mkdir(parents=True)
+    (pkg / "__init__.py").write_text("")
+    (pkg / "sub" / "__init__.py").write_text("X = 1\n")
+    (pkg / "run.py").write_text("def go():\n    from .sub import deep\n    return deep.f()\n")
+    (pkg / "sub" / "deep.py").write_text("from closurepkg.sub import X\ndef f():\n    return X\n")
+    (pkg / "service.py").write_text("import closurepkg.run\ndef serve():\n    return 0\n")
+    monkeypatch.syspath_prepend(str(tmp_path))
+    assert set(import_closure("closurepkg.run", ("closurepkg",))) == \
+        {"closurepkg", "closurepkg.run", "closurepkg.sub", "closurepkg.sub.deep"}    # a lazy import counts
+    before = closure_hash("closurepkg.run", ("closurepkg",))
+    (pkg / "service.py").write_text("import closurepkg.run\ndef serve():\n    return 1\n")
+    assert closure_hash("closurepkg.run", ("closurepkg",)) == before      # unreachable from the start
+    (pkg / "sub" / "deep.py").write_text("from closurepkg.sub import X\ndef f():\n    return X + 1\n")
+    assert closure_hash("closurepkg.run", ("closurepkg",)) != before
+    # moddec's results' code: what the units run, not the distributed system or the benchmarks
+    reach = import_closure("moddec.suite", RESULTS_CODE)
+    assert {"moddec.learner.trainer", "moddec.common.sim.scene", "moddec.common.demos.inference",
+            "moddec.common.demos.collect", "moddec.common.evaluation", "moddec.common.planning.speed_qp"} <= set(reach)
+    assert not {"moddec.learner.service", "moddec.learner.intake", "moddec.common.wire.session",
+                "moddec.common.demos.bench"} & set(reach)
+
+
+RUN_EVERY_UNIT = """
+import json, sys
+from pathlib import Path
+from moddec.suite import RESULTS_CODE, load_suite, plan_units, run_unit
+units = plan_units(load_suite(Path(sys.argv[1])), "code")
+for u in units:
+    run_unit(u, Path(sys.argv[2]), "test")
+print(json.dumps(sorted(m for m in sys.modules if any(m == p or m.startswith(p + ".") for p in RESULTS_CODE))))
+"""
+
+
+@pytest.mark.slow
+def test_running_every_kind_of_unit_imports_nothing_outside_the_code_version(tmp_path):
+    text = ("[defaults]\nsteps = 512\nepisodes = 1\ndemo_keep = 1\ndemo_attempts = 4\ninfer_episodes = 1\n"
+            "[agents.lbm]\nalgo = 'lbm'\n"
+            "[[experiments]]\nname = 'e'\nscenarios = ['single_lane_following']\nfixed = ['rule-based']\n"
+            "greedy = ['lbm']\n[experiments.train]\nlbm = [0]\n")
+    r = subprocess.run([sys.executable, "-c", RUN_EVERY_UNIT, str(_suite_file(tmp_path, text)), str(tmp_path / "out")],
+                       capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr[-3000:]
+    imported = set(json.loads(r.stdout.strip().splitlines()[-1]))
+    assert {"moddec.learner.trainer", "moddec.common.demos.inference", "moddec.common.evaluation"} <= imported
+    assert imported <= set(import_closure("moddec.suite", RESULTS_CODE)), \
+        sorted(imported - set(import_closure("moddec.suite", RESULTS_CODE)))
 
 
 @pytest.mark.parametrize("text, match", [

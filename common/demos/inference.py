@@ -44,7 +44,7 @@ import numpy as np
 
 from moddec.common.control.pid import ControllerConfig
 from moddec.common.demos.dataset import Dataset, content_hash
-from moddec.common.provenance import code_hash
+from moddec.common.provenance import closure_hash
 from moddec.common.planning.planner import PlannerConfig
 from moddec.common.planning.speed_qp import SpeedQPConfig
 from moddec.common.demos.format import Episode, read_episode
@@ -281,14 +281,13 @@ def concat_labels(parts: list[InferredLabels]) -> InferredLabels:
 
 @functools.cache
 def _common_code() -> str:
-    import moddec.common
-    return code_hash(moddec.common)
+    return closure_hash(__name__, ("moddec.common",))
 
 
 def _cache_path(ds: Dataset, label: str, cfg: InferenceConfig) -> Path:
     subset = content_hash({label: ds.index["variants"][label]})  # other sub-environments do not matter
     # the labels are what this planner and controller needed to reproduce the driver: they key the cache
-    # too, and so does the code of moddec.common (the stack, the masks and the replay compute them)
+    # too, and so does the code of moddec.common this module can reach (the stack, the masks, the replay)
     settings = {k: v for k, v in asdict(cfg).items() if k != "plan_together"}   # the same labels either way
     key = {"dataset": subset, "labels": [label], "space": DecisionSpace().model_dump(), **settings,
            "code": _common_code(),

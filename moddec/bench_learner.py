@@ -385,12 +385,17 @@ def run_level(actors: int, procs: int, endpoint: str, chunks_file: Path, rate: f
 
 def run_learner_bench(scenario: str, levels: list[int], seconds: float, warmup: float, procs: int, chunk_steps: int,
                       batch: int, port: int, chunks: int = 8, echo=click.echo, keep: Path | None = None,
-                      max_batch: int = 1) -> dict:
-    """The benchmark; prints as it goes and returns the reference rate, the rows and the saturation point."""
+                      max_batch: int | None = None) -> dict:
+    """The benchmark; prints as it goes and returns the reference rate, the rows and the saturation point.
+    ``max_batch``: the learner's (None: the learner service's default)."""
     from moddec.common.demos.collect import CollectConfig, collect
     from moddec.common.scenarios import get_scenario
     from moddec.common.wire.session import SessionConfig, open_session
     from moddec.launch import Processes, wait_for_port
+    from moddec.learner.service import LearnerServiceConfig
+
+    if max_batch is None:
+        max_batch = LearnerServiceConfig.max_batch
 
     with tempfile.TemporaryDirectory() as tmp_dir:
         tmp = Path(keep or tmp_dir)

@@ -313,6 +313,7 @@ def units_to_run(units: list[Unit], root: Path) -> list[Unit]:
     committed results has the finished runs but not the demonstrations they were trained on
     (datasets are regenerated, never committed), and collecting them again would change nothing."""
     by_key = {u.key: u for u in units}
+    done = {u.key for u in units if is_done(root, u)}
     needed_by_some = {d for u in units for d in u.deps}
     stack = [u.key for u in units if u.key not in needed_by_some]
     seen: set[str] = set()
@@ -321,9 +322,9 @@ def units_to_run(units: list[Unit], root: Path) -> list[Unit]:
         if k in seen or k not in by_key:
             continue
         seen.add(k)
-        if not is_done(root, by_key[k]):
+        if k not in done:
             stack.extend(by_key[k].deps)
-    return [u for u in units if u.key in seen and not is_done(root, u)]
+    return [u for u in units if u.key in seen and u.key not in done]
 
 
 def _pid_alive(pid: int | None) -> bool:
@@ -648,10 +649,10 @@ def status_lines(units: list[Unit], root: Path, jobs: int) -> list[str]:
         st = unit_status(root, u)
         if st != "done" and u.key not in to_run:
             st = "not needed"     # what it would make is made: every unit that needs it is done
-            counts[st] = counts.get(st, 0) + 1
+        counts[st] = counts.get(st, 0) + 1
+        if st == "not needed":
             lines.append(f"{st:11s} {u.kind:5s} {u.name:58s} {u.key}  its dependants are done")
             continue
-        counts[st] = counts.get(st, 0) + 1
         s = read_state(root, u)
         share = 0.0 if st == "done" else _share_done(root, u)
         cost = (f"took {_duration(s['wall_s'])}" if st == "done" else

@@ -88,10 +88,12 @@ class Learner:
         """The part of (normalised) observations the discriminator sees."""
         return obs if self.d_cols is None else obs[:, self.d_cols]
 
-    def rewards(self, batch: Batch) -> np.ndarray:
-        """The policy reward of every step from the current discriminator, plus terminal penalties."""
-        obs = self._t(self.norm(batch.obs))
-        u = self._t(control_windows(batch.controls, batch.segment_start, self.cfg.gail.window))
+    def rewards(self, batch: Batch, obs: torch.Tensor | None = None, u: torch.Tensor | None = None) -> np.ndarray:
+        """The policy reward of every step from the current discriminator, plus terminal penalties;
+        ``obs`` and ``u``, the batch's normalised observations and control windows, when the caller
+        has them already."""
+        obs = self._t(self.norm(batch.obs)) if obs is None else obs
+        u = self._t(control_windows(batch.controls, batch.segment_start, self.cfg.gail.window)) if u is None else u
         r = discriminator_rewards(self.disc, self._d(obs), u, self.cfg.gail.reward_clip, self.disc_s).numpy().astype(np.float64)
         for t in np.flatnonzero(batch.terminated):
             r[t] += self.cfg.gail.terminal_penalty.get(batch.reasons[t], 0.0)
@@ -104,24 +106,32 @@ class Learner:
         The discriminator sees as many expert steps as policy steps, drawn afresh each update;
         ``expert_windows`` (the control windows of every expert step, computed once by the caller)
         saves recomputing them for a large dataset. ``scale``: a batch ``scale`` times the usual size
-        (a learner catching up with many actors) is trained with minibatches ``scale`` times as
-        large, the same number of gradient steps."""
+        (a distributed learner taking what many actors sent) costs about what a usual batch's update
+        costs, so that the learner keeps up with the rate the data comes in: PPO passes over it
+        ``epochs / scale`` times (at least once) in minibatches of the usual size (beyond ``epochs``
+        times the usual size, minibatches as many times larger than usual), and the
+        discriminator trains on a usual batch's number of samples, drawn from its replay, which
+        keeps ``policy_replay`` usual batches' worth of steps. (A batch that many actors filled
+        covers many stretches of road at once; the replay is there for a batch that covers one.)"""
         self.norm.update(batch.obs)
-        g = self.cfg.gail if scale == 1 else replace(self.cfg.gail, minibatch=self.cfg.gail.minibatch * scale)
-        ppo_cfg = self.cfg.ppo if scale == 1 else replace(self.cfg.ppo, minibatch=self.cfg.ppo.minibatch * scale)
+        g = self.cfg.gail
+        ppo = self.cfg.ppo      # at a scale beyond its epochs, minibatches as many times larger: as many gradient steps
+        ppo_cfg = ppo if scale == 1 else replace(ppo, epochs=max(1, ppo.epochs // scale),
+                                                 minibatch=ppo.minibatch * max(1, round(scale / ppo.epochs)))
+        n_d = len(batch.obs) // scale     # the discriminator's samples of each side: a usual batch's
         p_obs = self._t(self.norm(batch.obs))
         u_now = control_windows(batch.controls, batch.segment_start, g.window)
         p_u = self._t(u_now)
-        pick = torch.randint(len(expert_obs), (len(batch.obs),), generator=self.generator).numpy()
+        pick = torch.randint(len(expert_obs), (n_d,), generator=self.generator).numpy()
         windows = expert_windows if expert_windows is not None else control_windows(expert_controls, expert_starts, g.window)
         e_obs = self._t(self.norm(expert_obs[pick]))
         e_u = self._t(windows[pick])
         d_obs, d_u, e_obs = self._d(p_obs), p_u, self._d(e_obs)
-        if g.policy_replay > 1:   # D's policy samples: as many as the batch, drawn from the last batches
-            self.policy_replay.append((np.asarray(batch.obs, dtype=np.float32), u_now))
+        if g.policy_replay > 1:   # D's policy samples: a usual batch's number, drawn from the last batches
+            self._remember(np.asarray(batch.obs, dtype=np.float32), u_now, g.policy_replay * n_d)
             sizes = np.array([len(o) for o, _ in self.policy_replay])
             starts = np.cumsum(sizes) - sizes
-            at = torch.randint(int(sizes.sum()), (len(batch.obs),), generator=self.generator).numpy()
+            at = torch.randint(int(sizes.sum()), (n_d,), generator=self.generator).numpy()
             which = np.searchsorted(starts, at, side="right") - 1      # the rows drawn, gathered batch by
             r_obs = np.empty((len(at), batch.obs.shape[1]), dtype=np.float32)  # batch (no copy of the replay)
             r_u = np.empty((len(at), u_now.shape[1]), dtype=np.float32)
@@ -129,13 +139,16 @@ class Learner:
                 m = which == k
                 r_obs[m], r_u[m] = o[at[m] - starts[k]], w[at[m] - starts[k]]
             d_obs, d_u = self._d(self._t(self.norm(r_obs))), self._t(r_u)
+        elif scale > 1:           # this update's steps only: a usual batch's number of them
+            sub = torch.randperm(len(batch.obs), generator=self.generator)[:n_d]
+            d_obs, d_u = d_obs[sub], d_u[sub]
         stats = discriminator_update(self.disc, self.d_opt, d_obs, d_u, e_obs, e_u, g, self.generator)
         if self.disc_s is not None:
             s_stats = discriminator_update(self.disc_s, self.ds_opt, d_obs, d_u[:, :0], e_obs, e_u[:, :0], g, self.generator)
             stats.update({k.replace("disc_", "disc_s_"): v for k, v in s_stats.items()})
 
         stats["reward_control_share"] = reward_control_share(self.disc, d_obs, d_u, g.reward_clip, self.disc_s)
-        rewards = self.rewards(batch)
+        rewards = self.rewards(batch, p_obs, p_u)
         with torch.no_grad():
             values = self.value(p_obs).numpy()
             next_v = self.value(self._t(self.norm(batch.final_obs))).numpy()
@@ -160,6 +173,15 @@ class Learner:
         stats["reward_std"] = float(rewards.std())
         self.updates += 1
         return stats
+
+    def _remember(self, obs: np.ndarray, windows: np.ndarray, cap: int) -> None:
+        """Add a batch's policy steps to the discriminator's replay, which keeps the newest
+        ``cap`` steps of at most ``policy_replay`` batches."""
+        self.policy_replay.append((obs, windows))
+        while len(self.policy_replay) > 1 and sum(len(o) for o, _ in self.policy_replay) > cap:
+            self.policy_replay.popleft()
+        if len(obs) > cap:
+            self.policy_replay[-1] = (obs[-cap:], windows[-cap:])
 
     def bc_update(self, expert_obs: np.ndarray, expert_controls: np.ndarray, epochs: int = 1, minibatch: int = 256) -> dict:
         """Behaviour cloning: maximum likelihood of the drivers' controls under the Gaussian policy."""

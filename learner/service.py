@@ -61,10 +61,11 @@ class LearnerServiceConfig:
     run: str = DEFAULT_RUN
     max_lag: int = field(default=IntakeConfig.max_lag, metadata={
         "help": "Policy versions a chunk may lag behind and still be used."})
-    max_batch: int = field(default=8, metadata={
-        "help": "An update takes up to N times --batch steps when that many are waiting, with minibatches as many "
-                "times larger (the same gradient steps): the update is sized to the incoming rate, and the learner "
-                "keeps up with more actors instead of discarding their steps as stale (1: always --batch steps)."})
+    max_batch: int = field(default=16, metadata={
+        "help": "An update takes up to N times --batch steps when that many are waiting and costs about what one "
+                "batch's update costs (PPO passes over them epochs/N times, at least once; the discriminator trains on "
+                "one batch's number of samples): the update is sized to the incoming rate, and the learner keeps up "
+                "with more actors instead of discarding their steps as stale (1: always --batch steps)."})
     queue: int = 1024              # chunks buffered between Zenoh and the intake thread
     resume: bool = field(default=True, metadata={
         "help": "Continue from the run folder's checkpoint when it exists (--no-resume: start afresh)."})

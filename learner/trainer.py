@@ -16,6 +16,7 @@ from __future__ import annotations
 import csv
 import dataclasses
 import json
+import logging
 import math
 import time
 from collections.abc import Callable, Sequence
@@ -40,6 +41,8 @@ from moddec.common.stack.rollout import check_schedule
 from moddec.learner.algo import Learner, LearnerConfig
 from moddec.learner.checkpoint import load_checkpoint, save_checkpoint
 from moddec.learner.gail import control_windows
+
+log = logging.getLogger(__name__)
 
 
 EVAL_KEYS = ("eval_success_rate", "eval_collision_rate", "eval_jerk")
@@ -309,7 +312,16 @@ class Trainer:
             raise ValueError(f"{path} was trained on dataset {extra.get('dataset_hash', '?')[:12]}, "
                              f"this run has {self.dataset.content_hash[:12]}")
         self.iteration, self.env_steps = extra["iteration"], extra["env_steps"]
-        self.history = extra.get("history", [])
+        if "history" in extra:   # a checkpoint that carries the rows itself
+            self.history = extra["history"]
+        else:
+            csv_path = path.parent / "metrics.csv"
+            self.history = read_history(csv_path, self.iteration)
+            if len(self.history) < self.iteration:   # rows lost to a full disk, or the file removed: the curve only
+                log.warning("%s holds %d of the %d rows before this checkpoint; the learning curve lacks the others",
+                            csv_path, len(self.history), self.iteration)
+            if csv_path.resolve() == (self.out / "metrics.csv").resolve():
+                self._rewrite_csv()   # rows written after this checkpoint are written again as the run continues
         return extra.get("collector_episodes", [])
 
     def infer_decisions(self) -> InferredLabels:
@@ -366,7 +378,7 @@ class Trainer:
     def checkpoint(self, name: str = "checkpoint.pt") -> Path:
         self._require_prepared()
         extra = {"iteration": self.iteration, "env_steps": self.env_steps, "dataset_hash": self.dataset.content_hash,
-                 "scenarios": list(self.cfg.scenarios), "algo": self.cfg.algo, "history": self.history,
+                 "scenarios": list(self.cfg.scenarios), "algo": self.cfg.algo,
                  "hold": self.cfg.hold, "commit": self.cfg.commit, "safety_masks": self.cfg.safety_masks,
                  "junction_safety": self.cfg.junction_safety,
                  "collector_episodes": [c.episode for c in self.collectors], "caller": self.checkpoint_extra}
@@ -392,7 +404,7 @@ class Trainer:
         else:
             self.env_steps += len(batch.obs)
             t1 = time.perf_counter()
-            # a batch several times --batch (a distributed learner catching up) trains larger minibatches
+            # a batch several times --batch (a distributed learner taking many actors' steps) costs about one batch's update
             stats = self.learner.update(batch, self.expert_obs, self.expert_u, self.expert_starts, self.expert_windows,
                                         scale=max(1, len(batch.obs) // self.cfg.batch))
             if self.anchor_labels is not None and self.cfg.anchor > 0:
@@ -479,6 +491,16 @@ class Trainer:
             plot_learning_curve(self.history, self.out / "learning_curve.png", self.cfg)
         (self.out / "config.json").write_text(json.dumps(self.cfg.summary(), indent=1))
 
+    def _rewrite_csv(self) -> None:
+        path = self.out / "metrics.csv"
+        tmp = path.with_suffix(".csv.partial")
+        with open(tmp, "w", newline="") as fh:
+            if self.history:
+                w = csv.DictWriter(fh, fieldnames=list(self.history[0]), extrasaction="ignore")
+                w.writeheader()
+                w.writerows(self.history)
+        tmp.replace(path)
+
     def _log_csv(self, row: dict) -> None:
         path = self.out / "metrics.csv"
         new = not path.exists()
@@ -491,6 +513,25 @@ class Trainer:
     def close(self) -> None:
         for c in self.collectors:
             c.close()
+
+
+def read_history(path: Path, rows: int) -> list[dict]:
+    """Up to the first ``rows`` rows of a run's ``metrics.csv`` as the trainer wrote them (its
+    history: a checkpoint keeps the count, not the rows, so that writing one costs the same at
+    every iteration); numbers as numbers, an empty cell left out; no file: none."""
+    def number(text: str) -> int | float:
+        try:
+            return int(text)
+        except ValueError:
+            return float(text)
+    out: list[dict] = []
+    if rows and path.exists():
+        with open(path, newline="") as fh:
+            for row in csv.DictReader(fh):
+                if len(out) == rows:
+                    break
+                out.append({k: number(v) for k, v in row.items() if v not in ("", None)})
+    return out
 
 
 def plot_learning_curve(history: list[dict], out: Path, cfg: TrainConfig) -> Path:

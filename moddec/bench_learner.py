@@ -299,7 +299,7 @@ def level_row(actors: int, rate: float, chunk_steps: int, a: dict, b: dict, upda
             "validated": (b["steps_received"] - a["steps_received"]) / dt,
             "batched": (b["used_steps"] - a["used_steps"]) / dt,
             "trained": (b["env_steps"] - a["env_steps"]) / dt,
-            "updates": len(updates),
+            "updates": len(updates), "update_steps_max": max((u.get("steps", 0) for u in updates), default=0),
             "update_ms": 1e3 * statistics.median(u["update_s"] for u in updates) if updates else float("nan"),
             "fanout_ms": 1e3 * statistics.median(fanout) if fanout else float("nan"),
             "fanout_p95_ms": 1e3 * sorted(fanout)[int(0.95 * len(fanout))] if fanout else float("nan"),
@@ -308,11 +308,15 @@ def level_row(actors: int, rate: float, chunk_steps: int, a: dict, b: dict, upda
 
 
 def keeps_up(r: dict, keep_up: float = 0.9) -> bool:
-    """The learner validated at least ``keep_up`` of what the actors offered, give or take the two
-    chunks by which a window of whole chunks can miss a rate; a learner too busy to report does not."""
+    """The learner validated and trained at least ``keep_up`` of what the actors offered, give or
+    take the two chunks (validated) and the one update (trained) by which a window of whole chunks
+    and updates can miss a rate; a learner too busy to report does not. A learner that takes steps
+    in and lets them go stale does not serve those actors."""
     if r.get("learner_silent"):
         return False
-    return r["validated"] >= keep_up * r["offered"] - 2 * r["chunk_steps"] / r["seconds"]
+    want = keep_up * r["offered"]
+    return (r["validated"] >= want - 2 * r["chunk_steps"] / r["seconds"]
+            and r["trained"] >= want - r.get("update_steps_max", 0) / r["seconds"])
 
 
 def saturation(rows: list[dict]) -> dict | None:
@@ -470,10 +474,10 @@ def summary_line(sat: dict | None, rows: list[dict], rate: float) -> str:
     if sat is None:
         return f"the learner fell behind already at {rows[0]['actors']} actors of {rate:.0f} steps/s"
     beyond = rows[rows.index(sat) + 1] if rows.index(sat) + 1 < len(rows) else None
-    tail = (f" (at {beyond['actors']} it validated {beyond['validated']:.0f} of {beyond['offered']:.0f} steps/s)"
-            if beyond is not None else " (the most tried; it did not saturate)")
+    tail = (f" (at {beyond['actors']} it validated {beyond['validated']:.0f} and trained {beyond['trained']:.0f} of "
+            f"{beyond['offered']:.0f} steps/s)" if beyond is not None else " (the most tried; it did not saturate)")
     return (f"one learner serves {sat['actors']} actors of {rate:.0f} steps/s: "
-            f"{sat['validated']:.0f} steps/s validated{tail}")
+            f"{sat['validated']:.0f} steps/s validated, {sat['trained']:.0f} trained{tail}")
 
 
 def main(argv: list[str]) -> None:

@@ -76,8 +76,15 @@ def test_a_learner_too_busy_to_report_is_not_counted_as_keeping_up():
     assert busy["learner_silent"] and busy["validated"] == 0.0 and busy["seconds"] == 5.0
     assert busy["sent"] == 50 * 128 / 5.0 and not keeps_up(busy)     # the sends in 103-108 s only
     assert busy["updates"] == 1 and busy["update_ms"] == 2200.0
-    later = {**status, "time": 105.0, "actors": {"syn-0": {"chunks": 22}}, "steps_received": 1280 + 12 * 128}
+    later = {**status, "time": 105.0, "actors": {"syn-0": {"chunks": 22}}, "steps_received": 1280 + 12 * 128,
+             "used_steps": 1024 + 12 * 128, "env_steps": 1024 + 12 * 128}
     fine = level_row(1, 300.0, 128, status, later, [], [sends], {"learner": 0.5, "router": 0.1, "actors": 0.1},
                      (100.0, 105.0))
-    assert not fine["learner_silent"] and fine["validated"] == 12 * 128 / 5.0 and keeps_up(fine)
+    assert not fine["learner_silent"] and fine["validated"] == fine["trained"] == 12 * 128 / 5.0 and keeps_up(fine)
     assert saturation([fine, busy]) is fine
+    # validated in full, but trained on a third of it (the rest went stale): it does not serve them
+    stale = level_row(1, 300.0, 128, status, {**later, "used_steps": 1024 + 4 * 128, "env_steps": 1024 + 4 * 128},
+                      [{"time": 102.0, "update_s": 0.2, "version": 4, "steps": 512}], [sends],
+                      {"learner": 0.5, "router": 0.1, "actors": 0.1}, (100.0, 105.0))
+    assert stale["validated"] == fine["validated"] and stale["update_steps_max"] == 512 and not keeps_up(stale)
+    assert saturation([fine, stale, busy]) is fine

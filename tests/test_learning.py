@@ -400,16 +400,32 @@ def test_the_discriminator_sees_only_the_parts_of_the_state_it_is_given(tmp_path
     assert np.array_equal(again.rewards(batch), before)
 
 
-def test_a_batch_several_times_the_usual_size_trains_as_many_gradient_steps_on_larger_minibatches():
-    learner, _ = _tiny_learner(GAILConfig())
+def test_a_batch_several_times_the_usual_size_costs_about_one_usual_update():
+    """A distributed learner taking many actors' steps at once: PPO passes over them epochs / scale
+    times (at least once), in the usual minibatches until the scale passes the epochs; the
+    discriminator's replay keeps the usual batches' worth of steps."""
     rng = np.random.default_rng(5)
     expert_obs = rng.standard_normal((2000, 6)).astype(np.float32)
     expert_u = stand_in_planner(planted(expert_obs))
+    learner = Learner(6, HEADS, LearnerConfig(ppo=PPOConfig(epochs=4, minibatch=128, target_kl=None),
+                                              gail=GAILConfig(policy_replay=8)), seed=0)
 
     def update(n: int, scale: int) -> dict:
         obs = rng.standard_normal((n, 6)).astype(np.float32)
         actions, log_prob = learner.act(obs, [np.ones((n, k), bool) for k in HEADS])
         return learner.update(one_step_batch(obs, actions, log_prob, stand_in_planner(actions)),
                               expert_obs, expert_u, np.arange(len(expert_obs)), scale=scale)
-    usual, larger, unscaled = update(256, 1), update(1024, 4), update(1024, 1)
-    assert usual["minibatch_steps"] == larger["minibatch_steps"] == unscaled["minibatch_steps"] / 4
+
+    usual = update(256, 1)                       # 4 epochs of 2 minibatches
+    assert usual["minibatch_steps"] == 8
+    for _ in range(8):
+        update(256, 1)
+    assert [len(o) for o, _ in learner.policy_replay] == [256] * 8
+    twice = update(512, 2)                       # 2 epochs of 4: the same steps, the same samples passed
+    assert twice["minibatch_steps"] == 8
+    assert sum(len(o) for o, _ in learner.policy_replay) <= 8 * 256
+    eight = update(2048, 8)                      # once over them, in minibatches of 256
+    assert eight["minibatch_steps"] == 8
+    assert [len(o) for o, _ in learner.policy_replay] == [2048]   # the newest 8 usual batches' worth
+    for k, v in eight.items():
+        assert not isinstance(v, float) or np.isfinite(v), k

@@ -87,9 +87,16 @@ def test_resume_continues_counts_and_state(dataset, tmp_path):
     finally:
         t.close()
     cfg = TrainConfig(scenarios=(LABEL,), steps=1024, batch=256, envs=2, dataset=str(dataset), out=str(tmp_path / "lbm"))
+    csv_path = tmp_path / "lbm" / "metrics.csv"
+    with open(csv_path, "a") as fh:   # a row written after the checkpoint, before a crash
+        fh.write(csv_path.read_text().splitlines()[-1].replace("2,512,", "3,768,", 1) + "\n")
     r = Trainer(cfg, resume=tmp_path / "lbm" / "checkpoint.pt").prepare()
     try:
         assert r.iteration == 2 and r.env_steps == 512 and len(r.history) == 2
+        # the checkpoint keeps the count, metrics.csv the rows: the same numbers, and the row past it is gone
+        assert "history" not in load_checkpoint(tmp_path / "lbm" / "checkpoint.pt")[1]
+        assert json.dumps(r.history) == json.dumps(t.history)
+        assert len(csv_path.read_text().splitlines()) == 3
         assert [c.episode for c in r.collectors] == [c.episode + 1 for c in t.collectors]  # next unused seeds
         for p, q in zip(r.learner.policy.parameters(), t.learner.policy.parameters()):
             assert torch.equal(p, q)

@@ -204,6 +204,39 @@ def test_preview_does_not_advance_the_controller_but_commit_does(moving_scene):
     assert u == first.u and driver.controller_state == first.state != before
 
 
+def test_closest_gives_the_best_of_previewing_every_target(moving_scene):
+    """``ModularDriver.closest`` (decision inference: the pedal's error bounds the whole error, so
+    most targets' steering is never worked out) picks what comparing every target's preview picks:
+    the same index, error and control, the first target on a tie."""
+    scene, driver = moving_scene
+    masks = compute_masks(driver.space, scene)
+    decisions = [Decision(a, b, c) for a in range(3) for b in range(len(masks.distance)) for c in range(len(masks.speed))
+                 if masks.lateral[a] and masks.distance[b] and masks.speed[c]]
+    assert len(decisions) > 10
+    weights = np.array([1.0, 1.0])
+
+    def pair(cs):   # two drivers with the same solver history: the same plans to the bit
+        fresh = [ModularDriver(), ModularDriver()]
+        for d in fresh:
+            d.controller_state = cs
+        return fresh
+
+    for cs in (ControllerState(), ControllerState(0.01, 0.02, 0.3, -0.1)):
+        a, b = pair(cs)
+        outs = b.preview_many([b.target(x, scene) for x in decisions], scene)
+        for ref in (np.array([0.0, 0.2]), np.array([-0.3, -0.5]), np.array(outs[7].u), np.array(outs[-1].u)):
+            a, b = pair(cs)
+            targets = [a.target(x, scene) for x in decisions]
+            outs = b.preview_many(targets, scene)
+            errs = [float(np.sum(weights * (np.array(o.u) - ref) ** 2)) for o in outs]
+            i, err, out = a.closest(targets, scene, ref, weights)
+            assert i == int(np.argmin(errs)) and err == min(errs) and out.u == outs[i].u and out.state == outs[i].state
+        a, _ = pair(cs)
+        targets = [a.target(x, scene) for x in decisions]
+        tie = np.array(outs[3].u)      # every target twice: the first of the two wins
+        assert a.closest(targets + targets, scene, tie, weights)[0] < len(targets)
+
+
 # ---- bounds and anti-windup --------------------------------------------------------------------
 
 @pytest.fixture(scope="module")

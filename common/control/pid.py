@@ -91,8 +91,18 @@ def _nearest(plan: Trajectory, x: float, y: float) -> int:
 
 def control(cfg: ControllerConfig, model: VehicleModel, dt: float, plan: Trajectory, st: VehicleState,
             cs: ControllerState) -> ControlOutput:
-    """The control that tracks ``plan`` from vehicle state ``st`` and controller state ``cs``."""
-    # ---- lateral: errors of the ego's previewed pose against the plan ------------------------
+    """The control that tracks ``plan`` from vehicle state ``st`` and controller state ``cs``: the
+    steering of ``lateral`` and the pedal of ``longitudinal``, each on its own error."""
+    steer, cross_track, heading_error, lat_error, lat_integral = lateral(cfg, model, dt, plan, st, cs)
+    throttle, speed_error, lon_integral = longitudinal(cfg, model, dt, plan, st, cs)
+    new = ControllerState(lat_integral, lat_error, lon_integral, speed_error)
+    return ControlOutput(steer, throttle, cross_track, heading_error, speed_error, new, plan)
+
+
+def lateral(cfg: ControllerConfig, model: VehicleModel, dt: float, plan: Trajectory, st: VehicleState,
+            cs: ControllerState) -> tuple[float, float, float, float, float]:
+    """Steering on the previewed pose's errors against the plan's path: (steer in [-1, 1],
+    cross-track error, heading error, the PID's error, its new integral)."""
     # the preview point is where the ego will be after ``preview_time`` on its current heading;
     # steering corrects that point's cross-track and heading error, on top of the curvature there
     # (the ego keeps turning at its yaw rate meanwhile, so the preview compares like with like on curves)
@@ -109,9 +119,14 @@ def control(cfg: ControllerConfig, model: VehicleModel, dt: float, plan: Traject
     feedforward = math.atan(model.wheelbase * plan.curvature[j])
     limit = model.max_steer_angle
     wheel, lat_integral = _pid(cfg.lateral, lat_error, cs.lat_integral, cs.lat_prev, dt, feedforward, -limit, limit)
-    steer = wheel / limit
+    return max(-1.0, min(1.0, wheel / limit)), cross_track, heading_error, lat_error, lat_integral
 
-    # ---- longitudinal: speed error -> acceleration command -> throttle or brake ----------------
+
+def longitudinal(cfg: ControllerConfig, model: VehicleModel, dt: float, plan, st: VehicleState,
+                 cs: ControllerState) -> tuple[float, float, float]:
+    """Throttle (> 0) or brake (< 0) on the speed error against the plan's speed profile: (pedal in
+    [-1, 1], speed error, the PID's new integral). ``plan`` needs only ``t``, ``v`` and ``a`` (a
+    ``Trajectory`` or its ``SpeedProfile``)."""
     k = min(int(round(cfg.speed_preview / max(plan.t[1] - plan.t[0], 1e-6))), len(plan.t) - 1)
     v_ref, a_ref = float(plan.v[k]), float(plan.a[k])
     speed_error = v_ref - st.speed
@@ -125,9 +140,7 @@ def control(cfg: ControllerConfig, model: VehicleModel, dt: float, plan: Traject
         throttle = _pedal(model, st.speed, a_cmd)
         if abs(throttle) >= 1.0 and (throttle > 0) == (speed_error > 0):
             lon_integral = cs.lon_integral  # the pedal is saturated: no windup
-    new = ControllerState(lat_integral, lat_error, lon_integral, speed_error)
-    return ControlOutput(max(-1.0, min(1.0, steer)), max(-1.0, min(1.0, throttle)),
-                         cross_track, heading_error, speed_error, new, plan)
+    return max(-1.0, min(1.0, throttle)), speed_error, lon_integral
 
 
 def _pedal(model: VehicleModel, speed: float, accel: float) -> float:

@@ -22,10 +22,13 @@ The replay runs through the shared episode loop (``moddec.common.sim.episode``) 
 labels the tick and returns the recorded control; it steps the loop itself, since it stops where
 the replay drifts from the recording (checked at every labelled tick).
 
-Speed: the candidates of a tick are planned together (``ModularDriver.preview_many``): those that
+Speed: the candidates of a tick are planned together (``ModularDriver.closest``): those that
 differ only in speed share their path, and their speed profiles come from one vectorised exact
-solve (``SpeedQP.solve_many``; OSQP only where a bound is active). ``moddec bench infer`` measures
-it against planning every candidate alone with OSQP, in the same run, and compares the labels.
+solve (``SpeedQP.solve_many``; OSQP only where a bound is active); the pedal's error alone, which
+needs only a candidate's speed profile, bounds its whole error from below, so a candidate's path is
+sampled and its steering worked out only while that bound is below the best error found (on car
+following for about one candidate in ten). ``moddec bench infer`` measures it against planning every
+candidate alone with OSQP, in the same run, and compares the labels.
 """
 
 from __future__ import annotations
@@ -125,12 +128,15 @@ def best_decision(driver: ModularDriver, scene: Scene, masks, control: np.ndarra
                   together: bool = True):
     """The legal decision whose control from this state comes closest to ``control``: (decision,
     weighted squared error, the controller's output for it). The controller does not advance.
-    ``together``: plan all candidates in one call (``ModularDriver.preview_many``), else one by one."""
-    best = (None, np.inf, None)
+    ``together``: plan all candidates in one call (``ModularDriver.closest``), else one by one."""
     candidates = candidate_decisions(masks)
     targets = [driver.target(d, scene) for d in candidates]
-    outs = driver.preview_many(targets, scene) if together else [driver.preview(t, scene) for t in targets]
-    for d, out in zip(candidates, outs):
+    if together:
+        i, err, out = driver.closest(targets, scene, control, weights)
+        return (None if i is None else candidates[i]), err, out
+    best = (None, np.inf, None)
+    for d, t in zip(candidates, targets):
+        out = driver.preview(t, scene)
         err = float(np.sum(weights * (np.array(out.u) - control) ** 2))
         if err < best[1]:
             best = (d, err, out)

@@ -145,6 +145,13 @@ class Planner:
                   s_ego: float, targets, v_limit: float) -> list[Trajectory]:
         """``plan`` for many (target_offset, goal_distance, target_speed) targets from one state, as
         it would plan them one by one: the speed profiles are solved together (``SpeedQP.solve_many``)."""
+        paths, profiles = self.profiles_many(ego_x, ego_y, ego_yaw, v_now, a_now, route, s_ego, targets, v_limit)
+        return [trajectory(path, prof) for path, prof in zip(paths, profiles)]
+
+    def profiles_many(self, ego_x: float, ego_y: float, ego_yaw: float, v_now: float, a_now: float, route: Route,
+                      s_ego: float, targets, v_limit: float) -> tuple[list[Path], list[SpeedProfile]]:
+        """``plan_many``'s paths and speed profiles, before the profiles are laid along the paths
+        (``trajectory``): what a caller needs that looks at the speeds first."""
         _check_finite(ego_x=ego_x, ego_y=ego_y, ego_yaw=ego_yaw, v_now=v_now, a_now=a_now, s_ego=s_ego,
                       v_limit=v_limit)
         if v_limit <= 0.0:
@@ -170,8 +177,10 @@ class Planner:
                 limit = limits[id(path)] = self.curve_speed_limit(path, v_limit)
             paths.append(path)
             requests.append((min(v_goal, limit), limit, path.bezier_s, path.bezier_u))
-        out = []
-        for path, prof in zip(paths, self.speed_qp.solve_many(v_now, a_now, requests)):
-            x, y, h, k = path.sample(prof.s)
-            out.append(Trajectory(prof.t, x, y, h, k, prof.v, prof.a, prof.s, path, prof))
-        return out
+        return paths, self.speed_qp.solve_many(v_now, a_now, requests)
+
+
+def trajectory(path: Path, prof: SpeedProfile) -> Trajectory:
+    """A speed profile laid along its path: the timed trajectory."""
+    x, y, h, k = path.sample(prof.s)
+    return Trajectory(prof.t, x, y, h, k, prof.v, prof.a, prof.s, path, prof)

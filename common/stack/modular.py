@@ -11,13 +11,16 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field, replace
 
+import numpy as np
+
 from moddec.common.control.pid import (
     ControllerConfig,
     ControllerState,
     ControlOutput,
     control,
+    longitudinal,
 )
-from moddec.common.planning.planner import Planner, PlannerConfig, Trajectory
+from moddec.common.planning.planner import Planner, PlannerConfig, Trajectory, trajectory
 from moddec.common.stack.decision import (
     KEEP,
     Decision,
@@ -113,10 +116,13 @@ class ModularDriver:
 
     def plan_many(self, targets: list[Target], scene) -> list[Trajectory]:
         """``plan`` for many targets from the same state, planned together."""
+        return self.planner.plan_many(*self._plan_args(targets, scene))
+
+    def _plan_args(self, targets: list[Target], scene) -> tuple:
         st, rp = scene.state, scene.route_pos
         limit = scene.route.lanes[rp.index].speed_limit
-        return self.planner.plan_many(st.x, st.y, st.yaw, max(st.speed, 0.0), self._start_accel(scene), scene.route,
-                                      rp.s, [(t.lateral_offset, t.goal_distance, t.speed) for t in targets], limit)
+        return (st.x, st.y, st.yaw, max(st.speed, 0.0), self._start_accel(scene), scene.route, rp.s,
+                [(t.lateral_offset, t.goal_distance, t.speed) for t in targets], limit)
 
     def _start_accel(self, scene) -> float:
         c = self.committed_plan
@@ -136,6 +142,31 @@ class ModularDriver:
             self.last_plan = plans[-1]
         return [control(self.controller_config, scene.ego.model, scene.sim.tick, plan, scene.state,
                         self.controller_state) for plan in plans]
+
+    def closest(self, targets: list[Target], scene, control_ref, weights) -> tuple[int | None, float, ControlOutput | None]:
+        """The target whose control from this state comes closest to ``control_ref`` (the weighted
+        squared error over steer and pedal; the first such target on a tie): its index, the error
+        and its control, or (None, inf, None). The controller does not advance. The same answer as
+        comparing every target's ``preview_many`` (decision inference), found with less work: the
+        pedal needs only a target's speed profile, and its error alone bounds the whole error from
+        below, so a target's path is sampled and its steering worked out only while that bound
+        does not already exceed the best error found."""
+        cfg, model, dt, st, cs = self.controller_config, scene.ego.model, scene.sim.tick, scene.state, self.controller_state
+        paths, profiles = self.planner.profiles_many(*self._plan_args(targets, scene))
+        ref, w = np.asarray(control_ref, dtype=float), np.asarray(weights, dtype=float)
+        pedal = np.array([longitudinal(cfg, model, dt, prof, st, cs)[0] for prof in profiles])
+        bound = w[1] * (pedal - ref[1]) ** 2        # the pedal's term of the error, as the error computes it
+        best: tuple[int | None, float, ControlOutput | None] = (None, np.inf, None)
+        for i in np.argsort(bound, kind="stable").tolist():
+            if bound[i] > best[1]:
+                break                                # every later bound is at least this one
+            if bound[i] == best[1] and i > best[0]:
+                continue
+            out = control(cfg, model, dt, trajectory(paths[i], profiles[i]), st, cs)
+            err = float(np.sum(w * (np.array(out.u) - ref) ** 2))
+            if err < best[1] or (err == best[1] and i < best[0]):
+                best = (i, err, out)
+        return best
 
     def commit(self, out: ControlOutput) -> tuple[float, float]:
         self.controller_state = out.state

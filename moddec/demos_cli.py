@@ -185,9 +185,57 @@ def bench_infer(dataset: Path, label: str | None, episodes: int) -> None:
         runs[name] = ([infer_episode(e, cfg) for e in eps], time.perf_counter() - t)
         click.echo(f"{name:32} {len(eps) / runs[name][1]:8.2f} episodes/s")
     (ref, t_ref), (new, t_new) = runs.values()
-    same = all(np.array_equal(a.decision, b.decision) for a, b in zip(ref, new))
-    err = max(float(np.abs(a.error - b.error).max(initial=0.0)) for a, b in zip(ref, new))
-    click.echo(f"speed-up {t_ref / t_new:.2f}x; labels identical: {same}; largest fit-error difference {err:.1e}")
+    total = sum(len(a) for a in ref)
+    if any(len(a) != len(b) for a, b in zip(ref, new)):   # a different label held longer or shorter
+        click.echo(f"speed-up {t_ref / t_new:.2f}x; labels differ: {total} against {sum(len(b) for b in new)} labelled ticks")
+    else:
+        same = sum(int((a.decision == b.decision).all(axis=1).sum()) for a, b in zip(ref, new))
+        err = max(float(np.abs(a.error - b.error).max(initial=0.0)) for a, b in zip(ref, new))
+        click.echo(f"speed-up {t_ref / t_new:.2f}x; labels identical: {same} of {total}; "
+                   f"largest fit-error difference {err:.1e}")
+    # the labels chain (the stack's controller follows them), so one tie decided the other way
+    # changes the state every later label is taken from: compare both at the same states too
+    agree, ticks, gap = lockstep_labels(eps)
+    click.echo(f"at the same states: {agree} of {ticks} labels identical; where they differ, the two best fits' "
+               f"errors differ by at most {gap:.1e} (ties within the solvers' tolerance)" if agree < ticks else
+               f"at the same states: {agree} of {ticks} labels identical")
+
+
+def lockstep_labels(eps) -> tuple[int, int, float]:
+    """Replay each episode labelling as moddec does and, at every labelled tick, also label the
+    same state (scene, controller state, committed plan) with each candidate planned alone by
+    OSQP: how many labels agree, of how many, and the largest difference between the two best
+    fits' errors where they do not."""
+    import numpy as np
+
+    from moddec.common.demos.inference import InferenceConfig, ReplayLabeller, best_decision, infer_episode
+    from moddec.common.planning.planner import PlannerConfig
+    from moddec.common.planning.speed_qp import SpeedQPConfig
+    from moddec.common.stack.decision import compute_masks
+    from moddec.common.stack.modular import ModularDriver
+
+    stats = {"agree": 0, "ticks": 0, "gap": 0.0}
+
+    class Lockstep(ReplayLabeller):
+        def act(self, scene, obs):
+            if self.t % self.cfg.stride:
+                return super().act(scene, obs)
+            alone = ModularDriver(planner_config=PlannerConfig(speed=SpeedQPConfig(exact_path=False)))
+            alone.planner.reuse_paths = False
+            alone.controller_state, alone.committed_plan = self.driver.controller_state, self.driver.committed_plan
+            target = np.array([self.ep.control[self.t, 0], self.ep.control[min(self.t + self.lead, len(self.ep) - 1), 1]])
+            ref = best_decision(alone, scene, compute_masks(alone.space, scene), target, self.weights, together=False)
+            u = super().act(scene, obs)
+            stats["ticks"] += 1
+            if ref[0] is not None and tuple(self.rows["decision"][-1]) == ref[0].as_tuple():
+                stats["agree"] += 1
+            else:
+                stats["gap"] = max(stats["gap"], abs(self.rows["error"][-1] - ref[1]))
+            return u
+
+    for ep in eps:
+        infer_episode(ep, InferenceConfig(lane_change_lookahead=0.0, set_off_lookahead=0.0), labeller=Lockstep)
+    return stats["agree"], stats["ticks"], stats["gap"]
 
 
 COMMANDS = (demos, drive)

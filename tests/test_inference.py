@@ -68,6 +68,19 @@ def test_planning_candidates_together_gives_the_labels_of_planning_each_alone_wi
     assert agreement_with_planted(together) == agreement_with_planted(alone)
 
 
+@pytest.mark.slow
+def test_bench_infer_prints_the_speed_up_and_the_labels_against_each_candidate_alone(oracle_dataset):
+    from click.testing import CliRunner
+
+    from moddec.cli import main
+    res = CliRunner().invoke(main, ["bench", "infer", str(oracle_dataset), "-n", "1"])
+    assert res.exit_code == 0, res.output
+    speed, same = res.output.strip().splitlines()[-2:]
+    n = len(infer_episode(read_episode(next((oracle_dataset / LABEL).glob("*.mcap")), oracle=True), InferenceConfig()))
+    assert speed.startswith("speed-up ") and f"labels identical: {n} of {n};" in speed, res.output
+    assert same.startswith("at the same states: ") and "labels identical" in same, res.output
+
+
 def test_a_replay_reproduces_its_recording_exactly(oracle_dataset):
     """The replay applies the recorded controls as they were recorded (float64): every checked
     observation equals the recorded one to the bit, so no tolerance is needed and no episode

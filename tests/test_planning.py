@@ -203,7 +203,7 @@ def test_qp_matches_the_hard_optimum_with_active_bounds():
     rng = np.random.default_rng(1)
     cfg = SpeedQPConfig()
     qp = SpeedQP(cfg)
-    active = certified = 0
+    active = certified = exact_answers = 0
     for k in range(12):
         if k % 2:
             v0 = rng.uniform(4.0, 10.0)
@@ -228,23 +228,31 @@ def test_qp_matches_the_hard_optimum_with_active_bounds():
         if ok:
             certified += 1
             to_m = np.tile(prob["D"] ** np.arange(5), cfg.n_segments)
-            np.testing.assert_allclose(y * to_m, x * to_m, atol=1e-4)
+            # the active-set solve is the KKT system on the optimum's active rows: exact, not OSQP's 1e-4
+            np.testing.assert_allclose(y * to_m, x * to_m, atol=1e-7 if prof.solver == "active-set" else 1e-4)
+            exact_answers += prof.solver in ("kkt", "active-set")
             t = prof.t[prof.t < prof.T]
             for order, got in ((0, prof.s), (1, prof.v), (2, prof.a)):
                 np.testing.assert_allclose(got[:len(t)], profile_from(x.reshape(-1, 5), prob["D"], t, order),
                                            atol=1e-4)
     assert active >= 6, "the instances should exercise active bounds"
     assert certified >= 8, "the reference should be certified on most instances"
+    assert exact_answers == certified, "every certified instance answered without OSQP"
 
 
 def test_the_exact_path_answers_where_no_bound_is_active_and_agrees_with_osqp():
-    """Plans with every bound inactive come from the equality-constrained KKT system, the others
-    from OSQP; solving them together (``solve_many``) or one by one, with or without the exact path,
-    gives the same profiles within OSQP's tolerance."""
+    """Plans with every bound inactive come from the equality-constrained KKT system, those with an
+    active bound from the active-set solve of the soft QP (with its slacks where the hard problem
+    has no solution: a start above the limit); solving them together (``solve_many``) or one by
+    one, with or without the exact path (OSQP for every plan), gives the same profiles within
+    OSQP's tolerance, and the same bound violations."""
     rng = np.random.default_rng(7)
     requests, v_now, a_now = [], 8.0, 0.3
     for k in range(40):
-        if k % 4 == 3:       # a fit that rushes ahead of a limit just above the speed now: bounds bind
+        if k % 10 == 9:      # the limit below the speed now: the hard problem is infeasible
+            vlim = v_now - rng.uniform(1.0, 2.0)
+            requests.append((vlim, vlim, _random_sref(rng, rng.uniform(20.0, 40.0), 10), None))
+        elif k % 4 == 3:     # a fit that rushes ahead of a limit just above the speed now: bounds bind
             vlim = v_now + rng.uniform(0.5, 2.0)
             s_ref = _random_sref(rng, rng.uniform(0.6, 0.9) * 2.0 * vlim * 8.0, 10)
             s_ref[1:] = np.maximum.accumulate(s_ref[1:] * (1.0 + 0.4 * np.sin(np.linspace(0.0, np.pi, 10))))
@@ -256,15 +264,19 @@ def test_the_exact_path_answers_where_no_bound_is_active_and_agrees_with_osqp():
     alone = [SpeedQP().solve(v_now, a_now, *r) for r in requests]
     reference = [SpeedQP(SpeedQPConfig(exact_path=False)).solve(v_now, a_now, *r) for r in requests]
     solvers = [p.solver for p in together]
-    assert 10 <= solvers.count("kkt") < len(requests) and "osqp" in solvers, solvers   # both paths exercised
+    assert solvers.count("kkt") >= 10 and solvers.count("active-set") >= 10, solvers
+    assert sum(p.bound_violation > 0.1 for p in together) == 4     # the four starts above the limit
     assert {p.solver for p in reference} == {"osqp"}
     for t, a, r in zip(together, alone, reference):
         assert t.solver == a.solver and t.status == r.status == "solved"
-        np.testing.assert_allclose(t.s, a.s, rtol=0.0, atol=1e-9 if t.solver == "kkt" else 1e-6)  # OSQP: warm start
+        exact = t.solver in ("kkt", "active-set")
+        np.testing.assert_allclose(t.s, a.s, rtol=0.0, atol=1e-9 if exact else 1e-6)  # OSQP: warm start
         for got, want in ((t.s, r.s), (t.v, r.v), (t.a, r.a)):
             np.testing.assert_allclose(got, want, rtol=0.0, atol=1e-5)
         if t.solver == "kkt":
             assert t.bound_violation == 0.0 and t.iterations == 0
+        if t.solver == "active-set":   # the bounds kept, or relaxed by as much as OSQP relaxes them
+            assert t.bound_violation == pytest.approx(r.bound_violation, abs=1e-5) and t.v.min() >= -1e-9
 
 
 def test_bounds_and_initial_conditions_hold():

@@ -216,14 +216,15 @@ class ReplayLabeller:
         return tuple(float(x) for x in ep.control[t])
 
 
-def infer_episode(ep: Episode, cfg: InferenceConfig) -> InferredLabels:
-    """Replay one demonstration and label every ``stride``-th tick with its best-fitting decision."""
+def infer_episode(ep: Episode, cfg: InferenceConfig, labeller: type[ReplayLabeller] | None = None) -> InferredLabels:
+    """Replay one demonstration and label every ``stride``-th tick with its best-fitting decision
+    (``labeller``: the replay's driver, a ``ReplayLabeller`` by default)."""
     label, seed = ep.meta.get("label"), ep.meta.get("seed")
     if label is None or seed is None:
         raise RecordingError(f"{ep.path}: no label/seed metadata; the episode cannot be re-created")
     variant = {v.label: v for v in expand_scenarios([label])}[label]
     scene = Scene(variant, visuals=False)
-    labeller = ReplayLabeller(ep, cfg)
+    labeller = (labeller or ReplayLabeller)(ep, cfg)
     loop = EpisodeLoop(scene, labeller)
     try:
         loop.reset(int(seed))

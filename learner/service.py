@@ -61,7 +61,7 @@ class LearnerServiceConfig:
     run: str = DEFAULT_RUN
     max_lag: int = field(default=IntakeConfig.max_lag, metadata={
         "help": "Policy versions a chunk may lag behind and still be used."})
-    max_batch: int = field(default=16, metadata={
+    max_batch: int = field(default=32, metadata={
         "help": "An update takes up to N times --batch steps when that many are waiting and costs about what one "
                 "batch's update costs (PPO passes over them epochs/N times, at least once; the discriminator trains on "
                 "one batch's number of samples): the update is sized to the incoming rate, and the learner keeps up "

@@ -549,10 +549,10 @@ class SpeedQP:
         cfg, n, nc = self.cfg, self.n, 5 * self.n
         A, QA, S, slack0, scale = self._active_map(D)
         mv, ma = len(self._B_v), len(self._B_a)
-        hi_lo = np.concatenate([np.zeros(mv), np.full(ma, cfg.a_min)]), np.concatenate([np.full(mv, v_limit),
-                                                                                         np.full(ma, cfg.a_max)])
-        b = np.zeros(len(A))
-        b[0:2 * (mv + ma):2], b[1:2 * (mv + ma):2] = hi_lo[1], -hi_lo[0]
+        lo = np.concatenate([np.zeros(mv), np.full(ma, cfg.a_min)])
+        hi = np.concatenate([np.full(mv, v_limit), np.full(ma, cfg.a_max)])
+        b = np.zeros(len(A))                            # the rows' bounds, then scaled to OSQP's units
+        b[0:2 * (mv + ma):2], b[1:2 * (mv + ma):2] = hi, -lo
         b *= np.where(scale > 0.0, scale, 1.0)
         x0 = np.concatenate([c0, slack0])
         ax0 = A @ x0 - b

@@ -206,8 +206,6 @@ def lockstep_labels(eps) -> tuple[int, int, float]:
     same state (scene, controller state, committed plan) with each candidate planned alone by
     OSQP: how many labels agree, of how many, and the largest difference between the two best
     fits' errors where they do not."""
-    import numpy as np
-
     from moddec.common.demos.inference import InferenceConfig, ReplayLabeller, best_decision, infer_episode
     from moddec.common.planning.planner import PlannerConfig
     from moddec.common.planning.speed_qp import SpeedQPConfig
@@ -220,11 +218,13 @@ def lockstep_labels(eps) -> tuple[int, int, float]:
         def act(self, scene, obs):
             if self.t % self.cfg.stride:
                 return super().act(scene, obs)
-            alone = ModularDriver(planner_config=PlannerConfig(speed=SpeedQPConfig(exact_path=False)))
-            alone.planner.reuse_paths = False
+            alone = getattr(self, "alone", None)
+            if alone is None:     # one reference driver per replay, put in this state at every label
+                alone = self.alone = ModularDriver(planner_config=PlannerConfig(speed=SpeedQPConfig(exact_path=False)))
+                alone.planner.reuse_paths = False
             alone.controller_state, alone.committed_plan = self.driver.controller_state, self.driver.committed_plan
-            target = np.array([self.ep.control[self.t, 0], self.ep.control[min(self.t + self.lead, len(self.ep) - 1), 1]])
-            ref = best_decision(alone, scene, compute_masks(alone.space, scene), target, self.weights, together=False)
+            ref = best_decision(alone, scene, compute_masks(alone.space, scene), self.target_control(self.t),
+                                self.weights, together=False)
             u = super().act(scene, obs)
             stats["ticks"] += 1
             if ref[0] is not None and tuple(self.rows["decision"][-1]) == ref[0].as_tuple():

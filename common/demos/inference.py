@@ -187,6 +187,11 @@ class ReplayLabeller:
             reaction = 0.0 if self.ep.meta.get("driver") == "oracle" else DRIVER_REACTION
         self.lead = int(round(reaction / scene.sim.tick))
 
+    def target_control(self, t: int) -> np.ndarray:
+        """The recorded control tick ``t``'s candidates are compared with: its steer and the pedal
+        ``lead`` ticks later."""
+        return np.array([self.ep.control[t, 0], self.ep.control[min(t + self.lead, len(self.ep) - 1), 1]])
+
     def _check_replay(self, scene: Scene) -> None:
         drift = float(np.abs(self.observer.observe(scene) - self.ep.obs[self.t]).max())
         if drift > self.cfg.replay_tolerance:
@@ -199,7 +204,7 @@ class ReplayLabeller:
         if label or t < self.checked_start:
             self._check_replay(scene)
         if label:
-            target = np.array([ep.control[t, 0], ep.control[min(t + self.lead, len(ep) - 1), 1]])
+            target = self.target_control(t)
             self.held, err, out = best_decision(driver, scene, masks, target, self.weights,
                                                 together=self.cfg.plan_together)
             rows["obs"].append(ep.obs[t])

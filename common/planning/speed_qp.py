@@ -351,6 +351,7 @@ class SpeedQP:
         self._B_a = dense[self._rows_a:self._rows_slack:2, :nc]
         self._kkt: dict[float, np.ndarray] = {}  # D -> the equality-constrained optimum's linear map
         self._act: dict[float, tuple] = {}       # D -> the active-set solve's matrices
+        self._bound_slack = np.concatenate([self.v_seg, n + self.a_seg])   # each bound row's slack (speeds, then accelerations)
         self._basis: dict[tuple, tuple] = {}     # (D, T) -> the output grid's polynomial bases
 
         # ---- P components on one fixed upper-triangular pattern -------------------------------
@@ -490,16 +491,22 @@ class SpeedQP:
             if len(self._kkt) >= 256:          # exact horizons (t_quantum = 0) would grow it without end
                 self._kkt.clear()
             nc, ne, n = 5 * self.n, self.n_eq, self.n
-            kkt = np.zeros((nc + ne, nc + ne))
-            kkt[:nc, :nc] = np.tensordot([D ** -3, D ** -5, 1.0], self._Pc_comp, axes=1)
-            kkt[:nc, nc:] = self._A_eq.T
-            kkt[nc:, :nc] = self._A_eq
+            kkt = self._kkt_matrix(D)
             rhs = np.zeros((nc + ne, n + 3))       # the right-hand side's only non-zero parts, one column each
             rhs[:nc, :n] = (2.0 * self.cfg.w_fit) * self._fit_rows[:, :nc].T
             rhs[nc + 1, n] = rhs[nc + 2, n + 1] = rhs[nc + self._row_vgoal, n + 2] = 1.0
             X = sla.lu_solve(sla.lu_factor(kkt), rhs)[:nc]
             M = self._kkt[D] = np.vstack([X, (self._B_v / D) @ X, (self._B_a / (D * D)) @ X])
         return M
+
+    def _kkt_matrix(self, D: float) -> np.ndarray:
+        """The equality-constrained problem's KKT matrix on the coefficients (it depends on D alone)."""
+        nc, ne = 5 * self.n, self.n_eq
+        kkt = np.zeros((nc + ne, nc + ne))
+        kkt[:nc, :nc] = np.tensordot([D ** -3, D ** -5, 1.0], self._Pc_comp, axes=1)
+        kkt[:nc, nc:] = self._A_eq.T
+        kkt[nc:, :nc] = self._A_eq
+        return kkt
 
     def _active_map(self, D: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """The soft QP's inequalities as rows ``A x <= b`` over x = (coefficients, speed slacks,
@@ -513,18 +520,14 @@ class SpeedQP:
             if len(self._act) >= 256:
                 self._act.clear()
             cfg, n, nc, ne = self.cfg, self.n, 5 * self.n, self.n_eq
-            kkt = np.zeros((nc + ne, nc + ne))
-            kkt[:nc, :nc] = np.tensordot([D ** -3, D ** -5, 1.0], self._Pc_comp, axes=1)
-            kkt[:nc, nc:] = self._A_eq.T
-            kkt[nc:, :nc] = self._A_eq
-            Q = sla.lu_solve(sla.lu_factor(kkt), np.eye(nc + ne)[:, :nc])[:nc]
+            Q = sla.lu_solve(sla.lu_factor(self._kkt_matrix(D)), np.eye(nc + ne)[:, :nc])[:nc]
             p_slack = np.concatenate([np.full(n, 2.0 * cfg.w_slack_quad / D ** 2),
                                       np.full(n, 2.0 * cfg.w_slack_acc_quad / D ** 4)])
             q_slack = np.concatenate([np.full(n, cfg.w_slack_lin / D), np.full(n, cfg.w_slack_acc_lin / D ** 2)])
             mv, ma = len(self._B_v), len(self._B_a)
             nx = nc + 2 * n
             A = np.zeros((2 * (mv + ma) + 2 * n, nx))
-            B, seg = np.vstack([self._B_v, self._B_a]), np.concatenate([self.v_seg, n + self.a_seg])
+            B, seg = np.vstack([self._B_v, self._B_a]), self._bound_slack
             rows = np.arange(mv + ma)
             A[2 * rows, :nc], A[2 * rows, nc + seg] = B, -1.0             # upper: g c - slack <= hi
             A[2 * rows + 1, :nc], A[2 * rows + 1, nc + seg] = -B, -1.0    # lower: -g c - slack <= -lo
@@ -557,7 +560,7 @@ class SpeedQP:
         x0 = np.concatenate([c0, slack0])
         ax0 = A @ x0 - b
         n_rows = 2 * (mv + ma)
-        seg = np.concatenate([self.v_seg, n + self.a_seg]).repeat(2)   # each bound row's slack
+        seg = self._bound_slack.repeat(2)               # each inequality row's slack
         held = list(range(n_rows, len(A)))              # every slack at zero to begin with
         x, steps = x0, 0
         while steps <= cfg.active_set_iterations:
